@@ -1,0 +1,497 @@
+"""Beliefs over the robot pose and the semantic objects, and the belief update ``tau``.
+
+Paper section IV-A, DESIGN.md sections 3, 4 and 7.
+
+* ``RobotBelief``: Gaussian over ``x = (px, py, pz, yaw)``.
+* ``ObjectBelief``: ``N`` fixed slots, each a Gaussian position, a yaw with its variance, a
+  categorical class belief, an inspection status and bookkeeping (active mask, detection count,
+  the simulator id of the detection that opened the slot).
+* ``detection_update`` / ``miss_update``: the single-object Bayes updates of DESIGN section 4.
+* ``update`` (the paper's ``tau``): one frame of padded detections; association, new slots,
+  robot-pose uncertainty folded into the noise, negative information for unseen slots.
+* Belief-set predicates of DESIGN section 7 (``in_search_set``, ``in_behavior_set``,
+  ``in_reject_set``) for one slot, and ``belief_sets`` for all slots at once.
+
+Choices DESIGN leaves open, made here:
+
+* Detections are in the world frame (the detector reports positions through the robot's pose
+  estimate). Folding the pose uncertainty uses the Jacobian of ``z = p + Rz(yaw) z_robot`` with
+  respect to the pose, evaluated at the detection: ``J = [I3 | (-(zy - py), zx - px, 0)]``.
+* Detections of one frame are processed in order (``lax.scan``); a slot takes at most one
+  detection per frame (one object gives one detection per camera frame), so a second detection
+  near an already-updated slot opens a slot of its own or joins another one.
+* A slot's floor is the robot's floor (``floor(pz / floor_height)`` of its mean) when the slot
+  was opened: the detector only reports objects on the robot's floor, and a noisy height of an
+  object near floor level must not move it to another floor. Association and negative
+  information consider only slots on the robot's floor. (The two ends of a staircase, seen from
+  its two floors, are two slots.)
+* A new slot starts at the detection: ``mean = z``, ``cov = R + J P J^T`` (the update of an
+  uninformative position prior), ``yaw = z_yaw``, class prior (default uniform) times this
+  detection's class likelihood.
+* ``association="known"``: a detection with ``object_id >= 0`` joins the active slot opened by
+  the same id, else opens a new slot; ``object_id < 0`` (clutter, source unknown to the
+  simulator) is associated by gating as in ``"gated"`` mode. ``source_id`` is bookkeeping for
+  studies; gated association never reads it.
+* ``E[d]`` (expected robot-object distance) is computed with a 27-point Gauss-Hermite cubature
+  over the position Gaussian (exact for polynomials up to degree 5 in each axis), not the
+  ``sqrt(E[d^2])`` upper bound.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import NamedTuple, Optional
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sb2g_jax import observation as obs
+from sb2g_jax.config import TO_INSPECT, SensorParams, TransitionThresholds
+from sb2g_jax.grid import OccupancyGrid
+
+NO_SOURCE = -1  # source_id of a slot opened by a detection of unknown origin
+CHI2_3DOF_99 = 11.344866730144373  # chi-square 99% quantile, 3 degrees of freedom
+DEFAULT_FLOOR_HEIGHT = 5.0  # metres floor to floor (DESIGN section 8)
+ASSOCIATIONS = ("gated", "known")
+
+
+@chex.dataclass(frozen=True)
+class RobotBelief:
+    """Gaussian belief over the robot pose."""
+
+    mean: chex.Array  # [4] (px, py, pz, yaw)
+    cov: chex.Array  # [4, 4]
+
+
+@chex.dataclass(frozen=True)
+class ObjectBelief:
+    """``N`` object slots; inactive slots are padding."""
+
+    mean: chex.Array  # [N, 3] position mean
+    cov: chex.Array  # [N, 3, 3] position covariance
+    yaw: chex.Array  # [N] yaw mean (facing / normal / climbing direction), wrapped
+    yaw_var: chex.Array  # [N] yaw variance
+    class_probs: chex.Array  # [N, L] categorical class belief
+    status: chex.Array  # [N] int32 TO_INSPECT / INSPECTED / REJECTED
+    active: chex.Array  # [N] bool slot in use
+    num_detections: chex.Array  # [N] int32 detections joined so far
+    source_id: chex.Array  # [N] int32 id of the detection that opened the slot, NO_SOURCE if unknown
+    floor: chex.Array  # [N] int32 floor the slot was opened on
+
+    @property
+    def num_slots(self) -> int:
+        return int(self.mean.shape[-2])
+
+
+@chex.dataclass(frozen=True)
+class Belief:
+    """The belief ``b_k``: robot pose, object slots, and the count of detections dropped."""
+
+    robot: RobotBelief
+    objects: ObjectBelief
+    dropped: chex.Array  # [] int32 detections dropped because every slot was in use
+
+
+@chex.dataclass(frozen=True)
+class Detections:
+    """One frame of padded detections (the format the simulator emits). ``M`` is static."""
+
+    pos: chex.Array  # [M, 3] measured position, world frame
+    yaw: chex.Array  # [M] measured yaw, world frame
+    label: chex.Array  # [M] int32 detected class
+    score: chex.Array  # [M] detection score in [0, 1]
+    mask: chex.Array  # [M] bool: real detection (False = padding)
+    object_id: chex.Array  # [M] int32 simulator id of the source, -1 for clutter / unknown
+
+
+def init_objects(num_slots: int, num_classes: int = 4) -> ObjectBelief:
+    """Empty object slots (all inactive)."""
+    n, l = int(num_slots), int(num_classes)
+    if n < 1:
+        raise ValueError(f"num_slots must be >= 1, got {num_slots}")
+    if l < 2:
+        raise ValueError(f"num_classes must be >= 2, got {num_classes}")
+    return ObjectBelief(
+        mean=jnp.zeros((n, 3)), cov=jnp.tile(jnp.eye(3), (n, 1, 1)), yaw=jnp.zeros(n),
+        yaw_var=jnp.ones(n), class_probs=jnp.full((n, l), 1.0 / l), status=jnp.full(n, TO_INSPECT, jnp.int32),
+        active=jnp.zeros(n, bool), num_detections=jnp.zeros(n, jnp.int32), source_id=jnp.full(n, NO_SOURCE, jnp.int32),
+        floor=jnp.zeros(n, jnp.int32))
+
+
+def init_belief(num_slots: int, robot_pose, robot_cov=None, num_classes: int = 4) -> Belief:
+    """A belief with a known robot pose (``robot_cov`` default zero) and no objects."""
+    pose = jnp.asarray(robot_pose, dtype=jnp.float32)
+    chex.assert_shape(pose, (4,))
+    cov = jnp.zeros((4, 4)) if robot_cov is None else jnp.asarray(robot_cov, dtype=jnp.float32)
+    chex.assert_shape(cov, (4, 4))
+    return Belief(robot=RobotBelief(mean=pose, cov=cov), objects=init_objects(num_slots, num_classes),
+                  dropped=jnp.zeros((), jnp.int32))
+
+
+def empty_detections(max_detections: int) -> Detections:
+    """A frame with no detections (all padding)."""
+    m = int(max_detections)
+    return Detections(pos=jnp.zeros((m, 3)), yaw=jnp.zeros(m), label=jnp.zeros(m, jnp.int32),
+                      score=jnp.zeros(m), mask=jnp.zeros(m, bool), object_id=jnp.full(m, -1, jnp.int32))
+
+
+# --------------------------------------------------------------------------------------------
+# Single-object updates (DESIGN section 4).
+
+
+def _bayes(class_probs: chex.Array, log_likelihood: chex.Array) -> chex.Array:
+    """Posterior ``class_probs * exp(log_likelihood)`` renormalised in log space.
+
+    Returns the prior unchanged when every class's posterior mass is zero (or underflows).
+    """
+    logp = jnp.log(class_probs) + log_likelihood
+    top = jnp.max(logp)
+    ok = jnp.isfinite(top)
+    post = jnp.exp(logp - jnp.where(ok, top, 0.0))
+    post = post / jnp.sum(post)
+    return jnp.where(ok, post, class_probs)
+
+
+def inv3_sym(s: chex.Array) -> chex.Array:
+    """Inverse of a symmetric ``[..., 3, 3]`` matrix by cofactors.
+
+    Element-wise arithmetic that XLA fuses: batched LU solvers are far slower for 3x3 blocks on
+    GPUs. Used on innovation covariances ``cov + R`` with ``R >= (sigma_pl min gamma)^2 I > 0``,
+    which are well conditioned.
+    """
+    a, b, c = s[..., 0, 0], s[..., 0, 1], s[..., 0, 2]
+    d, e, f = s[..., 1, 1], s[..., 1, 2], s[..., 2, 2]
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    adj = jnp.stack([jnp.stack([c00, c01, c02], -1), jnp.stack([c01, c11, c12], -1),
+                     jnp.stack([c02, c12, c22], -1)], -2)
+    return adj / det[..., None, None]
+
+
+def _kalman(mean: chex.Array, cov: chex.Array, z: chex.Array, noise: chex.Array) -> tuple[chex.Array, chex.Array]:
+    """Kalman update with ``H = I3`` in Joseph form; the result is symmetrised."""
+    gain = cov @ inv3_sym(cov + noise)
+    eye = jnp.eye(mean.shape[-1], dtype=cov.dtype)
+    a = eye - gain
+    new_cov = a @ cov @ a.T + gain @ noise @ gain.T
+    return mean + gain @ (z - mean), 0.5 * (new_cov + new_cov.T)
+
+
+def detection_log_likelihood(params: SensorParams, distance: chex.Array, z_label, z_score) -> chex.Array:
+    """Log of ``p_d[l](d) * C[l, z_l] * N(z_s; mu_s[l](d), score_sigma^2)`` per class (ungated). ``[L]``."""
+    return (jnp.log(obs.detection_probability_ungated(params, distance))
+            + jnp.log(obs.class_likelihood(params, z_label))
+            + obs.score_log_likelihood(params, distance, z_score))
+
+
+def detection_update(mean, cov, class_probs, robot_pose, z_pos, z_label, z_score, params: SensorParams):
+    """Bayes update of one object's belief from one detection (DESIGN section 4).
+
+    The class belief is multiplied by ``p_d[l] * C[l, z_l] * N(z_s; mu_s[l](d), score_sigma^2)``
+    for every class ``l`` and renormalised; ``p_d`` is *not* gated by the field of view (the
+    detection is the evidence of visibility). The position takes a Kalman update with ``H = I3``
+    and the noise ``R`` of the detected label (Joseph form). ``d``, ``beta``, ``p_d`` and ``R`` are
+    all evaluated at the prior mean. Yaw is not touched.
+
+    Args:
+      mean: ``[3]`` prior position mean.
+      cov: ``[3, 3]`` prior position covariance (symmetric positive semi-definite).
+      class_probs: ``[L]`` prior class belief (normalised).
+      robot_pose: ``[4]`` robot pose ``(px, py, pz, yaw)``.
+      z_pos: ``[3]`` detected position (world frame).
+      z_label: detected class (int or int32 array).
+      z_score: detection score.
+      params: the sensor model.
+
+    Returns:
+      ``(mean [3], cov [3, 3], class_probs [L])``.
+    """
+    geo = obs.geometry(params, robot_pose, mean)
+    new_probs = _bayes(class_probs, detection_log_likelihood(params, geo.distance, z_label, z_score))
+    noise = obs.position_covariance(params, robot_pose, mean, z_label)
+    new_mean, new_cov = _kalman(mean, cov, z_pos, noise)
+    return new_mean, new_cov, new_probs
+
+
+def miss_update(mean, class_probs, robot_pose, params: SensorParams, grid: Optional[OccupancyGrid] = None):
+    """Negative information: class belief times ``1 - p_d[l]`` with the gated ``p_d``.
+
+    No change when the object (its mean) is out of view. Returns ``class_probs [L]``.
+    """
+    p_d = obs.detection_probabilities(params, robot_pose, mean, grid)
+    return _bayes(class_probs, jnp.log1p(-p_d))
+
+
+def yaw_update(yaw, yaw_var, z_yaw, noise_var):
+    """Scalar Kalman update of a wrapped angle. Returns ``(yaw, yaw_var)``."""
+    innovation = obs.wrap_angle(z_yaw - yaw)
+    gain = yaw_var / (yaw_var + noise_var)
+    return obs.wrap_angle(yaw + gain * innovation), (1.0 - gain) * yaw_var
+
+
+def pose_jacobian(robot_pose: chex.Array, z_pos: chex.Array) -> chex.Array:
+    """Jacobian ``[3, 4]`` of a world-frame detection with respect to the robot pose."""
+    dx, dy = z_pos[0] - robot_pose[0], z_pos[1] - robot_pose[1]
+    col_yaw = jnp.stack([-dy, dx, jnp.zeros_like(dx)])
+    return jnp.concatenate([jnp.eye(3, dtype=z_pos.dtype), col_yaw[:, None]], axis=1)
+
+
+def detection_noise(params: SensorParams, robot: RobotBelief, at: chex.Array, z_pos: chex.Array, z_label):
+    """``(R + J P J^T [3, 3], r_yaw + P_yaw)``: detection noise with the robot pose uncertainty folded in.
+
+    ``R`` and the yaw noise are evaluated at ``at`` (the slot's prior mean); ``J`` at the detection.
+    """
+    jac = pose_jacobian(robot.mean, z_pos)
+    noise = obs.position_covariance(params, robot.mean, at, z_label) + jac @ robot.cov @ jac.T
+    noise_yaw = obs.yaw_variance(params, robot.mean, at, z_label) + robot.cov[3, 3]
+    return 0.5 * (noise + noise.T), noise_yaw
+
+
+# --------------------------------------------------------------------------------------------
+# Robot prediction.
+
+
+def predict_robot(robot: RobotBelief, control: chex.Array, dt, process_std: chex.Array) -> RobotBelief:
+    """Unicycle prediction with lateral velocity (legged robot): ``control = (vx, vy, wz)`` in the body frame.
+
+    Midpoint integration of ``p' = p + Rz(yaw + wz dt / 2) (vx, vy) dt``, ``yaw' = yaw + wz dt``;
+    the covariance is propagated with the Jacobian plus ``diag(process_std * dt)^2``.
+    """
+    vx, vy, wz = control[0], control[1], control[2]
+    yaw_mid = robot.mean[3] + 0.5 * wz * dt
+    c, s = jnp.cos(yaw_mid), jnp.sin(yaw_mid)
+    dx = (c * vx - s * vy) * dt
+    dy = (s * vx + c * vy) * dt
+    mean = robot.mean + jnp.stack([dx, dy, jnp.zeros_like(dx), wz * dt])
+    mean = mean.at[3].set(obs.wrap_angle(mean[3]))
+    jac = jnp.eye(4, dtype=robot.cov.dtype).at[0, 3].set(-dy).at[1, 3].set(dx)
+    q = jnp.diag((jnp.asarray(process_std) * dt) ** 2)
+    cov = jac @ robot.cov @ jac.T + q
+    return RobotBelief(mean=mean, cov=0.5 * (cov + cov.T))
+
+
+# --------------------------------------------------------------------------------------------
+# The full update tau.
+
+
+def floor_index(z: chex.Array, floor_height) -> chex.Array:
+    """Floor number ``floor(z / floor_height)`` (int32)."""
+    return jnp.floor(z / floor_height).astype(jnp.int32)
+
+
+def _validate_detections(detections: Detections, num_classes: int) -> None:
+    if not isinstance(detections, Detections):
+        raise TypeError(f"detections must be a sb2g_jax.belief.Detections, got {type(detections).__name__}")
+    pos = detections.pos
+    if pos.ndim != 2 or pos.shape[-1] != 3:
+        raise ValueError(f"Detections.pos must have shape (M, 3), got {tuple(pos.shape)}")
+    m = pos.shape[0]
+    for name in ("yaw", "label", "score", "mask", "object_id"):
+        got = tuple(getattr(detections, name).shape)
+        if got != (m,):
+            raise ValueError(f"Detections.{name} must have shape ({m},) to match Detections.pos, got {got}")
+    for name in ("label", "object_id"):
+        if not jnp.issubdtype(getattr(detections, name).dtype, jnp.integer):
+            raise TypeError(f"Detections.{name} must be an integer array, got {getattr(detections, name).dtype}")
+    if detections.mask.dtype != jnp.bool_:
+        raise TypeError(f"Detections.mask must be a bool array, got {detections.mask.dtype}")
+    del num_classes
+
+
+class _ScanCarry(NamedTuple):
+    objects: ObjectBelief
+    dropped: chex.Array  # [] int32
+    joined: chex.Array  # [N] bool: slot already took a detection this frame
+
+
+def update(belief: Belief, detections: Detections, params: SensorParams, grid: Optional[OccupancyGrid] = None,
+           *, association: str = "gated", floor_height=DEFAULT_FLOOR_HEIGHT, gate=CHI2_3DOF_99,
+           class_prior: Optional[chex.Array] = None) -> Belief:
+    """The belief update ``tau`` for one frame of padded detections.
+
+    For each real detection (in order): the noise ``R(label)`` at each candidate slot's mean plus
+    the folded robot-pose uncertainty gives the innovation covariance ``S = cov + R``; the
+    detection joins the active, not-yet-joined slot on the robot's floor with the smallest
+    Mahalanobis distance below ``gate`` (``association="gated"``) or the slot opened by the same
+    simulator id (``"known"``); the slot gets ``detection_update`` (with the folded noise) and a
+    yaw update. Otherwise it opens the first free slot, or, when every slot is in use, is dropped
+    and counted in ``belief.dropped``. Finally active slots on the robot's floor that no detection
+    joined get ``miss_update`` (a no-op for slots out of view).
+
+    Args:
+      belief: the prior belief.
+      detections: ``Detections`` with ``M`` padded entries (``mask`` marks real ones).
+      params: the sensor model.
+      grid: optional occupancy grid of the robot's floor, for line of sight in the miss update.
+      association: ``"gated"`` (Mahalanobis gating) or ``"known"`` (simulator ids).
+      floor_height: metres floor to floor, for the same-floor rule.
+      gate: chi-square gate on the squared Mahalanobis distance (default 99%, 3 dof).
+      class_prior: ``[L]`` class prior of a new slot (default uniform).
+
+    Returns:
+      The posterior ``Belief``.
+    """
+    if association not in ASSOCIATIONS:
+        raise ValueError(f"association must be one of {ASSOCIATIONS}, got {association!r}")
+    objects = belief.objects
+    num_classes = objects.class_probs.shape[-1]
+    _validate_detections(detections, num_classes)
+    if isinstance(gate, (int, float)) and not gate > 0:
+        raise ValueError(f"gate must be > 0, got {gate}")
+    if isinstance(floor_height, (int, float)) and not floor_height > 0:
+        raise ValueError(f"floor_height must be > 0 (metres), got {floor_height}")
+    prior = jnp.full((num_classes,), 1.0 / num_classes) if class_prior is None else jnp.asarray(class_prior)
+    if prior.shape != (num_classes,):
+        raise ValueError(f"class_prior must have shape ({num_classes},), got {prior.shape}")
+
+    robot = belief.robot
+    robot_floor = floor_index(robot.mean[2], floor_height)
+    known = association == "known"
+
+    def one_detection(carry: _ScanCarry, det):
+        z, z_yaw, z_label, z_score, real, oid = det
+        objs = carry.objects
+        same_floor = objs.floor == robot_floor
+        open_slot = objs.active & same_floor & ~carry.joined
+
+        noise, noise_yaw = jax.vmap(lambda m: detection_noise(params, robot, m, z, z_label))(objs.mean)
+        innov = z - objs.mean
+        s = objs.cov + noise
+        d2 = jnp.einsum("ni,nij,nj->n", innov, inv3_sym(s), innov)
+        gated_ok = open_slot & (d2 < gate)
+        d2_masked = jnp.where(gated_ok, d2, jnp.inf)
+        best_gated = jnp.argmin(d2_masked)
+        found_gated = gated_ok[best_gated]
+        if known:
+            id_match = open_slot & (objs.source_id == oid)
+            by_id = oid >= 0
+            best = jnp.where(by_id, jnp.argmax(id_match), best_gated)
+            found = jnp.where(by_id, jnp.any(id_match), found_gated)
+        else:
+            best, found = best_gated, found_gated
+
+        free = ~objs.active
+        new_slot = jnp.argmax(free)
+        can_open = jnp.any(free)
+        do_join = real & found
+        do_open = real & ~found & can_open
+        do_drop = real & ~found & ~can_open
+        slot = jnp.where(do_join, best, new_slot)
+
+        # Joined: full update of the slot at its prior mean.
+        m0, c0, p0 = objs.mean[slot], objs.cov[slot], objs.class_probs[slot]
+        dist = obs.geometry(params, robot.mean, m0).distance
+        loglik = detection_log_likelihood(params, dist, z_label, z_score)
+        m_j, c_j = _kalman(m0, c0, z, noise[slot])
+        p_j = _bayes(p0, loglik)
+        yaw_j, yaw_var_j = yaw_update(objs.yaw[slot], objs.yaw_var[slot], z_yaw, noise_yaw[slot])
+
+        # Opened: the detection itself is the position belief; class prior times its likelihood.
+        noise_new, noise_yaw_new = detection_noise(params, robot, z, z, z_label)
+        dist_new = obs.geometry(params, robot.mean, z).distance
+        p_new = _bayes(prior, detection_log_likelihood(params, dist_new, z_label, z_score))
+
+        write = do_join | do_open
+        sel = lambda a, b: jnp.where(do_join, a, b)  # noqa: E731
+        upd = lambda arr, val: arr.at[slot].set(jnp.where(write, val, arr[slot]))  # noqa: E731
+        objs = objs.replace(
+            mean=upd(objs.mean, sel(m_j, z)),
+            cov=upd(objs.cov, sel(c_j, noise_new)),
+            yaw=upd(objs.yaw, sel(yaw_j, obs.wrap_angle(z_yaw))),
+            yaw_var=upd(objs.yaw_var, sel(yaw_var_j, noise_yaw_new)),
+            class_probs=upd(objs.class_probs, sel(p_j, p_new)),
+            status=upd(objs.status, sel(objs.status[slot], jnp.int32(TO_INSPECT))),
+            active=upd(objs.active, True),
+            num_detections=upd(objs.num_detections, objs.num_detections[slot] + 1),
+            source_id=upd(objs.source_id, sel(objs.source_id[slot], oid.astype(jnp.int32))),
+            floor=upd(objs.floor, sel(objs.floor[slot], robot_floor)),
+        )
+        joined = carry.joined.at[slot].set(carry.joined[slot] | write)
+        return _ScanCarry(objs, carry.dropped + do_drop.astype(jnp.int32), joined), None
+
+    xs = (detections.pos, detections.yaw, detections.label, detections.score, detections.mask,
+          detections.object_id)
+    init = _ScanCarry(objects, belief.dropped, jnp.zeros(objects.active.shape, bool))
+    with jax.named_scope("belief_update"):
+        carry, _ = jax.lax.scan(one_detection, init, xs)
+        objs = carry.objects
+        same_floor = objs.floor == robot_floor
+        missed = objs.active & same_floor & ~carry.joined
+        miss_probs = jax.vmap(lambda m, p: miss_update(m, p, robot.mean, params, grid))(objs.mean, objs.class_probs)
+        objs = objs.replace(class_probs=jnp.where(missed[:, None], miss_probs, objs.class_probs))
+    return belief.replace(objects=objs, dropped=carry.dropped)
+
+
+# --------------------------------------------------------------------------------------------
+# Belief sets (DESIGN section 7).
+
+# Probabilists' Gauss-Hermite rule with 3 nodes, tensorised over 3 axes: 27 points.
+_GH_NODES = np.array([-math.sqrt(3.0), 0.0, math.sqrt(3.0)])
+_GH_WEIGHTS = np.array([1.0 / 6.0, 2.0 / 3.0, 1.0 / 6.0])
+_CUBATURE_POINTS = np.array(list(itertools.product(_GH_NODES, repeat=3)), dtype=np.float32)  # [27, 3]
+_CUBATURE_WEIGHTS = np.array([np.prod(w) for w in itertools.product(_GH_WEIGHTS, repeat=3)], dtype=np.float32)
+
+
+def _sqrt_psd(cov: chex.Array) -> chex.Array:
+    """A square root ``A`` with ``A A^T = cov`` for symmetric PSD ``cov`` (eigen-decomposition)."""
+    vals, vecs = jnp.linalg.eigh(0.5 * (cov + cov.T))
+    return vecs * jnp.sqrt(jnp.maximum(vals, 0.0))
+
+
+def max_std(cov: chex.Array) -> chex.Array:
+    """``s = sqrt(largest eigenvalue of cov)`` (m)."""
+    return jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(0.5 * (cov + cov.T))[-1], 0.0))
+
+
+def expected_distance(mean: chex.Array, cov: chex.Array, robot_pose: chex.Array) -> chex.Array:
+    """``E[||y - p_robot||]`` for ``y ~ N(mean, cov)`` (3-D), by 27-point Gauss-Hermite cubature."""
+    pts = mean + jnp.asarray(_CUBATURE_POINTS) @ _sqrt_psd(cov).T  # [27, 3]
+    dist = jnp.linalg.norm(pts - robot_pose[:3], axis=-1)
+    return jnp.sum(jnp.asarray(_CUBATURE_WEIGHTS) * dist)
+
+
+def in_search_set(mean, cov, class_probs, label, thresholds: TransitionThresholds):
+    """``B^search-l``: ``p(l) > search_prob`` and ``s < search_std``. ``mean`` is unused (uniform API)."""
+    del mean
+    return (class_probs[label] > thresholds.search_prob) & (max_std(cov) < thresholds.search_std)
+
+
+def in_behavior_set(mean, cov, class_probs, robot_pose, label, thresholds: TransitionThresholds):
+    """``B^l``: ``p(l) > behavior_prob``, ``s < behavior_std`` and ``E[d] < behavior_dist``."""
+    return ((class_probs[label] > thresholds.behavior_prob) & (max_std(cov) < thresholds.behavior_std)
+            & (expected_distance(mean, cov, robot_pose) < thresholds.behavior_dist))
+
+
+def in_reject_set(class_probs, label, thresholds: TransitionThresholds):
+    """``B^a``: ``p(l) < reject_prob`` (the object is confidently not of class ``l``)."""
+    return class_probs[label] < thresholds.reject_prob
+
+
+class BeliefSets(NamedTuple):
+    """Membership of every slot in the belief sets for one class (inactive slots are False)."""
+
+    search: chex.Array  # [N] bool
+    behavior: chex.Array  # [N] bool
+    reject: chex.Array  # [N] bool
+
+
+def belief_sets(objects: ObjectBelief, robot_pose: chex.Array, label, thresholds: TransitionThresholds) -> BeliefSets:
+    """``B^search-l``, ``B^l`` and ``B^a`` for every slot of ``objects`` and class ``label``."""
+    search = jax.vmap(lambda m, c, p: in_search_set(m, c, p, label, thresholds))(objects.mean, objects.cov, objects.class_probs)
+    behavior = jax.vmap(lambda m, c, p: in_behavior_set(m, c, p, robot_pose, label, thresholds))(
+        objects.mean, objects.cov, objects.class_probs)
+    reject = jax.vmap(lambda p: in_reject_set(p, label, thresholds))(objects.class_probs)
+    act = objects.active
+    return BeliefSets(search=search & act, behavior=behavior & act, reject=reject & act)
+
+
+__all__ = [
+    "RobotBelief", "ObjectBelief", "inv3_sym", "Belief", "Detections", "BeliefSets", "NO_SOURCE", "CHI2_3DOF_99",
+    "init_objects", "init_belief", "empty_detections", "detection_update", "miss_update", "yaw_update",
+    "detection_log_likelihood", "pose_jacobian", "detection_noise", "predict_robot", "floor_index", "update",
+    "max_std", "expected_distance", "in_search_set", "in_behavior_set", "in_reject_set", "belief_sets",
+]

@@ -1,0 +1,241 @@
+"""The full update tau: association, new slots, dropped detections, known ids, batching, errors.
+
+Detections are sampled from the observation model itself, so these tests exercise the same
+generative model the planner and simulator use.
+"""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sb2g_jax import belief as bel
+from sb2g_jax import observation as obs
+from sb2g_jax.config import DOOR, FIRE_EXTINGUISHER, OTHER, STAIRS, SensorParams, TransitionThresholds
+
+PARAMS = SensorParams.default()
+MAX_DET = 3
+
+
+def frame(poses, labels, scores=None, object_ids=None, yaws=None, m=MAX_DET):
+    """A padded Detections frame from lists."""
+    k = len(poses)
+    d = bel.empty_detections(m)
+    pos = d.pos.at[:k].set(jnp.asarray(poses, jnp.float32))
+    lab = d.label.at[:k].set(jnp.asarray(labels, jnp.int32))
+    sc = d.score.at[:k].set(jnp.asarray(scores if scores is not None else [0.8] * k, jnp.float32))
+    oid = d.object_id.at[:k].set(jnp.asarray(object_ids if object_ids is not None else [-1] * k, jnp.int32))
+    yw = d.yaw.at[:k].set(jnp.asarray(yaws if yaws is not None else [0.0] * k, jnp.float32))
+    return d.replace(pos=pos, label=lab, score=sc, object_id=oid, yaw=yw, mask=d.mask.at[:k].set(True))
+
+
+def _sample_frame(key, pose, objects, classes):
+    keys = jax.random.split(key, objects.shape[0])
+    det = jax.vmap(lambda kk, y, c: obs.sample_detection(kk, PARAMS, pose, y, 0.0, c))(keys, objects, classes)
+    return bel.Detections(pos=det.pos, yaw=det.yaw, label=det.label, score=det.score, mask=det.detected,
+                          object_id=jnp.arange(objects.shape[0], dtype=jnp.int32))
+
+
+@jax.jit
+def _alternate(key):
+    """Two objects 3 m apart (an extinguisher and a door), observed in alternation for 30 frames.
+
+    The robot stands between them and turns to face one, then the other: the object behind it is
+    in the cameras' blind sector, so each frame sees one object (and misses it when undetected).
+    """
+    objects = jnp.array([[3.0, -1.5, 0.5], [3.0, 1.5, 0.5]])
+    classes = jnp.array([FIRE_EXTINGUISHER, DOOR])
+
+    def step(b, inp):
+        k, which = inp
+        pose = jnp.array([3.0, 0.0, 0.0, jnp.where(which == 0, -jnp.pi / 2, jnp.pi / 2)])
+        b = b.replace(robot=b.robot.replace(mean=pose))
+        return bel.update(b, _sample_frame(k, pose, objects, classes), PARAMS), None
+
+    b0 = bel.init_belief(6, jnp.array([3.0, 0.0, 0.0, 0.0]))
+    b, _ = jax.lax.scan(step, b0, (jax.random.split(key, 30), jnp.arange(30) % 2))
+    return b
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_two_objects_in_alternation_end_in_two_slots(seed):
+    b = _alternate(jax.random.PRNGKey(seed))
+    active = np.asarray(b.objects.active)
+    assert active.sum() == 2, active
+    means = np.asarray(b.objects.mean)[active]
+    probs = np.asarray(b.objects.class_probs)[active]
+    order = np.argsort(means[:, 1])
+    np.testing.assert_allclose(means[order, :2], [[3.0, -1.5], [3.0, 1.5]], atol=0.5)
+    assert probs[order[0]].argmax() == FIRE_EXTINGUISHER and probs[order[0]].max() > 0.9
+    assert probs[order[1]].argmax() == DOOR and probs[order[1]].max() > 0.9
+    assert int(b.dropped) == 0
+
+
+UPDATE = jax.jit(lambda b, f: bel.update(b, f, PARAMS))
+UPDATE_KNOWN = jax.jit(lambda b, f: bel.update(b, f, PARAMS, association="known"))
+
+
+def test_far_false_detection_opens_a_new_slot():
+    b = bel.init_belief(4, [0.0, 0.0, 0.0, 0.0])
+    b = UPDATE(b, frame([[3.0, 0.0, 0.5]], [FIRE_EXTINGUISHER]))
+    b = UPDATE(b, frame([[3.05, 0.02, 0.5]], [FIRE_EXTINGUISHER]))
+    assert np.asarray(b.objects.active).sum() == 1
+    assert int(b.objects.num_detections[0]) == 2
+    # A clutter detection 6 m away from the only slot: far outside its gate.
+    b = UPDATE(b, frame([[-1.0, 5.0, 0.5]], [FIRE_EXTINGUISHER]))
+    assert np.asarray(b.objects.active).tolist() == [True, True, False, False]
+    np.testing.assert_allclose(b.objects.mean[1], [-1.0, 5.0, 0.5], atol=1e-6)
+    assert int(b.objects.num_detections[1]) == 1
+
+
+def test_full_belief_drops_and_counts():
+    b = bel.init_belief(2, [0.0, 0.0, 0.0, 0.0])
+    b = UPDATE(b, frame([[3.0, -3.0, 0.5], [3.0, 3.0, 0.5], [-3.0, 0.0, 0.5]], [0, 1, 2]))
+    assert np.asarray(b.objects.active).all()
+    assert int(b.dropped) == 1
+    b = UPDATE(b, frame([[-3.0, 0.0, 0.5], [-6.0, 5.0, 0.5]], [2, 2]))
+    assert int(b.dropped) == 3
+
+
+def test_one_detection_per_slot_per_frame():
+    b = bel.init_belief(4, [0.0, 0.0, 0.0, 0.0])
+    b = UPDATE(b, frame([[3.0, 0.0, 0.5]], [0]))
+    b = UPDATE(b, frame([[3.0, 0.0, 0.5], [3.1, 0.0, 0.5]], [0, 0]))
+    assert np.asarray(b.objects.num_detections).tolist() == [2, 1, 0, 0]
+
+
+def test_other_floor_is_not_associated_or_missed():
+    b = bel.init_belief(3, [0.0, 0.0, 0.0, 0.0])
+    b = UPDATE(b, frame([[3.0, 0.0, 0.5]], [0]))
+    upstairs = b.replace(robot=b.robot.replace(mean=jnp.array([0.0, 0.0, 5.0, 0.0])))
+    before = np.asarray(upstairs.objects.class_probs[0])
+    # Same x, y one floor up: a new slot, and the slot downstairs gets no negative information.
+    after = UPDATE(upstairs, frame([[3.0, 0.0, 5.5]], [0]))
+    assert np.asarray(after.objects.active).tolist() == [True, True, False]
+    assert np.asarray(after.objects.floor).tolist()[:2] == [0, 1]
+    np.testing.assert_array_equal(after.objects.class_probs[0], before)
+
+
+def test_known_association_uses_ids():
+    b = bel.init_belief(4, [0.0, 0.0, 0.0, 0.0])
+    b = UPDATE_KNOWN(b, frame([[3.0, 0.0, 0.5]], [0], object_ids=[7]))
+    # Far away in position but the same id: joins slot 0 (gating would have opened a slot).
+    b = UPDATE_KNOWN(b, frame([[3.0, 4.0, 0.5]], [0], object_ids=[7]))
+    assert np.asarray(b.objects.active).sum() == 1 and int(b.objects.num_detections[0]) == 2
+    assert int(b.objects.source_id[0]) == 7
+    # A new id next to the slot opens its own slot; clutter (-1) is gated.
+    b = UPDATE_KNOWN(b, frame([[3.0, 2.0, 0.5], [3.0, 2.0, 0.5]], [0, 0], object_ids=[8, -1]))
+    assert np.asarray(b.objects.active).sum() == 2
+    assert np.asarray(b.objects.num_detections).tolist()[:2] == [3, 1]
+
+
+def test_joined_update_matches_single_detection_update():
+    """With a certain robot pose, tau on a joined slot is exactly detection_update + yaw update."""
+    pose = jnp.array([0.5, -0.2, 0.0, 0.3])
+    b = bel.init_belief(3, pose)
+    b = UPDATE(b, frame([[3.0, 0.5, 0.4]], [0], yaws=[0.2]))
+    o = b.objects
+    z = jnp.array([3.2, 0.4, 0.5])
+    want = bel.detection_update(o.mean[0], o.cov[0], o.class_probs[0], pose, z, 0, 0.7, PARAMS)
+    got = UPDATE(b, frame([z.tolist()], [0], scores=[0.7], yaws=[0.1])).objects
+    np.testing.assert_allclose(got.mean[0], want[0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got.cov[0], want[1], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(got.class_probs[0], want[2], rtol=1e-5, atol=1e-7)
+    r_yaw = obs.yaw_variance(PARAMS, pose, o.mean[0], 0)
+    want_yaw = bel.yaw_update(o.yaw[0], o.yaw_var[0], 0.1, r_yaw)
+    np.testing.assert_allclose([got.yaw[0], got.yaw_var[0]], want_yaw, rtol=1e-5)
+
+
+def test_robot_pose_uncertainty_inflates_noise():
+    pose = jnp.array([0.0, 0.0, 0.0, 0.0])
+    certain = bel.init_belief(2, pose)
+    unsure = bel.init_belief(2, pose, robot_cov=jnp.diag(jnp.array([0.04, 0.04, 0.0, 0.01])))
+    f = frame([[3.0, 1.0, 0.5]], [0])
+    c1 = np.asarray(UPDATE(certain, f).objects.cov[0])
+    c2 = np.asarray(UPDATE(unsure, f).objects.cov[0])
+    # R + J P J^T with J = [I | (-dy, dx, 0)]: x gains 0.04 + 1^2*0.01, y gains 0.04 + 3^2*0.01.
+    np.testing.assert_allclose(c2[0, 0] - c1[0, 0], 0.05, rtol=1e-4)
+    np.testing.assert_allclose(c2[1, 1] - c1[1, 1], 0.13, rtol=1e-4)
+    np.testing.assert_allclose(c2[0, 1] - c1[0, 1], -0.03, rtol=1e-4)
+
+
+def test_missed_slot_in_view_gets_negative_information_only_in_view():
+    b = bel.init_belief(3, [0.0, 0.0, 0.0, 0.0])
+    b = UPDATE(b, frame([[3.0, 0.0, 0.5], [-3.0, 0.2, 0.5]], [0, 0]))
+    p_before = np.asarray(b.objects.class_probs)
+    b2 = UPDATE(b, bel.empty_detections(MAX_DET))
+    p_after = np.asarray(b2.objects.class_probs)
+    assert not np.allclose(p_after[0], p_before[0])  # ahead: in the front camera, missed
+    np.testing.assert_array_equal(p_after[1], p_before[1])  # behind: out of every camera
+    assert p_after[0, OTHER] > p_before[0, OTHER]
+
+
+def test_jit_vmap_over_beliefs_is_batch_independent():
+    pose = jnp.array([0.0, 0.0, 0.0, 0.0])
+    b = bel.init_belief(4, pose)
+    frames = [frame([[3.0, 0.0, 0.5]], [0]), frame([[2.0, 2.0, 0.5], [4.0, -1.0, 0.5]], [1, STAIRS])]
+    beliefs = jax.tree.map(lambda x: jnp.stack([x, x]), b)
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *frames)
+    vupdate = jax.jit(jax.vmap(lambda bb, ff: bel.update(bb, ff, PARAMS)))
+    out = vupdate(beliefs, batch)
+    for i, f in enumerate(frames):
+        single = UPDATE(b, f)
+        chex.assert_trees_all_close(jax.tree.map(lambda x: x[i], out), single, rtol=1e-5, atol=1e-6)
+    chex.assert_tree_all_finite(out.objects.cov)
+
+
+def test_jit_vmap_over_sensor_params():
+    """A study can sweep sensor models: params are traced leaves."""
+    b = bel.init_belief(2, [0.0, 0.0, 0.0, 0.0])
+    f = frame([[3.0, 0.0, 0.5]], [0])
+    p2 = PARAMS.replace(sigma_pd=jnp.asarray(0.2))
+    ps = jax.tree.map(lambda *x: jnp.stack(x), PARAMS, p2)
+    out = jax.jit(jax.vmap(lambda p: bel.update(b, f, p)))(ps)
+    assert float(out.objects.cov[1, 0, 0, 0]) > float(out.objects.cov[0, 0, 0, 0])
+
+
+def test_wrong_shaped_detections_are_clear_errors():
+    b = bel.init_belief(2, [0.0, 0.0, 0.0, 0.0])
+    good = frame([[3.0, 0.0, 0.5]], [0])
+    with pytest.raises(ValueError, match=r"Detections.pos must have shape \(M, 3\)"):
+        bel.update(b, good.replace(pos=jnp.zeros((3, 2))), PARAMS)
+    with pytest.raises(ValueError, match="Detections.label must have shape"):
+        bel.update(b, good.replace(label=jnp.zeros(5, jnp.int32)), PARAMS)
+    with pytest.raises(TypeError, match="Detections.mask must be a bool"):
+        bel.update(b, good.replace(mask=jnp.zeros(MAX_DET)), PARAMS)
+    with pytest.raises(TypeError, match="Detections.label must be an integer"):
+        bel.update(b, good.replace(label=jnp.zeros(MAX_DET)), PARAMS)
+    with pytest.raises(ValueError, match="association"):
+        bel.update(b, good, PARAMS, association="nearest")
+    with pytest.raises(TypeError, match="Detections"):
+        bel.update(b, {"pos": good.pos}, PARAMS)
+
+
+def test_belief_sets_thresholds():
+    t = TransitionThresholds.default()
+    objs = bel.init_objects(4)
+    probs = jnp.array([[0.95, 0.02, 0.02, 0.01], [0.8, 0.1, 0.05, 0.05], [0.2, 0.3, 0.3, 0.2], [0.95, 0, 0, 0.05]])
+    cov = jnp.stack([0.01 * jnp.eye(3), 0.01 * jnp.eye(3), jnp.eye(3), 0.01 * jnp.eye(3)])
+    objs = objs.replace(class_probs=probs, cov=cov, active=jnp.array([True, True, True, False]),
+                        mean=jnp.array([[1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0]]))
+    s = bel.belief_sets(objs, jnp.zeros(4), FIRE_EXTINGUISHER, t)
+    assert np.asarray(s.search).tolist() == [True, True, False, False]
+    assert np.asarray(s.behavior).tolist() == [True, False, False, False]
+    assert np.asarray(s.reject).tolist() == [False, False, True, False]
+    far = bel.belief_sets(objs, jnp.array([5.0, 0.0, 0.0, 0.0]), FIRE_EXTINGUISHER, t)
+    assert not bool(far.behavior[0])
+
+
+def test_expected_distance_against_monte_carlo():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        a = rng.normal(size=(3, 3))
+        cov = a @ a.T * 0.3 + 0.01 * np.eye(3)
+        mean = rng.normal(size=3) * 2
+        pose = np.array([0.3, -0.2, 0.1, 0.0])
+        samples = rng.multivariate_normal(mean, cov, size=200_000)
+        mc = np.linalg.norm(samples - pose[:3], axis=1).mean()
+        got = float(bel.expected_distance(jnp.asarray(mean, jnp.float32), jnp.asarray(cov, jnp.float32), jnp.asarray(pose, jnp.float32)))
+        # Degree-5 exact cubature of a non-polynomial: a few percent where the Gaussian straddles the robot.
+        assert abs(got - mc) < 0.03 * mc + 0.01, (got, mc)
