@@ -261,3 +261,9 @@ class PlannerConfig:
                 f"PlannerConfig.frontier_capacity must be >= expansion_batch ({self.expansion_batch}), "
                 f"got {self.frontier_capacity}")
         return self
+
+
+__all__ = [
+    "FIRE_EXTINGUISHER", "DOOR", "STAIRS", "OTHER", "NUM_CLASSES", "CLASS_NAMES", "TO_INSPECT", "INSPECTED",
+    "REJECTED", "SensorParams", "TransitionThresholds", "PlannerConfig",
+]
