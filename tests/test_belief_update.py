@@ -239,3 +239,50 @@ def test_expected_distance_against_monte_carlo():
         got = float(bel.expected_distance(jnp.asarray(mean, jnp.float32), jnp.asarray(cov, jnp.float32), jnp.asarray(pose, jnp.float32)))
         # Degree-5 exact cubature of a non-polynomial: a few percent where the Gaussian straddles the robot.
         assert abs(got - mc) < 0.03 * mc + 0.01, (got, mc)
+
+
+# ---------------------------------------------------------------------------------------------
+# Property: any stream of frames (true detections, clutter, misses, pose uncertainty) keeps every
+# slot's covariance symmetric positive definite and every class belief normalised and finite.
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_NUM_FRAMES = 12
+
+
+@jax.jit
+def _random_stream(key, pose_scale, clutter_rate, robot_var):
+    objects = jnp.array([[2.0, 1.0, 0.5], [4.0, -2.0, 0.8], [-3.0, 0.5, 1.0]])
+    classes = jnp.array([FIRE_EXTINGUISHER, OTHER, STAIRS])
+
+    def step(b, k):
+        k_pose, k_det, k_clut, k_mask = jax.random.split(k, 4)
+        pose = jnp.concatenate([jax.random.normal(k_pose, (2,)) * pose_scale, jnp.zeros(1),
+                                jax.random.uniform(k_pose, (1,), minval=-3.2, maxval=3.2)])
+        f = _sample_frame(k_det, pose, objects, classes)
+        clutter = bel.Detections(
+            pos=jax.random.uniform(k_clut, (2, 3), minval=-6.0, maxval=6.0).at[:, 2].set(0.5),
+            yaw=jnp.zeros(2), label=jax.random.randint(k_clut, (2,), 0, 4), score=jax.random.uniform(k_mask, (2,)),
+            mask=jax.random.uniform(k_mask, (2,)) < clutter_rate, object_id=jnp.full(2, -1, jnp.int32))
+        f = jax.tree.map(lambda a, c: jnp.concatenate([a, c]), f, clutter)
+        b = b.replace(robot=bel.RobotBelief(mean=pose, cov=jnp.eye(4) * robot_var))
+        return bel.update(b, f, PARAMS), None
+
+    b, _ = jax.lax.scan(step, bel.init_belief(4, jnp.zeros(4)), jax.random.split(key, _NUM_FRAMES))
+    return b
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), pose_scale=st.floats(0.0, 5.0), clutter_rate=st.floats(0.0, 1.0),
+       robot_var=st.sampled_from([0.0, 1e-4, 0.05, 1.0]))
+def test_tau_keeps_beliefs_valid(seed, pose_scale, clutter_rate, robot_var):
+    b = _random_stream(jax.random.PRNGKey(seed), pose_scale, clutter_rate, robot_var)
+    chex.assert_tree_all_finite((b.objects.mean, b.objects.cov, b.objects.class_probs, b.objects.yaw_var))
+    cov = np.asarray(b.objects.cov, np.float64)
+    np.testing.assert_allclose(cov, np.swapaxes(cov, -1, -2), atol=1e-6)
+    eig = np.linalg.eigvalsh(cov)
+    assert np.all(eig > 0), eig
+    np.testing.assert_allclose(np.asarray(b.objects.class_probs).sum(-1), 1.0, atol=1e-5)
+    assert np.all(np.asarray(b.objects.yaw_var) > 0)
+    assert int(b.dropped) >= 0
