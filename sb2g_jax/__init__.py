@@ -1,10 +1,11 @@
 """sb2g_jax: the Semantic Belief Behavior Graph (SB2G) in JAX.
 
 Modules: ``config`` (parameter pytrees), ``grid`` (occupancy grids, segment traversal),
-``observation`` (the detection model), ``belief`` (beliefs and the update tau).
+``observation`` (the detection model), ``belief`` (beliefs and the update tau), ``world``
+(floor plans and objects), ``sim`` (the MJX simulator), ``mapping`` (occupancy and coverage).
 """
 
-from sb2g_jax import belief, config, grid, observation
+from sb2g_jax import belief, config, grid, mapping, observation, sim, world
 from sb2g_jax.belief import Belief, Detections, ObjectBelief, RobotBelief
 from sb2g_jax.config import (
     CLASS_NAMES, DOOR, FIRE_EXTINGUISHER, INSPECTED, NUM_CLASSES, OTHER, REJECTED, STAIRS, TO_INSPECT,
@@ -14,7 +15,7 @@ from sb2g_jax.grid import OccupancyGrid
 __version__ = "0.1.0"
 
 __all__ = [
-    "belief", "config", "grid", "observation",
+    "belief", "config", "grid", "mapping", "observation", "sim", "world",
     "Belief", "Detections", "ObjectBelief", "RobotBelief", "SensorParams", "TransitionThresholds",
     "OccupancyGrid", "CLASS_NAMES", "FIRE_EXTINGUISHER", "DOOR", "STAIRS", "OTHER", "NUM_CLASSES",
     "TO_INSPECT", "INSPECTED", "REJECTED",

@@ -155,26 +155,57 @@ def _bayes(class_probs: chex.Array, log_likelihood: chex.Array) -> chex.Array:
     return jnp.where(ok, post, class_probs)
 
 
-def inv3_sym(s: chex.Array) -> chex.Array:
-    """Inverse of a symmetric ``[..., 3, 3]`` matrix by cofactors.
+def chol3(s: chex.Array) -> chex.Array:
+    """Lower Cholesky factor of a symmetric positive definite ``[..., 3, 3]`` matrix, in closed form.
 
-    Element-wise arithmetic that XLA fuses: batched LU solvers are far slower for 3x3 blocks on
-    GPUs. Used on innovation covariances ``cov + R`` with ``R >= (sigma_pl min gamma)^2 I > 0``,
-    which are well conditioned.
+    Element-wise arithmetic that XLA fuses (batched LAPACK-style factorizations are far slower for
+    3x3 blocks on GPUs), and backward stable like any Cholesky factorization: an ill-conditioned
+    innovation covariance (a long, thin prior plus a small ``R``) keeps its accuracy, which a
+    cofactor inverse does not.
     """
-    a, b, c = s[..., 0, 0], s[..., 0, 1], s[..., 0, 2]
-    d, e, f = s[..., 1, 1], s[..., 1, 2], s[..., 2, 2]
-    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
-    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
-    det = a * c00 + b * c01 + c * c02
-    adj = jnp.stack([jnp.stack([c00, c01, c02], -1), jnp.stack([c01, c11, c12], -1),
-                     jnp.stack([c02, c12, c22], -1)], -2)
-    return adj / det[..., None, None]
+    a, b, c = s[..., 0, 0], s[..., 1, 0], s[..., 2, 0]
+    d, e, f = s[..., 1, 1], s[..., 2, 1], s[..., 2, 2]
+    l00 = jnp.sqrt(a)
+    l10, l20 = b / l00, c / l00
+    l11 = jnp.sqrt(d - l10 * l10)
+    l21 = (e - l20 * l10) / l11
+    l22 = jnp.sqrt(f - l20 * l20 - l21 * l21)
+    z = jnp.zeros_like(a)
+    return jnp.stack([jnp.stack([l00, z, z], -1), jnp.stack([l10, l11, z], -1), jnp.stack([l20, l21, l22], -1)], -2)
+
+
+def _forward3(l: chex.Array, v: chex.Array) -> chex.Array:
+    """Solves ``L x = v`` for lower-triangular ``L [..., 3, 3]`` and ``v [..., 3, K]``."""
+    x0 = v[..., 0, :] / l[..., 0, 0, None]
+    x1 = (v[..., 1, :] - l[..., 1, 0, None] * x0) / l[..., 1, 1, None]
+    x2 = (v[..., 2, :] - l[..., 2, 0, None] * x0 - l[..., 2, 1, None] * x1) / l[..., 2, 2, None]
+    return jnp.stack([x0, x1, x2], -2)
+
+
+def _backward3(l: chex.Array, v: chex.Array) -> chex.Array:
+    """Solves ``L^T x = v`` for lower-triangular ``L [..., 3, 3]`` and ``v [..., 3, K]``."""
+    x2 = v[..., 2, :] / l[..., 2, 2, None]
+    x1 = (v[..., 1, :] - l[..., 2, 1, None] * x2) / l[..., 1, 1, None]
+    x0 = (v[..., 0, :] - l[..., 1, 0, None] * x1 - l[..., 2, 0, None] * x2) / l[..., 0, 0, None]
+    return jnp.stack([x0, x1, x2], -2)
+
+
+def spd_solve3(s: chex.Array, v: chex.Array) -> chex.Array:
+    """``S^-1 V`` for symmetric positive definite ``S [..., 3, 3]`` and ``V [..., 3, K]`` (Cholesky)."""
+    l = chol3(s)
+    return _backward3(l, _forward3(l, v))
+
+
+def mahalanobis_sq(s: chex.Array, innovation: chex.Array) -> chex.Array:
+    """``v^T S^-1 v`` for ``S [..., 3, 3]`` SPD and ``v [..., 3]``."""
+    w = _forward3(chol3(s), innovation[..., None])[..., 0]
+    return jnp.sum(w * w, -1)
 
 
 def _kalman(mean: chex.Array, cov: chex.Array, z: chex.Array, noise: chex.Array) -> tuple[chex.Array, chex.Array]:
     """Kalman update with ``H = I3`` in Joseph form; the result is symmetrised."""
-    gain = cov @ inv3_sym(cov + noise)
+    s = 0.5 * (cov + cov.T) + noise
+    gain = spd_solve3(s, cov).T  # K = cov S^-1 = (S^-1 cov)^T, both symmetric
     eye = jnp.eye(mean.shape[-1], dtype=cov.dtype)
     a = eye - gain
     new_cov = a @ cov @ a.T + gain @ noise @ gain.T
@@ -183,8 +214,9 @@ def _kalman(mean: chex.Array, cov: chex.Array, z: chex.Array, noise: chex.Array)
 
 def detection_log_likelihood(params: SensorParams, distance: chex.Array, z_label, z_score) -> chex.Array:
     """Log of ``p_d[l](d) * C[l, z_l] * N(z_s; mu_s[l](d), score_sigma^2)`` per class (ungated). ``[L]``."""
-    return (jnp.log(obs.detection_probability_ungated(params, distance))
-            + jnp.log(obs.class_likelihood(params, z_label))
+    # log p_d taken in log space: exp(-|m0 - d| / v0) underflows in float32 far beyond range.
+    log_pd = jnp.log(params.p0) - jnp.abs(params.m0 - distance) / params.v0
+    return (log_pd + jnp.log(obs.class_likelihood(params, z_label))
             + obs.score_log_likelihood(params, distance, z_score))
 
 
@@ -361,7 +393,7 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
         noise, noise_yaw = jax.vmap(lambda m: detection_noise(params, robot, m, z, z_label))(objs.mean)
         innov = z - objs.mean
         s = objs.cov + noise
-        d2 = jnp.einsum("ni,nij,nj->n", innov, inv3_sym(s), innov)
+        d2 = mahalanobis_sq(s, innov)
         gated_ok = open_slot & (d2 < gate)
         d2_masked = jnp.where(gated_ok, d2, jnp.inf)
         best_gated = jnp.argmin(d2_masked)
@@ -490,7 +522,7 @@ def belief_sets(objects: ObjectBelief, robot_pose: chex.Array, label, thresholds
 
 
 __all__ = [
-    "RobotBelief", "ObjectBelief", "inv3_sym", "Belief", "Detections", "BeliefSets", "NO_SOURCE", "CHI2_3DOF_99",
+    "RobotBelief", "ObjectBelief", "chol3", "spd_solve3", "mahalanobis_sq", "Belief", "Detections", "BeliefSets", "NO_SOURCE", "CHI2_3DOF_99",
     "init_objects", "init_belief", "empty_detections", "detection_update", "miss_update", "yaw_update",
     "detection_log_likelihood", "pose_jacobian", "detection_noise", "predict_robot", "floor_index", "update",
     "max_std", "expected_distance", "in_search_set", "in_behavior_set", "in_reject_set", "belief_sets",
