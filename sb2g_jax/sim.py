@@ -127,7 +127,7 @@ class Control:
 
     velocity: chex.Array  # [3] (vx, vy, wz) in the robot frame
     climb: chex.Array  # [] bool: start climbing the staircase `stair`
-    stair: chex.Array  # [] int32 object index of the staircase
+    stair: chex.Array  # [] int32 object index of the staircase; -1: the nearest one
 
     @classmethod
     def move(cls, velocity) -> "Control":
@@ -291,9 +291,15 @@ def _clip_velocity(v: chex.Array, config: SimConfig) -> chex.Array:
 
 def _start_climb(world, state: SimState, pose: chex.Array, control: Control, config: SimConfig):
     """Checks the approach pose and returns (start, fail, from, to, duration)."""
-    s = jnp.clip(control.stair, 0, world.obj_pos.shape[-2] - 1)
-    is_stair = (world.obj_class[s] == STAIRS) & world.obj_mask[s]
     floor = floor_of(world, pose)
+    # stair < 0: the staircase whose end on this floor is nearest (the robot does not know the
+    # world's object indices, only where it believes a staircase is).
+    is_stair_all = (world.obj_class == STAIRS) & world.obj_mask
+    end_xy = jnp.where((world.obj_floor == floor)[:, None], world.obj_pos[:, :2], world.stair_top[:, :2])
+    end_ok = is_stair_all & ((world.obj_floor == floor) | (world.obj_floor + 1 == floor))
+    nearest = jnp.argmin(jnp.where(end_ok, jnp.linalg.norm(end_xy - pose[:2], axis=-1), jnp.inf))
+    s = jnp.where(control.stair < 0, nearest, jnp.clip(control.stair, 0, world.obj_pos.shape[-2] - 1))
+    is_stair = (world.obj_class[s] == STAIRS) & world.obj_mask[s]
     bottom_floor = world.obj_floor[s]
     bottom = jnp.concatenate([world.obj_pos[s, :2], (bottom_floor * world.floor_height + config.robot_radius)[None],
                               world.obj_yaw[s][None]])

@@ -1,0 +1,308 @@
+"""Branch and bound (``bnb.search``) against brute force (``bnb.exhaustive_values``), DESIGN.md section 5.
+
+50 random instances (random beliefs, robot poses, grids with walls, a door gap, random blocks and
+unknown regions), grouped by (n, T) so each group compiles once and runs as one ``vmap``:
+(n, T) = (3, 4) x 17, (5, 3) x 17, (6, 2) x 16. Special cases ride along in the (5, 3) batch.
+
+Tolerances:
+
+* ``_VALUE_RTOL = 2e-5``: search and exhaustive compute J_K of the same sequence with the same
+  samples in float32 but through differently fused programs; values are O(1-10) nats.
+* ``_RECOMPUTE_ATOL = 1e-6``: the reported value against ``expected_entropy(poses[None])`` jitted
+  separately (same arithmetic, different compilation).
+* ``_LB_ATOL = 0``: lower bounds must not exceed any completion's value at all; the library
+  subtracts its own relative slack (``bnb._LB_SLACK``) for float rounding, so no test slack is given.
+"""
+
+from __future__ import annotations
+
+
+import itertools
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sb2g_jax import SensorParams, bnb, entropy
+from sb2g_jax.config import PlannerConfig
+from sb2g_jax.grid import OccupancyGrid
+
+from tests import reference as ref
+
+_VALUE_RTOL = 2e-5
+_RECOMPUTE_ATOL = 1e-6
+_LB_ATOL = 0.0
+_H, _W, _RES = 24, 32, 0.25  # every grid has this shape (one compilation per config)
+# These tests run small programs once or twice, so compile time dominates: LLVM optimisation
+# level 0 compiles ~4x faster on the 2-core CI machine and runs fast enough at these sizes.
+_FAST = {"xla_backend_optimization_level": 0}
+
+
+def _jit(fn, **kw):
+    return jax.jit(fn, compiler_options=_FAST, **kw)
+
+_PARAMS = SensorParams.default()
+_GROUPS = ((3, 4, 17), (5, 3, 17), (6, 2, 16))  # (n, T, instances): 50 in all
+
+
+def _config(n, horizon, **kw):
+    base = dict(horizon=horizon, num_primitives=n, num_samples=16, node_budget=100_000, expansion_batch=8,
+                frontier_capacity=512, beam_width=3)
+    base.update(kw)
+    return PlannerConfig(**base).validate()
+
+
+def _random_grid(rng):
+    data = np.zeros((_H, _W), np.int8)
+    data[0, :] = data[-1, :] = data[:, 0] = data[:, -1] = 1
+    col = rng.randint(8, 24)
+    gap = rng.randint(3, _H - 7)
+    data[1:-1, col] = 1
+    data[gap:gap + 4, col] = 0  # a door of 1 m
+    for _ in range(rng.randint(0, 4)):  # random blocks, occupied or unknown
+        r, c = rng.randint(1, _H - 3), rng.randint(1, _W - 3)
+        data[r:r + 2, c:c + 2] = rng.choice([1, -1])
+    return data
+
+
+def _free_point(rng, data, lo=(0.6, 0.6), hi=(_W * _RES - 0.6, _H * _RES - 0.6)):
+    while True:
+        xy = rng.uniform(lo, hi)
+        r, c = int(xy[1] / _RES), int(xy[0] / _RES)
+        if np.all(data[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2] == 0):
+            return xy
+
+
+def _instances(rng, num):
+    grids, means, covs, probs, poses = [], [], [], [], []
+    for _ in range(num):
+        data = _random_grid(rng)
+        start = _free_point(rng, data)
+        obj = start + rng.uniform(-3.0, 3.0, 2)
+        a = rng.normal(size=(3, 3)) * rng.uniform(0.2, 0.9)
+        p = rng.dirichlet(np.ones(4) * rng.uniform(0.3, 2.0))
+        grids.append(data)
+        means.append([obj[0], obj[1], rng.uniform(0.0, 1.0)])
+        covs.append(a @ a.T + 0.05 * np.eye(3))
+        probs.append(p)
+        poses.append([start[0], start[1], 0.5, rng.uniform(-np.pi, np.pi)])
+    return grids, means, covs, probs, poses
+
+
+def _special_instances(rng):
+    """Off-grid start (all steps invalid), boxed-in start, and a wall between robot and object (twice:
+    with the wall and with the same layout free)."""
+    grids, means, covs, probs, poses = [], [], [], [], []
+    cov = np.diag([0.6, 0.6, 0.1])
+    prob = np.array([0.5, 0.2, 0.1, 0.2])
+    free = np.zeros((_H, _W), np.int8)
+    # 1. off the grid
+    grids.append(free); means.append([1.0, 1.0, 0.5]); covs.append(cov); probs.append(prob)
+    poses.append([-3.0, -2.0, 0.5, 0.0])
+    # 2. boxed in: every cell occupied except the robot's own
+    boxed = np.ones((_H, _W), np.int8)
+    boxed[12, 8] = 0
+    grids.append(boxed); means.append([3.5, 3.0, 0.5]); covs.append(cov); probs.append(prob)
+    poses.append([8 * _RES + 0.11, 12 * _RES + 0.13, 0.5, 0.0])
+    # 3./4. a full-height wall at x in [3.5, 3.75) between robot (x=2.6) and object (x=6.8)
+    walled = free.copy()
+    walled[:, 14] = 1
+    for g in (walled, free):
+        grids.append(g); means.append([6.8, 3.0, 0.5]); covs.append(cov); probs.append(prob)
+        poses.append([2.6, 3.0, 0.5, 0.0])
+    return grids, means, covs, probs, poses
+
+
+def _stack(grids, means, covs, probs, poses):
+    f32 = lambda x: jnp.asarray(np.asarray(x), jnp.float32)  # noqa: E731
+    grid = OccupancyGrid(data=jnp.asarray(np.stack(grids), jnp.int8),
+                         resolution=jnp.full((len(grids),), _RES, jnp.float32),
+                         origin=jnp.zeros((len(grids), 2), jnp.float32))
+    return grid, f32(means), f32(covs), f32(probs), f32(poses)
+
+
+def _batched(fn, config):
+    return jax.vmap(lambda m, c, p, r, g, k: fn(m, c, p, r, g, _PARAMS, config, k))
+
+
+def _prefixes(n, horizon):
+    pref, depth = [], []
+    for k in range(horizon + 1):
+        for pr in itertools.product(range(n), repeat=k):
+            pref.append(list(pr) + [0] * (horizon - k))
+            depth.append(k)
+    return np.array(pref, np.int32), np.array(depth, np.int32)
+
+
+_RESULTS = {}
+
+
+def _run_group(n, horizon, num):
+    """Runs search, exhaustive and every prefix bound for one (n, T) group; cached per module."""
+    if (n, horizon) in _RESULTS:
+        return _RESULTS[(n, horizon)]
+    rng = np.random.RandomState(100 * n + horizon)
+    parts = _instances(rng, num)
+    num_special = 0
+    if (n, horizon) == (5, 3):
+        special = _special_instances(rng)
+        parts = tuple(a + b for a, b in zip(parts, special))
+        num_special = len(special[0])
+    grid, means, covs, probs, poses = _stack(*parts)
+    keys = jax.random.split(jax.random.PRNGKey(n * 10 + horizon), means.shape[0])
+    config = _config(n, horizon)
+    batched = _batched(bnb.search, config)
+    chex.clear_trace_counter()
+    search = _jit(chex.assert_max_traces(lambda *args: batched(*args), n=1))
+    res = search(means, covs, probs, poses, grid, keys)
+    res_again = search(means, covs, probs, poses, grid, keys)  # a second call must not retrace
+    _, _, values = _jit(_batched(bnb.exhaustive_values, config))(means, covs, probs, poses, grid, keys)
+    pref, depth = _prefixes(n, horizon)
+    lb_fn = _jit(jax.vmap(lambda m, c, p, r, g, k: jax.vmap(
+        lambda pr, d: bnb.node_lower_bound(m, c, p, r, g, _PARAMS, config, k, pr, d))(pref, depth)))
+    bounds = lb_fn(means, covs, probs, poses, grid, keys)
+    key_obs = jax.vmap(lambda k: jax.random.split(k)[1])(keys)
+    recompute = _jit(jax.vmap(lambda m, c, p, x, g, k: entropy.expected_entropy(
+        m, c, p, x[None], _PARAMS, k, config.num_samples, g)[0]))(means, covs, probs, res.poses, grid, key_obs)
+    out = dict(res=jax.tree_util.tree_map(np.asarray, res), again=jax.tree_util.tree_map(np.asarray, res_again),
+               values=np.asarray(values), bounds=np.asarray(bounds), depth=depth, pref=pref,
+               recompute=np.asarray(recompute), grids=parts[0], poses=np.asarray(poses), means=means, covs=covs,
+               probs=probs, grid=grid, keys=keys, num_random=num, num_special=num_special)
+    _RESULTS[(n, horizon)] = out
+    return out
+
+
+@pytest.mark.parametrize("n,horizon,num", _GROUPS)
+def test_search_matches_exhaustive(n, horizon, num):
+    out = _run_group(n, horizon, num)
+    res, values = out["res"], out["values"][:num]
+    best = values.min(axis=1)
+    assert np.all(np.isfinite(best)), "every random instance has a feasible sequence"
+    assert np.all(res.feasible[:num]) and np.all(res.optimal[:num])
+    np.testing.assert_allclose(res.value[:num], best, rtol=_VALUE_RTOL)
+    np.testing.assert_array_equal(res.lower_bound[:num], res.value[:num])
+    # The returned indices name a sequence whose exhaustive value is the reported value.
+    flat = np.ravel_multi_index(tuple(res.indices[:num].T), (n,) * horizon)
+    np.testing.assert_allclose(values[np.arange(num), flat], res.value[:num], rtol=_VALUE_RTOL)
+    # The value is J_K of the returned poses with key_obs, recomputable by anyone.
+    np.testing.assert_allclose(out["recompute"][:num], res.value[:num], atol=_RECOMPUTE_ATOL)
+    # Same answer on the second (cached) call.
+    np.testing.assert_array_equal(out["again"].indices, res.indices)
+    # The loop pruned something (nodes_expanded also counts the beam's T * beam_width expansions).
+    internal = sum(n ** k for k in range(horizon))
+    assert np.all(res.nodes_expanded[:num] >= 1)
+    assert np.mean(res.nodes_expanded[:num]) < internal + horizon * 3
+
+
+@pytest.mark.parametrize("n,horizon,num", _GROUPS)
+def test_lower_bounds_below_every_completion(n, horizon, num):
+    out = _run_group(n, horizon, num)
+    values = out["values"].reshape((-1,) + (n,) * horizon)
+    bounds, pref, depth = out["bounds"], out["pref"], out["depth"]
+    for i in range(values.shape[0]):
+        for j in range(len(depth)):
+            sub = values[i][tuple(pref[j, :depth[j]])]
+            best = np.min(sub)
+            assert bounds[i, j] <= best + _LB_ATOL, (i, pref[j, :depth[j]], bounds[i, j], best)
+    # Bounds are tight where they must be: at the leaves they equal the value up to the slack.
+    leaves = depth == horizon
+    finite = np.isfinite(out["values"])
+    leaf_b = bounds[:, leaves]
+    gap = out["values"][finite] - leaf_b[finite]
+    assert np.all(gap >= 0) and np.all(gap <= 2 * bnb._LB_SLACK * (1 + np.abs(leaf_b[finite])) + 1e-6)
+    assert np.all(np.isinf(leaf_b[~finite]))
+
+
+@pytest.mark.parametrize("n,horizon,num", _GROUPS)
+def test_returned_paths_never_cross_walls(n, horizon, num):
+    out = _run_group(n, horizon, num)
+    res = out["res"]
+    for i in range(len(out["grids"])):
+        if not res.feasible[i]:
+            continue
+        g = ref.Grid(out["grids"][i], _RES, (0.0, 0.0))
+        prev = out["poses"][i]
+        for k in range(horizon):
+            assert ref.segment_free(g, prev[:2].astype(np.float64), res.poses[i, k, :2].astype(np.float64)), (i, k)
+            prev = res.poses[i, k]
+
+
+def test_blocked_and_walled_special_cases():
+    n, horizon, num = _GROUPS[1]
+    out = _run_group(n, horizon, num)
+    res, values = out["res"], out["values"]
+    off, boxed, walled, open_ = num, num + 1, num + 2, num + 3
+    # Off the grid: every step is invalid; the result says so.
+    assert not res.feasible[off] and res.optimal[off]
+    assert np.isinf(res.value[off]) and np.isinf(res.lower_bound[off])
+    np.testing.assert_array_equal(res.indices[off], bnb.NO_PRIMITIVE)
+    np.testing.assert_array_equal(res.poses[off], np.tile(out["poses"][off], (horizon, 1)))
+    assert np.all(np.isinf(values[off]))
+    # Boxed in: only sequences that stay in the start cell are valid (standing still is one).
+    assert res.feasible[boxed] and res.optimal[boxed]
+    cell = np.floor(out["poses"][boxed, :2] / _RES)
+    assert np.all(np.floor(res.poses[boxed, :, :2] / _RES) == cell)
+    assert 0 < np.sum(np.isfinite(values[boxed])) < values.shape[1]
+    # Wall between robot and object: without the wall the best plan goes through x = 3.5..3.75 m,
+    # with it no returned step does (and the result is still optimal among valid sequences).
+    assert np.any(res.poses[open_, :, 0] > 3.5), "the open-space optimum should cross the wall line"
+    assert np.all(res.poses[walled, :, 0] < 3.5)
+    assert res.optimal[walled] and np.isclose(res.value[walled], np.min(values[walled]), rtol=_VALUE_RTOL)
+
+
+def test_budget_and_small_frontier_report_a_valid_gap():
+    n, horizon, num = _GROUPS[1]
+    out = _run_group(n, horizon, num)
+    config = _config(n, horizon, node_budget=6, expansion_batch=2, frontier_capacity=8, beam_width=1)
+    res = _jit(_batched(bnb.search, config))(out["means"][:num], out["covs"][:num], out["probs"][:num],
+                                                out["poses"][:num], jax.tree_util.tree_map(lambda x: x[:num],
+                                                                                           out["grid"]),
+                                                out["keys"][:num])
+    res = jax.tree_util.tree_map(np.asarray, res)
+    best = out["values"][:num].min(axis=1)  # same (n, T, K, limits): same primitives and samples
+    assert np.all(res.lower_bound <= best)
+    assert np.all(res.value >= best - _VALUE_RTOL * np.abs(best))
+    assert np.all(res.lower_bound <= res.value)
+    opt = res.optimal
+    np.testing.assert_allclose(res.value[opt], best[opt], rtol=_VALUE_RTOL)
+    assert np.any(~opt), "the tiny budget should leave some instances unproven"
+    assert np.all(res.nodes_expanded <= config.node_budget + config.expansion_batch + horizon * config.beam_width)
+
+
+def test_primitives_and_kinematics():
+    config = PlannerConfig()
+    prims = np.asarray(bnb.motion_primitives(jax.random.PRNGKey(0), config))
+    assert prims.shape == (20, 3)
+    np.testing.assert_array_equal(prims[0], 0.0)
+    assert np.all(prims[:, 0] <= config.max_forward_speed) and np.all(prims[:, 0] >= -config.max_backward_speed)
+    assert np.all(np.abs(prims[:, 1]) <= config.max_lateral_speed)
+    assert np.all(np.abs(prims[:, 2]) <= config.max_yaw_rate)
+    # Exact arc against a fine Euler integration of the body twist.
+    pose = np.array([1.0, 2.0, 0.4, 0.7])
+    for control in ([0.8, 0.3, 0.9], [0.5, -0.4, 0.0], [-0.3, 0.2, -1.0]):
+        x, y, yaw = pose[0], pose[1], pose[3]
+        steps = 20000
+        h = 1.5 / steps
+        for _ in range(steps):
+            x += h * (control[0] * np.cos(yaw) - control[1] * np.sin(yaw))
+            y += h * (control[0] * np.sin(yaw) + control[1] * np.cos(yaw))
+            yaw += h * control[2]
+        got = np.asarray(bnb.step_pose(jnp.asarray(pose, jnp.float32), jnp.asarray(control, jnp.float32), 1.5))
+        np.testing.assert_allclose(got[:2], [x, y], atol=1e-4)
+        assert got[2] == np.float32(pose[2])
+        np.testing.assert_allclose(np.cos(got[3] - yaw), 1.0, atol=1e-6)
+    seqs = bnb.all_sequences(3, 2)
+    np.testing.assert_array_equal(seqs[:4], [[0, 0], [0, 1], [0, 2], [1, 0]])
+
+
+def test_config_validation():
+    PlannerConfig().validate()
+    hash(PlannerConfig())  # static argument of jit
+    for field, bad in (("horizon", 0), ("num_primitives", 2.5), ("dt", -1.0), ("w_pose", -0.1),
+                       ("max_lateral_speed", float("nan")), ("include_stop", 1), ("expansion_batch", 0)):
+        with pytest.raises(ValueError, match=f"PlannerConfig.{field}"):
+            PlannerConfig(**{field: bad}).validate()
+    with pytest.raises(ValueError, match="frontier_capacity"):
+        PlannerConfig(frontier_capacity=4, expansion_batch=8).validate()
