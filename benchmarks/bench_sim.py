@@ -42,12 +42,17 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=100, help="control steps per timed call (10 Hz)")
     ap.add_argument("--distinct", type=int, default=8, help="different offices in a batch")
     ap.add_argument("--quick", action="store_true", help="small CPU run: sizes 1 8 32, 20 steps")
+    ap.add_argument("--sense-every", type=int, default=1, help="sensing every k control steps (1 = 10 Hz)")
+    ap.add_argument("--lidar-beams", type=int, default=sim.SimConfig.lidar_beams)
+    ap.add_argument("--physics-dt", type=float, default=sim.SimConfig.physics_dt)
+    ap.add_argument("--contact-boxes", type=int, default=sim.SimConfig.contact_boxes)
     ap.add_argument("--record", action="store_true", help="append the table to benchmarks/RESULTS.md")
     args = ap.parse_args(argv)
     if args.quick:
         args.sizes, args.steps = [1, 8, 32], 20
 
-    config = sim.SimConfig()
+    config = sim.SimConfig(sense_every=args.sense_every, lidar_beams=args.lidar_beams, physics_dt=args.physics_dt,
+                           contact_boxes=args.contact_boxes).validate()
     device = jax.devices()[0].device_kind
 
     @jax.jit
@@ -64,7 +69,8 @@ def main(argv=None):
     header = "| batch | compile (s) | wall (s) | physics steps/s | control steps/s | speed-up vs batch 1 |"
     rows = [header, "|---|---|---|---|---|---|"]
     print(f"bench_sim on {device} ({jax.default_backend()}), jax {jax.__version__}, {args.steps} control steps "
-          f"x {config.substeps} physics steps, sensing every {config.sense_every} control step(s)", flush=True)
+          f"x {config.substeps} physics steps (dt {config.physics_dt} s), sensing every {config.sense_every} control "
+          f"step(s), {config.lidar_beams} LIDAR beams, contact boxes {config.contact_boxes}", flush=True)
     print(header, flush=True)
     base = None
     for n in args.sizes:

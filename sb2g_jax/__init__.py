@@ -4,10 +4,12 @@ Modules: ``config`` (parameter pytrees), ``grid`` (occupancy grids, segment trav
 ``observation`` (the detection model), ``belief`` (beliefs and the update tau), ``world``
 (floor plans and objects), ``sim`` (the MJX simulator), ``mapping`` (occupancy and coverage),
 ``entropy`` (expected entropy of a plan), ``bnb`` (branch-and-bound planner), ``active_search``
-(the receding-horizon search policy).
+(the receding-horizon search policy), ``navigation`` (grid planning and following),
+``calibrate`` / ``collect`` (fitting the observation model to detection logs).
 """
 
-from sb2g_jax import active_search, belief, bnb, config, entropy, grid, mapping, observation, sim, world
+from sb2g_jax import (active_search, belief, bnb, calibrate, collect, config, entropy, grid, mapping, navigation,
+                      observation, sim, world)
 from sb2g_jax.belief import Belief, Detections, ObjectBelief, RobotBelief
 from sb2g_jax.config import (
     CLASS_NAMES, DOOR, FIRE_EXTINGUISHER, INSPECTED, NUM_CLASSES, OTHER, REJECTED, STAIRS, TO_INSPECT,
@@ -18,7 +20,8 @@ from sb2g_jax.grid import OccupancyGrid
 __version__ = "0.1.0"
 
 __all__ = [
-    "active_search", "belief", "bnb", "config", "entropy", "grid", "mapping", "observation", "sim", "world",
+    "active_search", "belief", "bnb", "calibrate", "collect", "config", "entropy", "grid", "mapping", "navigation",
+    "observation", "sim", "world",
     "PlannerConfig", "SearchResult",
     "Belief", "Detections", "ObjectBelief", "RobotBelief", "SensorParams", "TransitionThresholds",
     "OccupancyGrid", "CLASS_NAMES", "FIRE_EXTINGUISHER", "DOOR", "STAIRS", "OTHER", "NUM_CLASSES",

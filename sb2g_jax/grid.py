@@ -4,14 +4,12 @@ Convention (DESIGN.md sections 3 and 6, ROS map_server): ``data[r, c]`` is ``-1`
 ``0`` free, ``1`` occupied, and cell ``(r, c)`` covers
 ``x in origin[0] + c * res + [0, res)``, ``y in origin[1] + r * res + [0, res)``.
 
-Segments are traversed exactly rather than sampled: the parameters ``t in (0, 1)`` at which the
-segment crosses every vertical and horizontal grid line are sorted, and each open interval between
-consecutive crossings lies in the interior of exactly one cell, found from the interval's
-midpoint. Zero-length intervals (the segment touching a corner or running along a grid line) are
-skipped, so a segment that only grazes a cell's boundary does not "pass through" it. The number of
-candidate crossings is ``H + W + 2``, a static function of the grid shape, so the traversal is
-``jit``/``vmap`` safe for any resolution and segment length. This is finer than sampling every
-``resolution / 4`` (which DESIGN allows), and it is exact.
+Segments are traversed exactly rather than sampled: besides its start cell, a segment passes
+through exactly the cells it enters where it crosses a vertical or horizontal grid line, one per
+crossing (``segment_cells``); a segment that only grazes a cell's corner does not "pass through"
+it. The number of candidate crossings is ``H + W + 2``, a static function of the grid shape, so
+the traversal is ``jit``/``vmap`` safe for any resolution and segment length. This is finer than
+sampling every ``resolution / 4`` (which DESIGN allows), and it is exact.
 """
 
 from __future__ import annotations
@@ -26,8 +24,6 @@ UNKNOWN = -1
 FREE = 0
 OCCUPIED = 1
 
-# Relative length (in segment parameter t) below which an interval is a boundary touch.
-_T_EPS = 1e-6
 
 
 @chex.dataclass(frozen=True)
@@ -85,40 +81,48 @@ def cell_value(grid: OccupancyGrid, cell: chex.Array, off_grid_value: int = UNKN
 
 
 class SegmentCells(NamedTuple):
-    """Cells whose interior a segment passes through, padded to a static length ``M = H + W + 1``."""
+    """Cells whose interior a segment passes through, padded to a static length ``M = H + W + 3``."""
 
     cells: chex.Array  # [M, 2] int32 (row, col); may lie off the grid
-    valid: chex.Array  # [M] bool, False for padding and boundary touches
+    valid: chex.Array  # [M] bool, False for padding
 
 
 def segment_cells(grid: OccupancyGrid, start: chex.Array, end: chex.Array) -> SegmentCells:
     """Exact traversal of the planar segment ``start [2] -> end [2]`` through the grid's cells.
 
-    Every cell (on or off the grid) whose open interior meets the segment appears once or more
-    among the valid entries, in order from ``start``; the cells containing ``start`` and ``end``
-    appear too (unless the segment has zero length, in which case only the start cell is valid).
+    The segment leaves a cell only by crossing a vertical or a horizontal grid line, so the cells
+    it passes through are its start cell and, for every grid line it crosses at ``t in (0, 1)``,
+    the cell it enters there: across a vertical line the column is the line's far side and the row
+    is that of the crossing point nudged ``1e-4`` cell onwards along the segment (so a crossing
+    exactly through a corner enters the diagonal cell and the two cells it only touches are not
+    listed). No sort is needed: the work is ``H + W`` independent element-wise evaluations, which
+    fuse on accelerators. Entries are not in order along the segment (callers reduce over them).
     """
     h, w = grid.data.shape[-2:]
     res, origin = grid.resolution, grid.origin
     delta = end - start
+    step = jnp.sign(delta)
+    nudge = 1e-4 * res * step  # onwards along each axis
 
-    def crossings(k_max, axis):
+    def entered(k_max, axis):
+        other = 1 - axis
         lines = origin[axis] + res * jnp.arange(k_max + 1, dtype=jnp.float32)
-        step = delta[axis]
-        safe = jnp.where(step == 0, 1.0, step)
+        d = delta[axis]
+        safe = jnp.where(d == 0, 1.0, d)
         t = (lines - start[axis]) / safe
-        inside = (step != 0) & (t > 0) & (t < 1)
-        return jnp.where(inside, t, 1.0)
+        inside = (d != 0) & (t > 0) & (t < 1)
+        cross_other = start[other] + t * delta[other] + nudge[other]
+        idx_other = jnp.floor((cross_other - origin[other]) / res).astype(jnp.int32)
+        idx_axis = jnp.arange(k_max + 1, dtype=jnp.int32) - (d < 0).astype(jnp.int32)
+        cell = jnp.stack([idx_other, idx_axis], -1) if axis == 0 else jnp.stack([idx_axis, idx_other], -1)
+        return cell, inside
 
-    t = jnp.concatenate([jnp.zeros(1), crossings(w, 0), crossings(h, 1), jnp.ones(1)])
-    t = jnp.sort(t)
-    t_lo, t_hi = t[:-1], t[1:]
-    length = jnp.linalg.norm(delta)
-    # Minimum interval is relative to t; a segment of zero length keeps only its first interval.
-    valid = (t_hi - t_lo) > _T_EPS
-    valid = jnp.where(length > 0, valid, jnp.arange(valid.shape[0]) == 0)
-    mid = start + 0.5 * (t_lo + t_hi)[:, None] * delta
-    return SegmentCells(cells=world_to_cell(grid, mid), valid=valid)
+    c_x, v_x = entered(w, 0)  # vertical lines x = origin_x + k res: (row from y, col k or k - 1)
+    c_y, v_y = entered(h, 1)  # horizontal lines
+    first = world_to_cell(grid, start)[None]
+    cells = jnp.concatenate([first, c_x, c_y], 0)
+    valid = jnp.concatenate([jnp.ones(1, bool), v_x, v_y])
+    return SegmentCells(cells=cells, valid=valid)
 
 
 def line_of_sight(grid: OccupancyGrid, start: chex.Array, end: chex.Array) -> chex.Array:

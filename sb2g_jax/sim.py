@@ -5,12 +5,15 @@ Functional API for one world (callers ``vmap`` over worlds of the same padded si
 * ``reset(world, key, *, config) -> SimState``
 * ``step(world, state, control, *, params, config) -> (SimState, SensorData)``
 
-Model. One MJCF per padded size class ``(floors F, wall boxes NB)``: ``F * NB`` static box geoms
-and the robot; the boxes of a particular world are written into the MJX model's ``geom_pos`` /
-``geom_size`` / ``geom_rbound`` at every step from ``world.wall_boxes`` (traced arrays), so one
-compiled step serves every world of the size class and a batch of different floor plans is just a
-``vmap`` over worlds. Unused boxes are parked 1 km below the building, out of every contact and
-ray. The MJCF carries one material (``mjx.ray`` needs one, DESIGN section 9).
+Models. Two MJCF templates, filled from ``world.wall_boxes`` (traced arrays) at every step by
+writing the MJX models' ``geom_pos`` / ``geom_size`` / ``geom_rbound``, so one compiled step serves
+every world of a padded size class and a batch of different floor plans is just a ``vmap`` over
+worlds: the *physics* model holds the robot and the ``contact_boxes`` wall boxes of its floor
+nearest to it (exact point-to-rectangle distance, re-chosen every control step: the narrow phase
+against a whole building's boxes is what makes a naive model slow, and a robot moving at most
+0.1 m per control step cannot reach a farther box); the *sensing* model holds every box of the
+world (``F * NB`` geoms) for ``mjx.ray``. Unused boxes are parked 1 km below the building, out of
+every contact and ray. The MJCFs carry one material (``mjx.ray`` needs one, DESIGN section 9).
 
 Robot. A Spot-sized robot (1.1 m x 0.5 m) as a sphere of radius ``robot_radius`` (0.4 m) for
 contacts: MJX sphere-box contacts are several times cheaper than box-box (DESIGN section 9), and
@@ -92,7 +95,7 @@ class SimConfig:
     stair_pos_tolerance: float = 0.3  # m: largest approach error a climb survives
     stair_yaw_tolerance: float = 0.25  # rad
     climb_speed: float = 0.5  # m/s along the staircase
-    max_geom_pairs: int = 16  # MJX broad phase: contacts tested against the nearest boxes only
+    contact_boxes: int = 8  # wall boxes in the physics model: the nearest ones to the robot, chosen every step
 
     def validate(self) -> "SimConfig":
         """Raises ``ValueError`` naming the field when a setting is out of range."""
@@ -100,7 +103,7 @@ class SimConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"SimConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("sense_every", "lidar_beams", "max_clutter", "max_geom_pairs"):
+        for name in ("sense_every", "lidar_beams", "max_clutter", "contact_boxes"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"SimConfig.{name} must be an int >= 1, got {v!r}")
@@ -171,21 +174,23 @@ class SensorData:
 
 class _Template(NamedTuple):
     model: mjx.Model
-    robot_body: int
     num_boxes: int
 
 
-def _mjcf(num_boxes: int, config: SimConfig) -> str:
-    boxes = "\n".join(
+def _box_geoms(num_boxes: int) -> str:
+    return "\n".join(
         f'    <geom name="wall{i}" type="box" pos="0 0 {PARK_DEPTH - 10.0 * i}" size="0.1 0.1 0.1" material="wall"/>'
         for i in range(num_boxes))
+
+
+def _contact_mjcf(config: SimConfig) -> str:
+    """The physics model: the robot and ``contact_boxes`` wall boxes (the nearest ones, set every step)."""
     r = config.robot_radius
-    return f"""<mujoco model="sb2g_world">
+    return f"""<mujoco model="sb2g_robot">
   <option timestep="{config.physics_dt}" gravity="0 0 0" integrator="implicitfast"/>
-  <custom><numeric name="max_geom_pairs" data="{config.max_geom_pairs}"/></custom>
   <asset><material name="wall" rgba="0.7 0.7 0.7 1"/></asset>
   <worldbody>
-{boxes}
+{_box_geoms(config.contact_boxes)}
     <body name="robot" pos="0 0 {r}">
       <joint name="x" type="slide" axis="1 0 0" damping="0"/>
       <joint name="y" type="slide" axis="0 1 0" damping="0"/>
@@ -197,20 +202,38 @@ def _mjcf(num_boxes: int, config: SimConfig) -> str:
 </mujoco>"""
 
 
-@functools.lru_cache(maxsize=16)
-def _template(num_boxes: int, config: SimConfig) -> _Template:
-    mjm = mujoco.MjModel.from_xml_string(_mjcf(num_boxes, config))
-    robot_body = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_BODY, "robot")
-    # The template is cached across traces, so its arrays must be concrete even when the first
+def _ray_mjcf(num_boxes: int) -> str:
+    """The sensing model: every wall box of the world, no robot (rays start at the robot)."""
+    return f"""<mujoco model="sb2g_walls">
+  <asset><material name="wall" rgba="0.7 0.7 0.7 1"/></asset>
+  <worldbody>
+{_box_geoms(num_boxes)}
+  </worldbody>
+</mujoco>"""
+
+
+def _put(xml: str, num_boxes: int) -> _Template:
+    mjm = mujoco.MjModel.from_xml_string(xml)
+    # Templates are cached across traces, so their arrays must be concrete even when the first
     # call happens inside jit.
     with jax.ensure_compile_time_eval():
         model = mjx.put_model(mjm)
-    return _Template(model=model, robot_body=int(robot_body), num_boxes=num_boxes)
+    return _Template(model=model, num_boxes=num_boxes)
 
 
-def mjcf(world, config: SimConfig = SimConfig()) -> str:
-    """The MJCF text of a world's size class (the boxes are placed at run time)."""
-    return _mjcf(_num_boxes(world), config)
+@functools.lru_cache(maxsize=16)
+def _contact_template(config: SimConfig) -> _Template:
+    return _put(_contact_mjcf(config), config.contact_boxes)
+
+
+@functools.lru_cache(maxsize=16)
+def _ray_template(num_boxes: int) -> _Template:
+    return _put(_ray_mjcf(num_boxes), num_boxes)
+
+
+def mjcf(world, config: SimConfig = SimConfig()) -> tuple[str, str]:
+    """The MJCF texts ``(physics, sensing)`` of a world's size class (boxes are placed at run time)."""
+    return _contact_mjcf(config), _ray_mjcf(_num_boxes(world))
 
 
 def _num_boxes(world) -> int:
@@ -218,13 +241,9 @@ def _num_boxes(world) -> int:
     return int(f * nb)
 
 
-def world_model(world, config: SimConfig = SimConfig()) -> mjx.Model:
-    """The MJX model of one world: the size class's template with this world's wall boxes.
-
-    ``world`` may be traced (this is called inside ``step``); batch by vmapping over worlds.
-    """
-    tpl = _template(_num_boxes(world), config)
-    boxes = world.wall_boxes.reshape(-1, 4)  # [F*NB, 4] (x0, y0, x1, y1)
+def _box_arrays(world, config: SimConfig):
+    """Centres ``[F*NB, 3]``, half sizes ``[F*NB, 3]``, mask and floor of every wall box."""
+    boxes = world.wall_boxes.reshape(-1, 4)  # (x0, y0, x1, y1)
     mask = world.wall_mask.reshape(-1)
     num_floors = world.wall_boxes.shape[-3]
     floor_of_box = jnp.repeat(jnp.arange(num_floors), world.wall_boxes.shape[-2])
@@ -233,17 +252,50 @@ def world_model(world, config: SimConfig = SimConfig()) -> mjx.Model:
                         floor_of_box * world.floor_height + half_h], -1)
     half = jnp.stack([0.5 * jnp.abs(boxes[:, 2] - boxes[:, 0]), 0.5 * jnp.abs(boxes[:, 3] - boxes[:, 1]),
                       jnp.full(boxes.shape[0], half_h)], -1)
-    half = jnp.maximum(half, 1e-3)
-    parked = jnp.stack([jnp.zeros(boxes.shape[0]), jnp.zeros(boxes.shape[0]),
-                        PARK_DEPTH - 10.0 * jnp.arange(boxes.shape[0])], -1)
+    return centre, jnp.maximum(half, 1e-3), mask, floor_of_box
+
+
+def _place(m: mjx.Model, n: int, centre, half, mask) -> mjx.Model:
+    parked = jnp.stack([jnp.zeros(n), jnp.zeros(n), PARK_DEPTH - 10.0 * jnp.arange(n)], -1)
     pos = jnp.where(mask[:, None], centre, parked)
     size = jnp.where(mask[:, None], half, 0.1)
-    m = tpl.model
-    n = tpl.num_boxes
     geom_pos = m.geom_pos.at[:n].set(pos.astype(m.geom_pos.dtype))
     geom_size = m.geom_size.at[:n].set(size.astype(m.geom_size.dtype))
     geom_rbound = m.geom_rbound.at[:n].set(jnp.linalg.norm(size, axis=-1).astype(m.geom_rbound.dtype))
     return m.replace(geom_pos=geom_pos, geom_size=geom_size, geom_rbound=geom_rbound)
+
+
+def world_model(world, config: SimConfig = SimConfig()) -> mjx.Model:
+    """The sensing model of one world: every wall box, placed (``world`` may be traced)."""
+    centre, half, mask, _ = _box_arrays(world, config)
+    return _place(_ray_template(_num_boxes(world)).model, _num_boxes(world), centre, half, mask)
+
+
+def _ray_data(m: mjx.Model) -> mjx.Data:
+    """Data for ray casts against the static boxes (positions are the model's, orientations identity)."""
+    d = mjx.make_data(m)
+    n = m.geom_pos.shape[0]
+    return d.replace(geom_xpos=m.geom_pos, geom_xmat=jnp.broadcast_to(jnp.eye(3, dtype=m.geom_pos.dtype), (n, 3, 3)))
+
+
+def contact_model(world, pose: chex.Array, config: SimConfig = SimConfig()) -> mjx.Model:
+    """The physics model around ``pose``: the ``contact_boxes`` wall boxes of its floor nearest to it.
+
+    A narrow phase against every box of a building is what makes a naive MJX model slow; the
+    robot moves at most ``max_forward_speed * control_dt`` per control step, so boxes beyond the
+    ``contact_boxes``-th nearest (exact planar point-to-rectangle distance) cannot be touched
+    within it unless that many boxes crowd within the robot's reach (``contact_boxes`` default 8;
+    the simulator tests check walls hold).
+    """
+    centre, half, mask, floor_of_box = _box_arrays(world, config)
+    floor = floor_of(world, pose)
+    dx = jnp.maximum(jnp.abs(pose[0] - centre[:, 0]) - half[:, 0], 0.0)
+    dy = jnp.maximum(jnp.abs(pose[1] - centre[:, 1]) - half[:, 1], 0.0)
+    dist = jnp.where(mask & (floor_of_box == floor), jnp.hypot(dx, dy), jnp.inf)
+    k = config.contact_boxes
+    neg, idx = jax.lax.top_k(-dist, k)
+    near = jnp.isfinite(neg)
+    return _place(_contact_template(config).model, k, centre[idx], half[idx], near)
 
 
 def true_pose(state: SimState) -> chex.Array:
@@ -259,10 +311,10 @@ def floor_of(world, pose: chex.Array) -> chex.Array:
 
 def reset(world, key: chex.PRNGKey, *, config: SimConfig = SimConfig()) -> SimState:
     """Places the robot at ``world.start_pose`` (known odometry start). Consumes ``key``."""
-    m = world_model(world, config)
     start = world.start_pose
     floor = floor_of(world, start)
     z = floor * world.floor_height + config.robot_radius
+    m = contact_model(world, start, config)
     qpos = jnp.stack([start[0], start[1], z, start[3]]).astype(m.qpos0.dtype)
     d = mjx.make_data(m).replace(qpos=qpos)
     d = mjx.kinematics(m, d)
@@ -360,16 +412,16 @@ def lidar_angles(config: SimConfig) -> chex.Array:
     return jnp.arange(config.lidar_beams) * (2.0 * jnp.pi / config.lidar_beams) - jnp.pi
 
 
-def _lidar(m, d, pose, floor_z, robot_body, config: SimConfig):
+def _lidar(m, d, pose, floor_z, config: SimConfig):
     angles = lidar_angles(config)
     origin = jnp.stack([pose[0], pose[1], floor_z + config.lidar_height])
     vecs = jnp.stack([jnp.cos(angles + pose[3]), jnp.sin(angles + pose[3]), jnp.zeros_like(angles)], -1)
-    dist, _ = jax.vmap(lambda v: mjx.ray(m, d, origin, v, bodyexclude=robot_body))(vecs)
+    dist, _ = jax.vmap(lambda v: mjx.ray(m, d, origin, v))(vecs)
     hit = (dist >= 0) & (dist <= config.lidar_range)
     return angles, jnp.where(hit, dist, config.lidar_range), hit
 
 
-def _detect_objects(key, m, d, world, pose, floor, robot_body, params, config: SimConfig):
+def _detect_objects(key, m, d, world, pose, floor, params, config: SimConfig):
     """Detections of the world's objects from the true pose (before the odometry re-expression)."""
     num_obj = world.obj_pos.shape[-2]
     keys = jax.random.split(key, num_obj)
@@ -379,7 +431,7 @@ def _detect_objects(key, m, d, world, pose, floor, robot_body, params, config: S
         geo = obs.geometry(params, pose, y)
         vec = y - cam
         dist_cam = jnp.linalg.norm(vec)
-        hit, _ = mjx.ray(m, d, cam, vec / jnp.maximum(dist_cam, 1e-6), bodyexclude=robot_body)
+        hit, _ = mjx.ray(m, d, cam, vec / jnp.maximum(dist_cam, 1e-6))
         clear = (hit < 0) | (hit >= dist_cam - config.los_margin)
         det = obs.sample_detection(k, params, pose, y, yaw, cls)
         return det.replace(detected=det.detected & clear & on_floor & geo.in_cone)
@@ -426,10 +478,9 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
     params = SensorParams.default() if params is None else params
     clutter_rate = config.clutter_rate if clutter_rate is None else clutter_rate
     control = _as_control(control)
-    tpl = _template(_num_boxes(world), config)
-    m = world_model(world, config)
     key, k_odom, k_det, k_clut = jax.random.split(state.key, 4)
     pose0 = true_pose(state)
+    m = contact_model(world, pose0, config)
 
     with jax.named_scope("sim_climb"):
         start, fail, c_from, c_to, c_dur, stair = _start_climb(world, state, pose0, control, config)
@@ -467,14 +518,16 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
     d = mjx.kinematics(m, d)
 
     pose1 = true_pose(state.replace(data=d))
+    m_ray = world_model(world, config)
+    d_ray = _ray_data(m_ray)
     odom_pose, odom_cov = _odometry(k_odom, state, pose0, pose1, config)
 
     sensed = (state.step_count % config.sense_every) == 0
     floor = floor_of(world, pose1)
     floor_base = floor * world.floor_height
     with jax.named_scope("sim_sense"):
-        angles, ranges, hit = _lidar(m, d, pose1, floor_base, tpl.robot_body, config)
-        det = _detect_objects(k_det, m, d, world, pose1, floor, tpl.robot_body, params, config)
+        angles, ranges, hit = _lidar(m_ray, d_ray, pose1, floor_base, config)
+        det = _detect_objects(k_det, m_ray, d_ray, world, pose1, floor, params, config)
         c_on, c_pos, c_yaw, c_label, c_score = _clutter(k_clut, pose1, floor_base, params, clutter_rate, config)
         pos = jnp.concatenate([det.pos, c_pos])
         yaw = jnp.concatenate([det.yaw, c_yaw])
@@ -514,4 +567,4 @@ def rollout(world, state: SimState, controls, *, params: Optional[SensorParams] 
 
 
 __all__ = ["SimConfig", "Control", "SimState", "SensorData", "reset", "step", "rollout", "true_pose",
-           "floor_of", "world_model", "mjcf", "lidar_angles", "PARK_DEPTH"]
+           "floor_of", "world_model", "contact_model", "mjcf", "lidar_angles", "PARK_DEPTH"]
