@@ -5,11 +5,13 @@ Modules: ``config`` (parameter pytrees), ``grid`` (occupancy grids, segment trav
 (floor plans and objects), ``sim`` (the MJX simulator), ``mapping`` (occupancy and coverage),
 ``entropy`` (expected entropy of a plan), ``bnb`` (branch-and-bound planner), ``active_search``
 (the receding-horizon search policy), ``navigation`` (grid planning and following),
-``calibrate`` / ``collect`` (fitting the observation model to detection logs).
+``calibrate`` / ``collect`` (fitting the observation model to detection logs), ``graph`` (the
+SB2G graph: behaviours, belief-set edges), ``behaviors`` (coverage, search, inspection, stairs),
+``episode`` (Algorithm 1 closed loop in the simulator, the four methods).
 """
 
-from sb2g_jax import (active_search, belief, bnb, calibrate, collect, config, entropy, grid, mapping, navigation,
-                      observation, sim, world)
+from sb2g_jax import (active_search, behaviors, belief, bnb, calibrate, collect, config, entropy, episode, graph, grid,
+                      mapping, navigation, observation, sim, world)
 from sb2g_jax.belief import Belief, Detections, ObjectBelief, RobotBelief
 from sb2g_jax.config import (
     CLASS_NAMES, DOOR, FIRE_EXTINGUISHER, INSPECTED, NUM_CLASSES, OTHER, REJECTED, STAIRS, TO_INSPECT,
@@ -20,7 +22,7 @@ from sb2g_jax.grid import OccupancyGrid
 __version__ = "0.1.0"
 
 __all__ = [
-    "active_search", "belief", "bnb", "calibrate", "collect", "config", "entropy", "grid", "mapping", "navigation",
+    "active_search", "behaviors", "belief", "bnb", "calibrate", "episode", "graph", "collect", "config", "entropy", "grid", "mapping", "navigation",
     "observation", "sim", "world",
     "PlannerConfig", "SearchResult",
     "Belief", "Detections", "ObjectBelief", "RobotBelief", "SensorParams", "TransitionThresholds",

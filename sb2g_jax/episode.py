@@ -1,0 +1,496 @@
+"""Algorithm 1 as one episode: observe, update the belief, transition, act — closed loop in the MJX simulator.
+
+``run_episode(world, key, method, *, params, config)`` runs one episode of ``config.duration``
+seconds for one world as a nested ``lax.scan`` (decisions at ``1 / planner.dt`` Hz, each followed
+by ``decision_dt / sim.control_dt`` simulator steps at which the robot senses, updates its belief
+and maps, and follows its plan); ``vmap`` it over worlds and keys for a batch.
+
+Methods (DESIGN.md section 8) share everything but their graph: one graph holds every edge, and a
+traced ``MethodFlags`` record switches edges on or off, so the four methods compile once:
+
+* ``sb2g``: coverage -> active search when a slot enters ``B^search-l``; search -> semantic
+  behaviour in ``B^l``, -> coverage (``REJECTED``) in ``B^a``; coverage -> semantic behaviour
+  directly when a slot is already in ``B^l``.
+* ``coverage``: coverage only; an object counts as inspected when its belief passes through
+  ``B^l`` on the way (checked against the truth: a slot in ``B^l`` with no true object of that
+  class nearby is a false inspection).
+* ``coverage_inspect``: coverage + semantic behaviours without active search: a slot entering
+  ``B^search-l`` is inspected unconfirmed.
+* ``oracle``: knows the objects (its belief starts with every true object of interest, exact and
+  certain) and the floor plan, ignores clutter; otherwise as ``coverage_inspect``. An upper bound.
+
+Stairs are a task choice as well as a belief condition: the robot searches for and climbs a
+staircase only once its floor is covered (camera coverage of known free space >= 0.8, or no
+frontier left). A climb counts as inspecting the staircase.
+
+Inspection outcome: when an inspection behaviour completes on slot ``i`` of class ``l``, the
+nearest true object of class ``l`` on the robot's floor within ``inspect_tolerance`` of the slot's
+mean is inspected (its hidden attribute is read); none there is a false inspection. Time is wasted
+either way. Metrics per decision: objects inspected, the sum over objects of the closest distance
+reached so far (each capped at 5 m), path length, false inspections, failures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sb2g_jax import behaviors as beh
+from sb2g_jax import belief as bel
+from sb2g_jax import bnb, entropy, mapping, sim
+from sb2g_jax import graph as gr
+from sb2g_jax import navigation as nav
+from sb2g_jax.config import (DOOR, FIRE_EXTINGUISHER, INSPECTED, NUM_CLASSES, OTHER, STAIRS, PlannerConfig,
+                             SensorParams, TransitionThresholds)
+
+METHODS = ("sb2g", "coverage", "coverage_inspect", "oracle")
+CLOSEST_CAP = 5.0  # m: each object's closest-distance metric is capped here
+
+
+@chex.dataclass(frozen=True)
+class MethodFlags:
+    """Traced switches that turn the shared graph into one of the methods."""
+
+    search: chex.Array  # [] bool active semantic search edges
+    inspect: chex.Array  # [] bool semantic behaviours
+    unconfirmed: chex.Array  # [] bool inspect on entering B^search-l (no search)
+    on_the_way: chex.Array  # [] bool count B^l passes as inspections (coverage baseline)
+    oracle: chex.Array  # [] bool start from the true objects and map, ignore clutter
+
+
+def method_flags(method: str) -> MethodFlags:
+    """The flags of a method name in ``METHODS``."""
+    table = {"sb2g": (1, 1, 0, 0, 0), "coverage": (0, 0, 0, 1, 0), "coverage_inspect": (0, 1, 1, 0, 0),
+             "oracle": (0, 1, 1, 0, 1)}
+    if method not in table:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    return MethodFlags(**{k: jnp.asarray(bool(v)) for k, v in zip(
+        ("search", "inspect", "unconfirmed", "on_the_way", "oracle"), table[method])})
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeConfig:
+    """Static episode settings. ``planner.dt`` is the decision period."""
+
+    duration: float = 700.0  # s (DESIGN section 8)
+    num_slots: int = 32  # object slots of the belief
+    sim: sim.SimConfig = sim.SimConfig(sense_every=2)  # sensing at 5 Hz
+    planner: PlannerConfig = PlannerConfig(horizon=4, num_primitives=12, num_samples=16, node_budget=256,
+                                           expansion_batch=32, frontier_capacity=2048, beam_width=4)
+    behavior: beh.BehaviorParams = beh.BehaviorParams()
+    clearance: float = 0.4  # m, robot radius for the traversable map
+    clearance_cells: int = 2  # static dilation half-width (cells); exact for clearance <= 2 cells
+    nav_iters: int = 48  # distance-field sweeps per decision
+    lookahead_cells: int = 4
+    frontier_reach_cells: int = 4
+    coverage_range: float = 4.0  # m: cameras "cover" free cells this close
+    coverage_rays: int = 9  # rays per camera for coverage
+    covered_fraction: float = 0.8  # floor counts as covered above this camera coverage
+    inspect_tolerance: float = 1.0  # m: a true object this close to the inspected slot is the one read
+    association: str = "gated"
+
+    @property
+    def decision_steps(self) -> int:
+        return int(round(self.planner.dt / self.sim.control_dt))
+
+    @property
+    def num_decisions(self) -> int:
+        return int(round(self.duration / self.planner.dt))
+
+    def validate(self) -> "EpisodeConfig":
+        """Raises ``ValueError`` naming the field when a setting is inconsistent."""
+        self.sim.validate()
+        self.planner.validate()
+        if not self.duration > 0:
+            raise ValueError(f"EpisodeConfig.duration must be > 0 seconds, got {self.duration}")
+        ratio = self.planner.dt / self.sim.control_dt
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ValueError(f"EpisodeConfig.planner.dt ({self.planner.dt}) must be a multiple of "
+                             f"sim.control_dt ({self.sim.control_dt})")
+        if self.num_slots < 1:
+            raise ValueError(f"EpisodeConfig.num_slots must be >= 1, got {self.num_slots}")
+        if self.frontier_reach_cells <= self.clearance_cells:
+            raise ValueError("EpisodeConfig.frontier_reach_cells must exceed clearance_cells")
+        if self.association not in bel.ASSOCIATIONS:
+            raise ValueError(f"EpisodeConfig.association must be one of {bel.ASSOCIATIONS}")
+        return self
+
+
+# ---------------------------------------------------------------------------------------------
+# The shared graph.
+
+NODES = ("coverage", "search_fe", "search_door", "search_stairs", "inspect_fe", "inspect_door", "climb_stairs")
+_SEARCH_NODE = {FIRE_EXTINGUISHER: "search_fe", DOOR: "search_door", STAIRS: "search_stairs"}
+_SEMANTIC_NODE = {FIRE_EXTINGUISHER: "inspect_fe", DOOR: "inspect_door", STAIRS: "climb_stairs"}
+
+
+def _gated(cond, flag):
+    def wrapped(ctx, target):
+        res = cond(ctx, target)
+        return res._replace(fire=res.fire & getattr(ctx.extra.flags, flag))
+    return wrapped
+
+
+def _confirmed_excluded(cond, label):
+    """``enters_search_set`` restricted to slots whose class is not yet confirmed (p, s of B^l)."""
+    def wrapped(ctx, target):
+        o = ctx.objects
+        th = ctx.thresholds
+        confirmed = (o.class_probs[:, label] > th.behavior_prob) & (jax.vmap(bel.max_std)(o.cov) < th.behavior_std)
+        res = cond(ctx._replace(objects=o.replace(active=o.active & ~confirmed)), target)
+        return res
+    return wrapped
+
+
+def _when_covered(cond):
+    def wrapped(ctx, target):
+        res = cond(ctx, target)
+        return res._replace(fire=res.fire & ctx.floor_covered)
+    return wrapped
+
+
+def _stairs_confirmed(ctx, target):
+    """A stair slot whose class and position are certain (B^STAIRS less the distance condition)."""
+    del target
+    o = ctx.objects
+    th = ctx.thresholds
+    ok = (o.active & (o.status == 0) & (o.floor == ctx.floor) & (o.class_probs[:, STAIRS] > th.behavior_prob)
+          & (jax.vmap(bel.max_std)(o.cov) < th.behavior_std))
+    dist = jax.vmap(lambda m, c: bel.expected_distance(m, c, ctx.robot_pose))(o.mean, o.cov)
+    best = jnp.argmin(jnp.where(ok, dist, jnp.inf)).astype(jnp.int32)
+    return gr.EdgeResult(fire=jnp.any(ok), target=jnp.where(jnp.any(ok), best, gr.NO_TARGET))
+
+
+def _goal_unreachable(ctx, target):
+    """Search gives up (``REJECTED``) when no path through the known and unknown space leads to the
+    target's stand-off: the object cannot be observed from anywhere the robot can go."""
+    return gr.EdgeResult(fire=~ctx.extra.goal_reachable, target=jnp.int32(gr.NO_TARGET))
+
+
+def build_graph(params: beh.BehaviorParams = beh.BehaviorParams()) -> gr.Graph:
+    """The graph shared by all methods (edges gated by ``MethodFlags``; first firing edge wins)."""
+    behaviors = (beh.coverage(params), beh.active_search(FIRE_EXTINGUISHER, params), beh.active_search(DOOR, params),
+                 beh.active_search(STAIRS, params), beh.inspection(FIRE_EXTINGUISHER, params),
+                 beh.inspection(DOOR, params), beh.stair_climbing(params))
+    edges = []
+    for label in (FIRE_EXTINGUISHER, DOOR):
+        edges.append(gr.Edge("coverage", _SEMANTIC_NODE[label], _gated(gr.enters_behavior_set(label), "inspect")))
+    # Stairs: climb once the floor is covered and the staircase is certain (the behaviour walks there).
+    edges.append(gr.Edge("coverage", "climb_stairs", _gated(_when_covered(_stairs_confirmed), "inspect")))
+    for label in (FIRE_EXTINGUISHER, DOOR):
+        edges.append(gr.Edge("coverage", _SEMANTIC_NODE[label],
+                             _gated(gr.enters_search_set_for_inspection(label), "unconfirmed")))
+    edges.append(gr.Edge("coverage", "climb_stairs",
+                         _gated(gr.enters_search_set_for_inspection(STAIRS, require_floor_covered=True), "unconfirmed")))
+    for label in (FIRE_EXTINGUISHER, DOOR):
+        edges.append(gr.Edge("coverage", _SEARCH_NODE[label],
+                             _gated(_confirmed_excluded(gr.enters_search_set(label), label), "search")))
+    edges.append(gr.Edge("coverage", "search_stairs",
+                         _gated(_when_covered(_confirmed_excluded(gr.enters_search_set(STAIRS), STAIRS)), "search")))
+    for label in (FIRE_EXTINGUISHER, DOOR, STAIRS):
+        node = _SEARCH_NODE[label]
+        edges.append(gr.Edge(node, "coverage", gr.target_lost))
+        edges.append(gr.Edge(node, _SEMANTIC_NODE[label],
+                             gr.target_in_behavior_set(label, require_floor_covered=label == STAIRS)))
+        edges.append(gr.Edge(node, "coverage", gr.target_in_reject_set(label), effect=gr.mark_rejected))
+        edges.append(gr.Edge(node, "coverage", _goal_unreachable, effect=gr.mark_rejected))
+    for label in (FIRE_EXTINGUISHER, DOOR, STAIRS):
+        node = _SEMANTIC_NODE[label]
+        edges.append(gr.Edge(node, "coverage", gr.target_lost))
+        edges.append(gr.Edge(node, "coverage", gr.behavior_done, effect=gr.mark_inspected))
+    return gr.Graph(behaviors=behaviors, edges=tuple(edges))
+
+
+# ---------------------------------------------------------------------------------------------
+# Episode state and metrics.
+
+
+class Metrics(NamedTuple):
+    inspected: chex.Array  # [O] bool true object inspected
+    inspect_time: chex.Array  # [O] s when it was inspected (inf if not)
+    false_inspections: chex.Array  # [] int32
+    closest: chex.Array  # [O] closest planar distance reached so far on the object's floor (m)
+    path_length: chex.Array  # [] m travelled
+    failed: chex.Array  # [] bool
+
+
+class EpisodeState(NamedTuple):
+    sim: sim.SimState
+    belief: bel.Belief
+    maps: mapping.MapState  # leading axis F: one map per floor
+    node: chex.Array  # [] int32
+    target: chex.Array  # [] int32
+    at_goal_time: chex.Array  # [] s at the inspection stand-off
+    goal_reachable: chex.Array  # [] bool the last decision's goal had a path from the robot
+    floor_at_start: chex.Array  # [] int32
+    metrics: Metrics
+    key: chex.PRNGKey
+
+
+class Trace(NamedTuple):
+    """Recorded once per decision."""
+
+    time: chex.Array  # [D] s
+    pose: chex.Array  # [D, 4] true pose
+    node: chex.Array  # [D] int32
+    target: chex.Array  # [D] int32
+    inspected: chex.Array  # [D] int32 objects inspected so far
+    closest_sum: chex.Array  # [D] m sum of capped closest distances
+    path_length: chex.Array  # [D] m
+    false_inspections: chex.Array  # [D] int32
+    failed: chex.Array  # [D] bool
+
+
+def interest_mask(world) -> chex.Array:
+    """Objects that count: real slots of class extinguisher, door or stairs. ``[O]``."""
+    return world.obj_mask & (world.obj_class != OTHER)
+
+
+def _floor(pose, floor_height):
+    return jnp.floor(pose[2] / floor_height + 1e-3).astype(jnp.int32)
+
+
+def _floor_map(maps: mapping.MapState, f) -> mapping.MapState:
+    return jax.tree.map(lambda x: x[f], maps)
+
+
+def _set_floor_map(maps: mapping.MapState, f, m: mapping.MapState) -> mapping.MapState:
+    return jax.tree.map(lambda a, b: a.at[f].set(b), maps, m)
+
+
+def _oracle_belief(world, b: bel.Belief, num_slots: int) -> bel.Belief:
+    """Every true object of interest as a certain slot (first ``num_slots``)."""
+    o = b.objects
+    n = o.mean.shape[0]
+    k = min(n, world.obj_pos.shape[0])
+    keep = interest_mask(world)[:k]
+    onehot = jax.nn.one_hot(world.obj_class[:k], NUM_CLASSES) * (1 - 1e-4) + 1e-4 / NUM_CLASSES
+    o = o.replace(
+        mean=o.mean.at[:k].set(jnp.where(keep[:, None], world.obj_pos[:k], o.mean[:k])),
+        cov=o.cov.at[:k].set(jnp.where(keep[:, None, None], 1e-3 * jnp.eye(3), o.cov[:k])),
+        yaw=o.yaw.at[:k].set(jnp.where(keep, world.obj_yaw[:k], o.yaw[:k])),
+        yaw_var=o.yaw_var.at[:k].set(jnp.where(keep, 1e-4, o.yaw_var[:k])),
+        class_probs=o.class_probs.at[:k].set(jnp.where(keep[:, None], onehot, o.class_probs[:k])),
+        active=o.active.at[:k].set(keep), source_id=o.source_id.at[:k].set(jnp.where(keep, jnp.arange(k), -1)),
+        floor=o.floor.at[:k].set(jnp.where(keep, world.obj_floor[:k], 0)))
+    return b.replace(objects=o)
+
+
+def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig) -> EpisodeState:
+    """The episode's initial state. Consumes ``key``."""
+    k_sim, k_ep = jax.random.split(key)
+    s = sim.reset(world, k_sim, config=config.sim)
+    b0 = bel.init_belief(config.num_slots, s.odom_pose)
+    b = jax.tree.map(lambda a, c: jnp.where(flags.oracle, a, c), _oracle_belief(world, b0, config.num_slots), b0)
+    f, h, w = world.occupancy.shape
+    blank = mapping.MapState(log_odds=jnp.zeros((f, h, w)), coverage=jnp.zeros((f, h, w), bool),
+                             resolution=jnp.broadcast_to(world.resolution, (f,)),
+                             origin=jnp.broadcast_to(world.origin, (f, 2)))
+    truth = jnp.where(world.occupancy == 1, mapping.L_MAX, mapping.L_MIN)
+    maps = blank.replace(log_odds=jnp.where(flags.oracle, truth, blank.log_odds))
+    o = world.obj_pos.shape[0]
+    metrics = Metrics(inspected=jnp.zeros(o, bool), inspect_time=jnp.full(o, jnp.inf),
+                      false_inspections=jnp.zeros((), jnp.int32), closest=jnp.full(o, CLOSEST_CAP),
+                      path_length=jnp.zeros(()), failed=jnp.zeros((), bool))
+    return EpisodeState(sim=s, belief=b, maps=maps, node=jnp.int32(0), target=jnp.int32(gr.NO_TARGET),
+                        at_goal_time=jnp.zeros(()), goal_reachable=jnp.ones((), bool), floor_at_start=jnp.int32(0),
+                        metrics=metrics, key=k_ep)
+
+
+def _truth_check(world, metrics: Metrics, objects: bel.ObjectBelief, slot, label, floor, fire, time, tol, near=True):
+    """Inspection of ``slot`` (believed class ``label``): read the nearest true object there, or count a false one.
+
+    ``near`` ``[O]`` (or True) restricts the objects the robot can physically read from where it is.
+    """
+    t = jnp.maximum(slot, 0)
+    d = jnp.linalg.norm(world.obj_pos[:, :2] - objects.mean[t, :2], axis=-1)
+    ok = world.obj_mask & (world.obj_class == label) & (world.obj_floor == floor) & (d <= tol) & near
+    best = jnp.argmin(jnp.where(ok, d, jnp.inf))
+    hit = fire & jnp.any(ok)
+    new = hit & ~metrics.inspected[best]
+    inspected = metrics.inspected.at[best].set(metrics.inspected[best] | hit)
+    inspect_time = metrics.inspect_time.at[best].set(jnp.where(new, time, metrics.inspect_time[best]))
+    false = metrics.false_inspections + (fire & ~jnp.any(ok)).astype(jnp.int32)
+    return metrics._replace(inspected=inspected, inspect_time=inspect_time, false_inspections=false)
+
+
+def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None = None,
+                thresholds: TransitionThresholds | None = None, config: EpisodeConfig = EpisodeConfig()):
+    """Runs one episode (Algorithm 1) and returns ``(final EpisodeState, Trace)``. Consumes ``key``.
+
+    Args:
+      world: a ``World`` (one element of a vmapped batch).
+      key: PRNG key of the episode (simulator noise, planner primitives and samples).
+      flags: ``method_flags(name)`` (traced, so methods share one compilation).
+      params: the sensor model, used by the simulated detector and by the robot's belief alike.
+      thresholds: the belief-set thresholds (default Table I).
+      config: static episode settings.
+    """
+    params = SensorParams.default() if params is None else params
+    thresholds = TransitionThresholds.default() if thresholds is None else thresholds
+    graph = build_graph(config.behavior)
+    cfg = config
+    fh = world.floor_height
+    interest = interest_mask(world)
+    cams = params
+    lidar_samples = int(np.ceil(cfg.sim.lidar_range / (0.25 / 2))) + 1  # fine enough for >= 0.25 m cells
+    cov_samples = int(np.ceil(cfg.coverage_range / (0.25 / 2))) + 1
+    idx = {name: i for i, name in enumerate(NODES)}
+    semantic_label = jnp.array([-1, -1, -1, -1, FIRE_EXTINGUISHER, DOOR, -1])
+
+    def decision(state: EpisodeState, _):
+        key, k_plan, k_pol = jax.random.split(state.key, 3)
+        pose = state.belief.robot.mean
+        floor = jnp.clip(_floor(pose, fh), 0, world.occupancy.shape[0] - 1)
+        fmap = _floor_map(state.maps, floor)
+        grid = mapping.occupancy_grid(fmap)
+        passable = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells)
+        # The robot's own cell stays passable: it may stand in the inflated margin of a wall.
+        cell = jax.numpy.clip(bel_cell(grid, pose), 0, jnp.array(passable.shape) - 1)
+        passable = passable.at[cell[0], cell[1]].set(True)
+        frontier = mapping.frontier_cells(grid)
+        f_goal, has_frontier = nav.frontier_goal(grid, pose, passable, frontier, max_iters=cfg.nav_iters,
+                                                 reach_cells=cfg.frontier_reach_cells)
+        covered = (mapping.coverage_fraction(fmap) >= cfg.covered_fraction) | ~has_frontier
+        # Branch and bound on the current target (used only by the search behaviours).
+        t = jnp.maximum(state.target, 0)
+        o = state.belief.objects
+        node_label = jnp.array([-1, FIRE_EXTINGUISHER, DOOR, STAIRS, -1, -1, -1])[state.node]
+        del node_label
+        res = bnb.search(o.mean[t], o.cov[t], o.class_probs[t], pose, grid, params, cfg.planner, k_plan)
+        k_prim, _ = jax.random.split(k_plan)
+        prims = bnb.motion_primitives(k_prim, cfg.planner)
+        search_velocity = prims[jnp.clip(res.indices[0], 0, prims.shape[0] - 1)]
+        prior_j = (cfg.planner.w_pose * entropy.gaussian_entropy(o.cov[t])
+                   + cfg.planner.w_class * entropy.categorical_entropy(o.class_probs[t]))
+        search_gain = jnp.where(res.feasible, prior_j - res.value, 0.0)
+
+        nav_passable = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells,
+                                       unknown_is_free=True).at[cell[0], cell[1]].set(True)
+        data = beh.DecisionData(grid=grid, passable=nav_passable, frontier_goal=f_goal, has_frontier=has_frontier,
+                                search_velocity=search_velocity, search_feasible=res.feasible,
+                                search_gain=search_gain, goal_reachable=state.goal_reachable,
+                                at_goal_time=state.at_goal_time, floor_at_start=state.floor_at_start,
+                                climbing=state.sim.climbing)
+        ctx = gr.Context(objects=o, robot_pose=pose, floor=floor, floor_covered=covered,
+                         behavior_done=jnp.zeros((), bool), thresholds=thresholds, extra=_Extra(data, flags))
+        done_now = gr.done(graph, state.node, state.target, ctx)
+        ctx = ctx._replace(behavior_done=done_now)
+        node, target, objects = gr.transition(graph, state.node, state.target, ctx)
+
+        # Inspection outcomes (truth), then the coverage baseline's "inspected on the way".
+        label_old = semantic_label[state.node]
+        finished = (label_old >= 0) & done_now & (node == idx["coverage"])
+        # The reading is of a real object only if the robot actually stands near it.
+        near = jnp.linalg.norm(world.obj_pos[:, :2] - sim.true_pose(state.sim)[:2], axis=-1) <= (
+            max(cfg.behavior.standoff_fe, cfg.behavior.standoff_door) + 1.0)
+        metrics = _truth_check(world, state.metrics, o, state.target, label_old, floor, finished, state.sim.time,
+                               cfg.inspect_tolerance, near=near)
+        for label in (FIRE_EXTINGUISHER, DOOR, STAIRS):
+            sets = bel.belief_sets(objects, pose, label, thresholds)
+            passing = sets.behavior & (objects.status == 0) & (objects.floor == floor) & flags.on_the_way
+
+            def check(m, i, passing=passing, label=label):
+                return _truth_check(world, m, objects, i, label, floor, passing[i], state.sim.time,
+                                    cfg.inspect_tolerance), None
+
+            metrics, _ = jax.lax.scan(check, metrics, jnp.arange(objects.mean.shape[0]))
+            objects = objects.replace(status=jnp.where(passing, INSPECTED, objects.status))
+
+        changed = node != state.node
+        at_goal_time = jnp.where(changed, 0.0, state.at_goal_time)
+        floor_at_start = jnp.where(changed, floor, state.floor_at_start)
+        belief = state.belief.replace(objects=objects)
+
+        data = data._replace(at_goal_time=at_goal_time, floor_at_start=floor_at_start)
+        ctx = ctx._replace(objects=objects, extra=_Extra(data, flags))
+        plan = gr.policy(graph, node, target, ctx, k_pol)
+        field = nav.distance_field(nav_passable, plan.goal, max_iters=cfg.nav_iters)
+        goal_reachable = (plan.mode != beh.NAVIGATE) | jnp.isfinite(field[cell[0], cell[1]])
+        # Inspection: the hold timer runs while the robot stands at its stand-off facing the object.
+        standing = jnp.zeros((), bool)
+        for label, name in ((FIRE_EXTINGUISHER, "inspect_fe"), (DOOR, "inspect_door")):
+            standoff = cfg.behavior.standoff_fe if label == FIRE_EXTINGUISHER else cfg.behavior.standoff_door
+            standing = standing | ((node == idx[name]) & beh.at_standoff(ctx._replace(objects=objects), target,
+                                                                         standoff, cfg.behavior))
+        at_goal_time = jnp.where(standing, at_goal_time + cfg.planner.dt, at_goal_time)
+
+        def inner(carry, i):
+            s, b, maps, m = carry
+            p = b.robot.mean
+            follow = nav.follow(field, nav_passable, grid, p, lookahead_cells=cfg.lookahead_cells,
+                                max_forward=cfg.sim.max_forward_speed, max_lateral=cfg.sim.max_lateral_speed,
+                                max_yaw_rate=cfg.sim.max_yaw_rate,
+                                goal_yaw=jnp.where(jnp.isnan(plan.goal_yaw), 0.0, plan.goal_yaw),
+                                dt=cfg.sim.control_dt)
+            velocity = jnp.where(plan.mode == beh.NAVIGATE, follow,
+                                 jnp.where(plan.mode == beh.VELOCITY, plan.velocity, 0.0))
+            control = sim.Control(velocity=velocity, climb=(plan.mode == beh.CLIMB) & (i == 0),
+                                  stair=jnp.int32(-1))
+            true_before = sim.true_pose(s)
+            s, sensor = sim.step(world, s, control, params=params, config=cfg.sim)
+            b = b.replace(robot=bel.RobotBelief(mean=sensor.odom_pose, cov=sensor.odom_cov))
+            dets = sensor.detections
+            dets = dets.replace(mask=dets.mask & ~(flags.oracle & (dets.object_id < 0)))
+            f_now = jnp.clip(_floor(sensor.odom_pose, fh), 0, world.occupancy.shape[0] - 1)
+            fm = _floor_map(maps, f_now)
+            b = bel.update(b, dets, params, mapping.occupancy_grid(fm), association=cfg.association,
+                           floor_height=fh)
+            scan = mapping.LidarScan(pose=sensor.odom_pose, angles=sensor.lidar_angles, ranges=sensor.lidar_ranges,
+                                     hit=sensor.lidar_hit)
+            fm_new = mapping.update_occupancy(fm, scan, max_range=cfg.sim.lidar_range, num_samples=lidar_samples)
+            fm_new = mapping.update_coverage(fm_new, sensor.odom_pose, cams, coverage_range=cfg.coverage_range,
+                                             num_rays_per_camera=cfg.coverage_rays, num_samples=cov_samples)
+            keep = sensor.sensed
+            fm_new = jax.tree.map(lambda a, c: jnp.where(keep, a, c), fm_new, fm)
+            maps = _set_floor_map(maps, f_now, fm_new)
+            true_after = sensor.true_pose
+            step_len = jnp.where(sensor.climbing, 0.0, jnp.linalg.norm(true_after[:2] - true_before[:2]))
+            f_true = _floor(true_after, fh)
+            dist = jnp.linalg.norm(world.obj_pos[:, :2] - true_after[:2], axis=-1)
+            dist = jnp.where((world.obj_floor == f_true) & interest, dist, jnp.inf)
+            m = m._replace(path_length=m.path_length + step_len, closest=jnp.minimum(m.closest, dist),
+                           failed=m.failed | sensor.failed)
+            return (s, b, maps, m), None
+
+        (s, b, maps, metrics), _ = jax.lax.scan(inner, (state.sim, belief, state.maps, metrics),
+                                                jnp.arange(cfg.decision_steps))
+        # Staircases climbed count as inspected (the simulator knows which one).
+        climbed = (s.climbs > 0) & ~metrics.inspected
+        metrics = metrics._replace(inspected=metrics.inspected | (s.climbs > 0),
+                                   inspect_time=jnp.where(climbed, s.time, metrics.inspect_time))
+        new = EpisodeState(sim=s, belief=b, maps=maps, node=node, target=target, at_goal_time=at_goal_time,
+                           goal_reachable=goal_reachable, floor_at_start=floor_at_start, metrics=metrics, key=key)
+        rec = Trace(time=s.time, pose=sim.true_pose(s), node=node, target=target,
+                    inspected=jnp.sum(metrics.inspected & interest).astype(jnp.int32),
+                    closest_sum=jnp.sum(jnp.where(interest, jnp.minimum(metrics.closest, CLOSEST_CAP), 0.0)),
+                    path_length=metrics.path_length, false_inspections=metrics.false_inspections,
+                    failed=metrics.failed)
+        return new, rec
+
+    state = init_episode(world, key, flags, cfg)
+    return jax.lax.scan(decision, state, None, length=cfg.num_decisions)
+
+
+class _Extra(NamedTuple):
+    """``Context.extra`` of this episode: the behaviours' data plus the method flags for the edges."""
+
+    data: beh.DecisionData
+    flags: MethodFlags
+
+    def __getattr__(self, name):  # behaviours read DecisionData fields directly
+        return getattr(self.data, name)
+
+
+def bel_cell(grid, pose):
+    from sb2g_jax.grid import world_to_cell
+    return world_to_cell(grid, pose[:2])
+
+
+__all__ = ["METHODS", "MethodFlags", "method_flags", "EpisodeConfig", "NODES", "build_graph", "Metrics",
+           "EpisodeState", "Trace", "interest_mask", "init_episode", "run_episode", "CLOSEST_CAP"]

@@ -1,0 +1,167 @@
+"""The SB2G graph: transitions fire exactly when their belief sets are entered, never on time;
+a phantom makes search give up; users add behaviours and classes without library changes; an
+episode runs under jit(vmap(...)).
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sb2g_jax import behaviors as beh
+from sb2g_jax import belief as bel
+from sb2g_jax import episode as ep
+from sb2g_jax import graph as gr
+from sb2g_jax import world
+from sb2g_jax.config import DOOR, FIRE_EXTINGUISHER, INSPECTED, OTHER, REJECTED, SensorParams, TransitionThresholds
+from sb2g_jax.grid import empty_grid
+
+GRAPH = ep.build_graph()
+IDX = {n: i for i, n in enumerate(ep.NODES)}
+TH = TransitionThresholds.default()
+H, W = 16, 16
+
+
+def _data(**kw):
+    grid = empty_grid(H, W, resolution=0.5, origin=(-4.0, -4.0))
+    base = dict(grid=grid, passable=jnp.ones((H, W), bool), frontier_goal=jnp.zeros((H, W), bool),
+                has_frontier=jnp.ones((), bool), search_velocity=jnp.zeros(3), search_feasible=jnp.ones((), bool),
+                search_gain=jnp.ones(()), goal_reachable=jnp.ones((), bool), at_goal_time=jnp.zeros(()),
+                floor_at_start=jnp.int32(0), climbing=jnp.zeros((), bool))
+    base.update(kw)
+    return beh.DecisionData(**base)
+
+
+def _objects(p_fe, std=0.2, mean=(1.0, 0.0, 0.5)):
+    o = bel.init_objects(4)
+    probs = jnp.array([p_fe, 0.0, 0.0, 1.0 - p_fe])
+    return o.replace(active=o.active.at[0].set(True), mean=o.mean.at[0].set(jnp.array(mean)),
+                     cov=o.cov.at[0].set(std ** 2 * jnp.eye(3)), class_probs=o.class_probs.at[0].set(probs))
+
+
+def _ctx(objects, flags="sb2g", covered=False, done=False, data=None):
+    return gr.Context(objects=objects, robot_pose=jnp.zeros(4), floor=jnp.int32(0),
+                      floor_covered=jnp.asarray(covered), behavior_done=jnp.asarray(done), thresholds=TH,
+                      extra=ep._Extra(_data() if data is None else data, ep.method_flags(flags)))
+
+
+TRANSITION = jax.jit(lambda node, target, ctx: gr.transition(GRAPH, node, target, ctx))
+
+
+def test_coverage_to_search_fires_exactly_on_entering_the_search_set():
+    # p(FE) just below / above 0.7 with the robot 3 m away (not in B^l: E[d] >= 2.5 m).
+    far = (3.0, 0.0, 0.5)
+    below = TRANSITION(jnp.int32(0), jnp.int32(-1), _ctx(_objects(0.69, mean=far)))
+    above = TRANSITION(jnp.int32(0), jnp.int32(-1), _ctx(_objects(0.71, mean=far)))
+    assert int(below[0]) == IDX["coverage"]
+    assert int(above[0]) == IDX["search_fe"] and int(above[1]) == 0
+    # Too uncertain in position (s >= 5 m): not in B^search.
+    vague = TRANSITION(jnp.int32(0), jnp.int32(-1), _ctx(_objects(0.8, std=5.1, mean=far)))
+    assert int(vague[0]) == IDX["coverage"]
+
+
+def test_search_to_inspection_and_reject_fire_exactly_on_their_sets():
+    node, t = jnp.int32(IDX["search_fe"]), jnp.int32(0)
+    near = (1.0, 0.0, 0.5)
+    inside = TRANSITION(node, t, _ctx(_objects(0.91, mean=near)))
+    assert int(inside[0]) == IDX["inspect_fe"] and int(inside[1]) == 0
+    for p in (0.89, 0.5, 0.31):
+        stay = TRANSITION(node, t, _ctx(_objects(p, mean=near)))
+        assert int(stay[0]) == IDX["search_fe"], p
+    reject = TRANSITION(node, t, _ctx(_objects(0.29, mean=near)))
+    assert int(reject[0]) == IDX["coverage"] and int(reject[2].status[0]) == REJECTED
+
+
+def test_no_transition_depends_on_elapsed_time():
+    # The context carries no clock: the same belief gives the same transition however often it is asked.
+    assert "time" not in gr.Context._fields
+    ctx = _ctx(_objects(0.5, mean=(1.0, 0.0, 0.5)))
+    out = [TRANSITION(jnp.int32(IDX["search_fe"]), jnp.int32(0), ctx) for _ in range(3)]
+    assert all(int(o[0]) == IDX["search_fe"] for o in out)
+
+
+def test_inspection_done_returns_to_coverage_and_marks_inspected():
+    ctx = _ctx(_objects(0.95), done=True)
+    node, target, objs = TRANSITION(jnp.int32(IDX["inspect_fe"]), jnp.int32(0), ctx)
+    assert int(node) == IDX["coverage"] and int(objs.status[0]) == INSPECTED
+
+
+def test_phantom_makes_search_give_up():
+    """A distractor seen once as an extinguisher, then missed while in view: search ends REJECTED."""
+    params = SensorParams.default()
+    pose = jnp.array([0.0, 0.0, 0.0, 0.0])
+    objs = _objects(0.75, mean=(2.0, 0.0, 0.5))
+
+    @jax.jit
+    def run(objs):
+        def body(carry, _):
+            o, node, target = carry
+            probs = bel.miss_update(o.mean[0], o.class_probs[0], pose, params)
+            o = o.replace(class_probs=o.class_probs.at[0].set(probs))
+            ctx = _ctx(o)._replace(robot_pose=pose)
+            node, target, o = gr.transition(GRAPH, node, target, ctx)
+            return (o, node, target), node
+        return jax.lax.scan(body, (objs, jnp.int32(IDX["search_fe"]), jnp.int32(0)), None, length=20)
+
+    (o, node, _), nodes = run(objs)
+    assert int(node) == IDX["coverage"] and int(o.status[0]) == REJECTED
+    assert np.asarray(o.class_probs[0, OTHER]) > 0.7
+    assert (np.asarray(nodes) == IDX["search_fe"]).any()  # it searched before giving up
+
+
+def test_user_behavior_and_class_join_without_library_changes():
+    """A fifth class ("valve") with its own inspection behaviour, wired from the public records."""
+    valve = 4
+    params = SensorParams.default()
+    conf = np.full((5, 5), 0.02)
+    np.fill_diagonal(conf, 0.92)
+    five = lambda a, v: jnp.concatenate([jnp.asarray(a), jnp.asarray([v])])  # noqa: E731
+    params = params.replace(p0=five(params.p0, 0.9), m0=five(params.m0, 2.0), v0=five(params.v0, 4.0),
+                            gamma=five(params.gamma, 1.0), score_p=five(params.score_p, 0.9),
+                            score_m=five(params.score_m, 2.0), score_v=five(params.score_v, 4.0),
+                            confusion=jnp.asarray(conf, jnp.float32)).validate()
+
+    def idle(ctx, target, key):
+        return jnp.zeros(3)
+
+    def read_valve(ctx, target, key):
+        return jnp.array([0.0, 0.0, 0.5])  # a distinct control: turn to look at the valve
+
+    g = gr.Graph(
+        behaviors=(gr.Behavior("coverage", idle, lambda c, t: jnp.zeros((), bool)),
+                   gr.Behavior("inspect_valve", read_valve, lambda c, t: c.behavior_done)),
+        edges=(gr.Edge("coverage", "inspect_valve", gr.enters_behavior_set(valve)),
+               gr.Edge("inspect_valve", "coverage", gr.behavior_done, effect=gr.mark_inspected)))
+    o = bel.init_objects(3, num_classes=5)
+    # A valve seen twice at close range with the valve label: its slot enters B^valve.
+    pose = jnp.zeros(4)
+    mean, cov, probs = o.mean[0] + jnp.array([1.0, 0.0, 0.5]), 0.5 * jnp.eye(3), o.class_probs[0]
+    for _ in range(3):
+        mean, cov, probs = bel.detection_update(mean, cov, probs, pose, jnp.array([1.0, 0.1, 0.5]), valve, 0.9, params)
+    o = o.replace(active=o.active.at[0].set(True), mean=o.mean.at[0].set(mean), cov=o.cov.at[0].set(cov),
+                  class_probs=o.class_probs.at[0].set(probs))
+    ctx = gr.Context(objects=o, robot_pose=pose, floor=jnp.int32(0), floor_covered=jnp.ones((), bool),
+                     behavior_done=jnp.zeros((), bool), thresholds=TH)
+    step = jax.jit(lambda n, t, c: gr.transition(g, n, t, c))
+    node, target, _ = step(jnp.int32(0), jnp.int32(-1), ctx)
+    assert int(node) == 1 and int(target) == 0
+    control = jax.jit(lambda n, t, c: gr.policy(g, n, t, c, jax.random.PRNGKey(0)))(node, target, ctx)
+    np.testing.assert_allclose(control, [0.0, 0.0, 0.5])
+    node, _, objs = step(node, target, ctx._replace(behavior_done=jnp.ones((), bool)))
+    assert int(node) == 0 and int(objs.status[0]) == INSPECTED
+    _ = (DOOR, FIRE_EXTINGUISHER, dataclasses)
+
+
+def test_episode_runs_under_jit_vmap_for_every_method():
+    """Two short episodes per call; the four methods share one compilation (traced flags)."""
+    cfg = ep.EpisodeConfig(duration=3.0)
+    worlds = world.stack_worlds([world.office(jax.random.PRNGKey(i)) for i in range(2)])
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    run = jax.jit(jax.vmap(lambda w, k, f: ep.run_episode(w, k, f, config=cfg), in_axes=(0, 0, None)))
+    for method in ep.METHODS:
+        final, trace = run(worlds, keys, ep.method_flags(method))
+        assert trace.node.shape == (2, cfg.num_decisions)
+        assert np.isfinite(np.asarray(trace.pose)).all()
+        assert (np.asarray(trace.path_length)[:, -1] >= 0).all()
+    assert run._cache_size() == 1
