@@ -29,7 +29,7 @@ from sb2g_jax import SensorParams, bnb, entropy
 from sb2g_jax.config import PlannerConfig
 from sb2g_jax.grid import OccupancyGrid
 
-from tests import reference as ref
+import reference as ref  # tests/ is on sys.path (rootdir conftest)
 
 _VALUE_RTOL = 2e-5
 _RECOMPUTE_ATOL = 1e-6

@@ -29,7 +29,7 @@ import pytest
 from sb2g_jax import SensorParams, entropy
 from sb2g_jax.grid import OccupancyGrid
 
-from tests import reference as ref
+import reference as ref  # tests/ is on sys.path (rootdir conftest)
 
 _EXACT_RTOL = 2e-4
 _EXACT_ATOL = 2e-4

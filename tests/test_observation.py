@@ -32,7 +32,7 @@ from sb2g_jax import SensorParams
 from sb2g_jax import observation as obs
 from sb2g_jax.grid import OccupancyGrid, line_of_sight, segment_free
 
-from tests import reference as ref
+import reference as ref  # tests/ is on sys.path (rootdir conftest)
 
 _RTOL = 1e-5
 _ATOL = 1e-5

@@ -34,7 +34,7 @@ from sb2g_jax import SensorParams
 from sb2g_jax import belief
 from sb2g_jax.grid import OccupancyGrid
 
-from tests import reference as ref
+import reference as ref  # tests/ is on sys.path (rootdir conftest)
 
 _RTOL = 1e-5
 _ATOL = 1e-6
