@@ -36,8 +36,9 @@ pose) one ``mjx.ray`` towards it checks the line of sight (clear when nothing is
 ``distance - los_margin``); a detection is drawn from the observation model
 (``observation.sample_detection``); plus clutter: ``max_clutter`` slots, each a false positive
 with probability ``clutter_rate / max_clutter`` (so ``clutter_rate`` is the expected number of
-clutter detections per frame), placed uniformly in a random camera's cone and range, labelled by
-the confusion row of ``OTHER`` and scored by the ``OTHER`` score model. Detections are reported
+clutter detections per frame), placed in a random camera's cone on the visible free space (a
+uniform fraction of the free distance along a random bearing, capped at ``max_range``), labelled
+by the confusion row of ``OTHER`` and scored by the ``OTHER`` score model. Detections are reported
 in the world frame *through the odometry estimate* (what a robot's detector would report), in
 the ``belief.Detections`` format with ``object_id`` the world's object index (``-1`` clutter).
 
@@ -440,15 +441,23 @@ def _detect_objects(key, m, d, world, pose, floor, params, config: SimConfig):
     return jax.vmap(one)(keys, world.obj_pos, world.obj_yaw, world.obj_class, on_floor)
 
 
-def _clutter(key, pose, floor_base, params: SensorParams, clutter_rate, config: SimConfig):
-    """``max_clutter`` false-positive slots, each real with probability ``clutter_rate / max_clutter``."""
+def _clutter(key, m, d, pose, floor_base, params: SensorParams, clutter_rate, config: SimConfig):
+    """``max_clutter`` false-positive slots, each real with probability ``clutter_rate / max_clutter``.
+
+    A false positive appears on something the camera sees: at a uniform fraction of the free
+    distance along a random bearing in a random camera's cone (one ray, capped at ``max_range``).
+    """
     k = config.max_clutter
     k_on, k_cam, k_bear, k_dist, k_z, k_lab, k_score, k_yaw = jax.random.split(key, 8)
     on = jax.random.uniform(k_on, (k,)) < (clutter_rate / k)
     cam = jax.random.randint(k_cam, (k,), 0, params.cam_yaw.shape[-1])
     bearing = params.cam_yaw[cam] + jax.random.uniform(k_bear, (k,), minval=-1.0, maxval=1.0) * params.cam_half_fov[cam]
-    dist = jax.random.uniform(k_dist, (k,), minval=0.5, maxval=1.0) * params.max_range
     ang = pose[3] + bearing
+    origin = jnp.stack([pose[0], pose[1], floor_base + config.camera_height])
+    vecs = jnp.stack([jnp.cos(ang), jnp.sin(ang), jnp.zeros_like(ang)], -1)
+    free, _ = jax.vmap(lambda v: mjx.ray(m, d, origin, v))(vecs)
+    reach = jnp.where(free >= 0, jnp.minimum(free, params.max_range), params.max_range)
+    dist = jnp.maximum(jax.random.uniform(k_dist, (k,)) * reach, jnp.minimum(0.5, reach))
     z = floor_base + jax.random.uniform(k_z, (k,), minval=0.2, maxval=2.0)
     pos = jnp.stack([pose[0] + dist * jnp.cos(ang), pose[1] + dist * jnp.sin(ang), z], -1)
     label = jax.random.categorical(k_lab, jnp.log(params.confusion[OTHER]), shape=(k,)).astype(jnp.int32)
@@ -528,7 +537,8 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
     with jax.named_scope("sim_sense"):
         angles, ranges, hit = _lidar(m_ray, d_ray, pose1, floor_base, config)
         det = _detect_objects(k_det, m_ray, d_ray, world, pose1, floor, params, config)
-        c_on, c_pos, c_yaw, c_label, c_score = _clutter(k_clut, pose1, floor_base, params, clutter_rate, config)
+        c_on, c_pos, c_yaw, c_label, c_score = _clutter(k_clut, m_ray, d_ray, pose1, floor_base, params, clutter_rate,
+                                                         config)
         pos = jnp.concatenate([det.pos, c_pos])
         yaw = jnp.concatenate([det.yaw, c_yaw])
         pos, yaw = jax.vmap(lambda p, y: _to_odom_frame(pose1, odom_pose, p, y))(pos, yaw)
