@@ -79,7 +79,7 @@ class EpisodeConfig:
 
     duration: float = 700.0  # s (DESIGN section 8)
     num_slots: int = 32  # object slots of the belief
-    sim: sim.SimConfig = sim.SimConfig(sense_every=2)  # sensing at 5 Hz
+    sim: sim.SimConfig = sim.SimConfig(sense_every=2, lidar_beams=128)  # sensing at 5 Hz
     planner: PlannerConfig = PlannerConfig(horizon=4, num_primitives=12, num_samples=16, node_budget=256,
                                            expansion_batch=32, frontier_capacity=2048, beam_width=4)
     behavior: beh.BehaviorParams = beh.BehaviorParams()
@@ -88,6 +88,7 @@ class EpisodeConfig:
     nav_iters: int = 48  # distance-field sweeps per decision
     lookahead_cells: int = 4
     frontier_reach_cells: int = 4
+    frontier_min_dist: float = 2.0  # m: frontier cells closer to the robot are ignored by coverage
     coverage_range: float = 4.0  # m: cameras "cover" free cells this close
     coverage_rays: int = 9  # rays per camera for coverage
     covered_fraction: float = 0.8  # floor counts as covered above this camera coverage
@@ -350,10 +351,17 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
         fmap = _floor_map(state.maps, floor)
         grid = mapping.occupancy_grid(fmap)
         passable = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells)
+        cell0 = bel_cell(grid, pose)
         # The robot's own cell stays passable: it may stand in the inflated margin of a wall.
         cell = jax.numpy.clip(bel_cell(grid, pose), 0, jnp.array(passable.shape) - 1)
         passable = passable.at[cell[0], cell[1]].set(True)
         frontier = mapping.frontier_cells(grid)
+        # Frontier cells right around the robot are gaps between LIDAR beams or its own blind
+        # spot, not unexplored space worth driving to: coverage targets frontiers farther out.
+        h, w = frontier.shape
+        rr, cc = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
+        near_robot = ((rr - cell0[0]) ** 2 + (cc - cell0[1]) ** 2) * grid.resolution ** 2 <= cfg.frontier_min_dist ** 2
+        frontier = frontier & ~near_robot
         f_goal, has_frontier = nav.frontier_goal(grid, pose, passable, frontier, max_iters=cfg.nav_iters,
                                                  reach_cells=cfg.frontier_reach_cells)
         covered = (mapping.coverage_fraction(fmap) >= cfg.covered_fraction) | ~has_frontier
