@@ -45,6 +45,7 @@ from sb2g_jax import belief as bel
 from sb2g_jax import bnb, entropy, mapping, sim
 from sb2g_jax import graph as gr
 from sb2g_jax import navigation as nav
+from sb2g_jax.grid import world_to_cell
 from sb2g_jax.config import (DOOR, FIRE_EXTINGUISHER, INSPECTED, NUM_CLASSES, OTHER, STAIRS, PlannerConfig,
                              SensorParams, TransitionThresholds)
 
@@ -351,9 +352,9 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
         fmap = _floor_map(state.maps, floor)
         grid = mapping.occupancy_grid(fmap)
         passable = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells)
-        cell0 = bel_cell(grid, pose)
+        cell0 = world_to_cell(grid, pose[:2])
         # The robot's own cell stays passable: it may stand in the inflated margin of a wall.
-        cell = jax.numpy.clip(bel_cell(grid, pose), 0, jnp.array(passable.shape) - 1)
+        cell = jnp.clip(cell0, 0, jnp.array(passable.shape) - 1)
         passable = passable.at[cell[0], cell[1]].set(True)
         frontier = mapping.frontier_cells(grid)
         # Frontier cells right around the robot are gaps between LIDAR beams or its own blind
@@ -368,8 +369,6 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
         # Branch and bound on the current target (used only by the search behaviours).
         t = jnp.maximum(state.target, 0)
         o = state.belief.objects
-        node_label = jnp.array([-1, FIRE_EXTINGUISHER, DOOR, STAIRS, -1, -1, -1])[state.node]
-        del node_label
         res = bnb.search(o.mean[t], o.cov[t], o.class_probs[t], pose, grid, params, cfg.planner, k_plan)
         k_prim, _ = jax.random.split(k_plan)
         prims = bnb.motion_primitives(k_prim, cfg.planner)
@@ -493,11 +492,6 @@ class _Extra(NamedTuple):
 
     def __getattr__(self, name):  # behaviours read DecisionData fields directly
         return getattr(self.data, name)
-
-
-def bel_cell(grid, pose):
-    from sb2g_jax.grid import world_to_cell
-    return world_to_cell(grid, pose[:2])
 
 
 __all__ = ["METHODS", "MethodFlags", "method_flags", "EpisodeConfig", "NODES", "build_graph", "Metrics",
