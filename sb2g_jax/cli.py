@@ -1,7 +1,8 @@
 """The ``sb2g`` command.
 
-Subcommands: ``demo`` (the built-in default), ``collect`` (detection logs from the simulator),
-``calibrate`` (fit the observation model to a log). Wrong flags or inputs print one clear line
+Subcommands: ``demo`` (the built-in default), ``study`` (a batched, resumable Monte Carlo
+study), ``maps`` (built-in worlds; validates a user's map), ``collect`` (detection logs from the
+simulator), ``calibrate`` (fit the observation model to a log). Wrong flags or inputs print one clear line
 and exit with status 2, touching no existing result.
 """
 
@@ -91,6 +92,82 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+_STUDY_KEYS = ("methods", "episodes", "duration", "world", "seed", "batch_size")
+
+
+def _study_spec(args: argparse.Namespace):
+    """The StudySpec from flags, over an optional TOML file (flags win); clear one-line errors."""
+    import tomllib
+
+    from sb2g_jax import study
+
+    values = {}
+    if args.config:
+        path = pathlib.Path(args.config)
+        if not path.is_file():
+            raise _UsageError(f"--config: no such file: {path}")
+        try:
+            values = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as err:
+            raise _UsageError(f"--config {path}: not valid TOML: {err}") from err
+        unknown = sorted(set(values) - set(_STUDY_KEYS))
+        if unknown:
+            raise _UsageError(f"--config {path}: unknown keys {unknown}; allowed: {list(_STUDY_KEYS)}")
+    for key in _STUDY_KEYS:
+        flag = getattr(args, key)
+        if flag is not None:
+            values[key] = flag
+    methods = values.get("methods", ",".join(study.ep.METHODS))
+    methods = tuple(m.strip() for m in methods.split(",")) if isinstance(methods, str) else tuple(methods)
+    worlds = values.get("world", "office")
+    worlds = tuple(w.strip() for w in worlds.split(",")) if isinstance(worlds, str) else tuple(worlds)
+    episodes = int(values.get("episodes", 20))
+    try:
+        spec = study.StudySpec(methods=methods, worlds=worlds, episodes=episodes,
+                               duration=float(values.get("duration", 700.0)), seed=int(values.get("seed", 0)),
+                               batch_size=int(values.get("batch_size", min(episodes, 20))))
+        return spec.validate()
+    except (ValueError, TypeError) as err:
+        raise _UsageError(str(err)) from err
+
+
+def _cmd_study(args: argparse.Namespace) -> int:
+    from sb2g_jax import study
+
+    spec = _study_spec(args)
+    out = pathlib.Path(args.out)
+    study.maybe_initialize_distributed()
+    try:
+        summary = study.run_study(spec, out)
+    except ValueError as err:  # e.g. a different study already in the output folder
+        text = str(err)
+        if "different study" in text:
+            text = (f"{out} holds a different study (its spec.json differs from these flags); "
+                    "use another --out or the same flags to resume")
+        raise _UsageError(text) from err
+    for method, row in summary.items():
+        print(f"  {method}: inspected {row['inspected_mean']:.2f} (+-{row['inspected_ci95'] or 0:.2f}) "
+              f"over {row['episodes']} episodes")
+    print(f"results in {out}/summary.json, episodes.csv, timeseries.npz")
+    return 0
+
+
+def _cmd_maps(args: argparse.Namespace) -> int:
+    import jax
+
+    from sb2g_jax import world
+
+    if args.map is None:
+        print("built-in worlds:")
+        for name in world.builtin_worlds():
+            print(f"  {name}")
+        return 0
+    w = _load_world(args.map, 0)
+    del jax
+    print(world.world_summary(w))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sb2g", description="SB2G: semantic belief behavior graph inspection in JAX")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -98,6 +175,22 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="run the built-in default demo and print what happens")
     demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     demo.set_defaults(func=_cmd_demo)
+
+    st = sub.add_parser("study", help="run a batched, checkpointed Monte Carlo study (resumes from --out)")
+    st.add_argument("--methods", default=None, help="comma list of sb2g,coverage,coverage_inspect,oracle (default all)")
+    st.add_argument("--episodes", type=int, default=None, help="episodes per method (default 20)")
+    st.add_argument("--duration", type=float, default=None, help="seconds per episode (default 700)")
+    st.add_argument("--world", default=None, help="'office' or ROS map YAML paths, comma separated (default office)")
+    st.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
+    st.add_argument("--batch-size", dest="batch_size", type=int, default=None,
+                    help="episodes per vmapped batch (default min(episodes, 20))")
+    st.add_argument("--config", default=None, help="TOML file with any of the keys above (flags win)")
+    st.add_argument("--out", required=True, help="output folder; rerunning the same command resumes")
+    st.set_defaults(func=_cmd_study)
+
+    mp = sub.add_parser("maps", help="list the built-in worlds, or validate a ROS map YAML and summarise it")
+    mp.add_argument("map", nargs="?", default=None, help="a ROS map_server YAML to validate")
+    mp.set_defaults(func=_cmd_maps)
 
     col = sub.add_parser("collect", help="write a detection log from the simulator (for sb2g calibrate)")
     col.add_argument("--sensor", default=None, help="SensorParams JSON (default: the built-in defaults)")
