@@ -59,7 +59,6 @@ import chex
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 from mujoco import mjx
 
 from sb2g_jax import observation as obs

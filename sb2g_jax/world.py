@@ -1250,7 +1250,7 @@ def pad_world(world: World, *, height: int, width: int, max_objects: int, max_wa
     """
     f0, h0, w0 = world.occupancy.shape
     nf = f0 if num_floors is None else int(num_floors)
-    o0, nb0 = world.max_objects, world.max_wall_boxes
+    o0 = world.max_objects
     if height < h0 or width < w0 or nf < f0 or max_objects < o0:
         raise ValueError(f"pad_world: cannot shrink a world of shape {(f0, h0, w0)} with {o0} slots to "
                          f"{(nf, height, width)} with {max_objects} slots")
@@ -1260,7 +1260,7 @@ def pad_world(world: World, *, height: int, width: int, max_objects: int, max_wa
     origin = np.asarray(world.origin, dtype=np.float64)
     boxes_in = np.asarray(world.wall_boxes)
     mask_in = np.asarray(world.wall_mask)
-    new_boxes, new_mask = [], []
+    new_boxes = []
     for f in range(nf):
         if f < f0:
             b = list(boxes_in[f][mask_in[f]])

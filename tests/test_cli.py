@@ -1,7 +1,6 @@
 """The sb2g command: bad flags and configs exit 2 with one clear line and touch no results."""
 
 import json
-import pathlib
 
 import pytest
 
@@ -62,7 +61,6 @@ def test_help_on_every_subcommand(capsys):
             cli.main([sub, "--help"])
         assert exc.value.code == 0
         assert "usage: sb2g" in capsys.readouterr().out
-    _ = pathlib
 
 
 def test_study_into_a_folder_holding_another_study_exits_2(tmp_path, capsys):

@@ -3,8 +3,6 @@ a phantom makes search give up; users add behaviours and classes without library
 episode runs under jit(vmap(...)).
 """
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,7 +12,7 @@ from sb2g_jax import belief as bel
 from sb2g_jax import episode as ep
 from sb2g_jax import graph as gr
 from sb2g_jax import world
-from sb2g_jax.config import DOOR, FIRE_EXTINGUISHER, INSPECTED, OTHER, REJECTED, SensorParams, TransitionThresholds
+from sb2g_jax.config import INSPECTED, OTHER, REJECTED, SensorParams, TransitionThresholds
 from sb2g_jax.grid import empty_grid
 
 GRAPH = ep.build_graph()
@@ -150,7 +148,6 @@ def test_user_behavior_and_class_join_without_library_changes():
     np.testing.assert_allclose(control, [0.0, 0.0, 0.5])
     node, _, objs = step(node, target, ctx._replace(behavior_done=jnp.ones((), bool)))
     assert int(node) == 0 and int(objs.status[0]) == INSPECTED
-    _ = (DOOR, FIRE_EXTINGUISHER, dataclasses)
 
 
 def test_episode_runs_under_jit_vmap_for_every_method():
