@@ -98,14 +98,18 @@ def _standoff(ctx: Context, target, standoff_m, params: BehaviorParams):
 
 
 def at_standoff(ctx: Context, target, standoff_m, params: BehaviorParams) -> chex.Array:
-    """Whether the robot stands in its stand-off goal cell region, facing the object."""
+    """Whether the robot stands in (or next to) its stand-off goal cell, facing the object's believed position."""
     data: DecisionData = ctx.extra
     goal, yaw = _standoff(ctx, target, standoff_m, params)
     cell = world_to_cell(data.grid, ctx.robot_pose[:2])
     h, w = goal.shape
     r, c = jnp.clip(cell[0], 0, h - 1), jnp.clip(cell[1], 0, w - 1)
     near = jax.lax.reduce_window(goal.astype(jnp.int32), 0, jax.lax.max, (3, 3), (1, 1), "SAME")[r, c] > 0
-    facing = jnp.abs(wrap_angle(ctx.robot_pose[3] - yaw)) <= params.yaw_tol
+    # Facing the object itself (its bearing from where the robot stands, not the goal cell's yaw).
+    t = jnp.maximum(target, 0)
+    bearing = jnp.arctan2(ctx.objects.mean[t, 1] - ctx.robot_pose[1], ctx.objects.mean[t, 0] - ctx.robot_pose[0])
+    del yaw
+    facing = jnp.abs(wrap_angle(ctx.robot_pose[3] - bearing)) <= params.yaw_tol
     return near & facing & jnp.any(goal)
 
 

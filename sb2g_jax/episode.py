@@ -17,7 +17,8 @@ traced ``MethodFlags`` record switches edges on or off, so the four methods comp
 * ``coverage_inspect``: coverage + semantic behaviours without active search: a slot entering
   ``B^search-l`` is inspected unconfirmed.
 * ``oracle``: knows the objects (its belief starts with every true object of interest, exact and
-  certain) and the floor plan, ignores clutter; otherwise as ``coverage_inspect``. An upper bound.
+  certain), the floor plan and where it is (perfect odometry, so that what it knows stays in its
+  frame), ignores clutter; otherwise as ``coverage_inspect``. An upper bound.
 
 Stairs are a task choice as well as a belief condition: the robot searches for and climbs a
 staircase only once its floor is covered (camera coverage of known free space >= 0.8, or no
@@ -33,6 +34,7 @@ reached so far (each capped at 5 m), path length, false inspections, failures.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import chex
@@ -45,7 +47,7 @@ from sb2g_jax import belief as bel
 from sb2g_jax import bnb, entropy, mapping, sim
 from sb2g_jax import graph as gr
 from sb2g_jax import navigation as nav
-from sb2g_jax.grid import world_to_cell
+from sb2g_jax.grid import FREE, OCCUPIED, world_to_cell
 from sb2g_jax.config import (DOOR, FIRE_EXTINGUISHER, INSPECTED, NUM_CLASSES, OTHER, STAIRS, PlannerConfig,
                              SensorParams, TransitionThresholds)
 
@@ -80,12 +82,16 @@ class EpisodeConfig:
 
     duration: float = 700.0  # s (DESIGN section 8)
     num_slots: int = 32  # object slots of the belief
-    sim: sim.SimConfig = sim.SimConfig(sense_every=2, lidar_beams=128)  # sensing at 5 Hz
+    # Sensing at 5 Hz. Odometry: the yaw drift of a legged robot's visual-inertial odometry (about
+    # 1 degree over an episode); SimConfig's default (10x more) is a wheel-odometry worst case.
+    sim: sim.SimConfig = sim.SimConfig(sense_every=2, lidar_beams=128, odom_floor_noise=2e-4)
     planner: PlannerConfig = PlannerConfig(horizon=4, num_primitives=12, num_samples=16, node_budget=256,
                                            expansion_batch=32, frontier_capacity=2048, beam_width=4)
     behavior: beh.BehaviorParams = beh.BehaviorParams()
-    clearance: float = 0.4  # m, robot radius for the traversable map
-    clearance_cells: int = 2  # static dilation half-width (cells); exact for clearance <= 2 cells
+    clearance: float = 0.3  # m: planned paths keep cell centres this far from mapped walls (see decide)
+    clearance_cells: int = 1  # static dilation half-width (cells); exact for clearance <= 1.5 cells
+    escape_cells: int = 2  # free cells this close to the robot stay passable (it may stand in a margin)
+    frontier_min_cells: int = 4  # frontier cells a 5x5 window needs to count (mapping.informative_frontier)
     nav_iters: int = 48  # distance-field sweeps per decision
     lookahead_cells: int = 4
     frontier_reach_cells: int = 4
@@ -182,11 +188,12 @@ def build_graph(params: beh.BehaviorParams = beh.BehaviorParams()) -> gr.Graph:
     edges = []
     for label in (FIRE_EXTINGUISHER, DOOR):
         edges.append(gr.Edge("coverage", _SEMANTIC_NODE[label], _gated(gr.enters_behavior_set(label), "inspect")))
-    # Stairs: climb once the floor is covered and the staircase is certain (the behaviour walks there).
-    edges.append(gr.Edge("coverage", "climb_stairs", _gated(_when_covered(_stairs_confirmed), "inspect")))
     for label in (FIRE_EXTINGUISHER, DOOR):
         edges.append(gr.Edge("coverage", _SEMANTIC_NODE[label],
                              _gated(gr.enters_search_set_for_inspection(label), "unconfirmed")))
+    # Stairs last: climb once the floor is covered and the staircase is certain (the behaviour walks
+    # there); the edges above come first, so every object of this floor is dealt with before leaving it.
+    edges.append(gr.Edge("coverage", "climb_stairs", _gated(_when_covered(_stairs_confirmed), "inspect")))
     edges.append(gr.Edge("coverage", "climb_stairs",
                          _gated(gr.enters_search_set_for_inspection(STAIRS, require_floor_covered=True), "unconfirmed")))
     for label in (FIRE_EXTINGUISHER, DOOR):
@@ -215,6 +222,7 @@ def build_graph(params: beh.BehaviorParams = beh.BehaviorParams()) -> gr.Graph:
 class Metrics(NamedTuple):
     inspected: chex.Array  # [O] bool true object inspected
     inspect_time: chex.Array  # [O] s when it was inspected (inf if not)
+    inspect_path: chex.Array  # [O] m travelled when it was inspected (inf if not)
     false_inspections: chex.Array  # [] int32
     closest: chex.Array  # [O] closest planar distance reached so far on the object's floor (m)
     path_length: chex.Array  # [] m travelled
@@ -241,6 +249,9 @@ class Trace(NamedTuple):
     pose: chex.Array  # [D, 4] true pose
     node: chex.Array  # [D] int32
     target: chex.Array  # [D] int32
+    mode: chex.Array  # [D] int32 the plan's mode (behaviors.IDLE / NAVIGATE / VELOCITY / CLIMB)
+    goal: chex.Array  # [D, 2] centroid of the navigation goal cells (nan when the plan does not navigate)
+    odom_pose: chex.Array  # [D, 4] the robot's own pose estimate
     inspected: chex.Array  # [D] int32 objects inspected so far
     closest_sum: chex.Array  # [D] m sum of capped closest distances
     path_length: chex.Array  # [D] m
@@ -296,7 +307,7 @@ def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig) -> Episo
     truth = jnp.where(world.occupancy == 1, mapping.L_MAX, mapping.L_MIN)
     maps = blank.replace(log_odds=jnp.where(flags.oracle, truth, blank.log_odds))
     o = world.obj_pos.shape[0]
-    metrics = Metrics(inspected=jnp.zeros(o, bool), inspect_time=jnp.full(o, jnp.inf),
+    metrics = Metrics(inspected=jnp.zeros(o, bool), inspect_time=jnp.full(o, jnp.inf), inspect_path=jnp.full(o, jnp.inf),
                       false_inspections=jnp.zeros((), jnp.int32), closest=jnp.full(o, CLOSEST_CAP),
                       path_length=jnp.zeros(()), failed=jnp.zeros((), bool))
     return EpisodeState(sim=s, belief=b, maps=maps, node=jnp.int32(0), target=jnp.int32(gr.NO_TARGET),
@@ -317,8 +328,10 @@ def _truth_check(world, metrics: Metrics, objects: bel.ObjectBelief, slot, label
     new = hit & ~metrics.inspected[best]
     inspected = metrics.inspected.at[best].set(metrics.inspected[best] | hit)
     inspect_time = metrics.inspect_time.at[best].set(jnp.where(new, time, metrics.inspect_time[best]))
+    inspect_path = metrics.inspect_path.at[best].set(jnp.where(new, metrics.path_length, metrics.inspect_path[best]))
     false = metrics.false_inspections + (fire & ~jnp.any(ok)).astype(jnp.int32)
-    return metrics._replace(inspected=inspected, inspect_time=inspect_time, false_inspections=false)
+    return metrics._replace(inspected=inspected, inspect_time=inspect_time, inspect_path=inspect_path,
+                            false_inspections=false)
 
 
 def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None = None,
@@ -332,6 +345,21 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
       params: the sensor model, used by the simulated detector and by the robot's belief alike.
       thresholds: the belief-set thresholds (default Table I).
       config: static episode settings.
+
+    Equivalent to ``init_episode`` followed by ``config.num_decisions`` calls of ``decide`` (a
+    ``lax.scan``); call those two directly to run an episode in chunks (e.g. to report progress).
+    """
+    state = init_episode(world, key, flags, config)
+    step = functools.partial(decide, world, flags=flags, params=params, thresholds=thresholds, config=config)
+    return jax.lax.scan(lambda s, _: step(s), state, None, length=config.num_decisions)
+
+
+def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorParams | None = None,
+           thresholds: TransitionThresholds | None = None, config: EpisodeConfig = EpisodeConfig()):
+    """One decision period of Algorithm 1: transition, plan, then ``config.decision_steps`` simulator steps.
+
+    Returns ``(next EpisodeState, Trace record of this decision)`` (the record's fields without the
+    leading ``[D]`` axis). Arguments as in ``run_episode``.
     """
     params = SensorParams.default() if params is None else params
     thresholds = TransitionThresholds.default() if thresholds is None else thresholds
@@ -345,143 +373,155 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
     idx = {name: i for i, name in enumerate(NODES)}
     semantic_label = jnp.array([-1, -1, -1, -1, FIRE_EXTINGUISHER, DOOR, -1])
 
-    def decision(state: EpisodeState, _):
-        key, k_plan, k_pol = jax.random.split(state.key, 3)
-        pose = state.belief.robot.mean
-        floor = jnp.clip(_floor(pose, fh), 0, world.occupancy.shape[0] - 1)
-        fmap = _floor_map(state.maps, floor)
-        grid = mapping.occupancy_grid(fmap)
-        passable = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells)
-        cell0 = world_to_cell(grid, pose[:2])
-        # The robot's own cell stays passable: it may stand in the inflated margin of a wall.
-        cell = jnp.clip(cell0, 0, jnp.array(passable.shape) - 1)
-        passable = passable.at[cell[0], cell[1]].set(True)
-        frontier = mapping.frontier_cells(grid)
-        # Frontier cells right around the robot are gaps between LIDAR beams or its own blind
-        # spot, not unexplored space worth driving to: coverage targets frontiers farther out.
-        h, w = frontier.shape
-        rr, cc = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
-        near_robot = ((rr - cell0[0]) ** 2 + (cc - cell0[1]) ** 2) * grid.resolution ** 2 <= cfg.frontier_min_dist ** 2
-        frontier = frontier & ~near_robot
-        f_goal, has_frontier = nav.frontier_goal(grid, pose, passable, frontier, max_iters=cfg.nav_iters,
-                                                 reach_cells=cfg.frontier_reach_cells)
-        covered = (mapping.coverage_fraction(fmap) >= cfg.covered_fraction) | ~has_frontier
-        # Branch and bound on the current target (used only by the search behaviours).
-        t = jnp.maximum(state.target, 0)
-        o = state.belief.objects
-        res = bnb.search(o.mean[t], o.cov[t], o.class_probs[t], pose, grid, params, cfg.planner, k_plan)
-        k_prim, _ = jax.random.split(k_plan)
-        prims = bnb.motion_primitives(k_prim, cfg.planner)
-        search_velocity = prims[jnp.clip(res.indices[0], 0, prims.shape[0] - 1)]
-        prior_j = (cfg.planner.w_pose * entropy.gaussian_entropy(o.cov[t])
-                   + cfg.planner.w_class * entropy.categorical_entropy(o.class_probs[t]))
-        search_gain = jnp.where(res.feasible, prior_j - res.value, 0.0)
+    key, k_plan, k_pol = jax.random.split(state.key, 3)
+    pose = state.belief.robot.mean
+    floor = jnp.clip(_floor(pose, fh), 0, world.occupancy.shape[0] - 1)
+    fmap = _floor_map(state.maps, floor)
+    grid = mapping.occupancy_grid(fmap)
+    cell0 = world_to_cell(grid, pose[:2])
+    cell = jnp.clip(cell0, 0, jnp.array(grid.data.shape) - 1)
+    h, w = grid.data.shape
+    rr, cc = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
+    # The robot may stand in the inflated margin of a wall (contacts let it closer than the
+    # planner's clearance): free cells right around it stay passable so that it can leave.
+    escape = (jnp.maximum(jnp.abs(rr - cell[0]), jnp.abs(cc - cell[1])) <= cfg.escape_cells) & (
+        grid.data != OCCUPIED)
+    escape = escape.at[cell[0], cell[1]].set(True)
+    passable = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells) | (
+        escape & (grid.data == FREE))
+    passable = passable.at[cell[0], cell[1]].set(True)
+    frontier = mapping.informative_frontier(grid, min_cells=cfg.frontier_min_cells)
+    # Frontier cells right around the robot are gaps between LIDAR beams or its own blind
+    # spot, not unexplored space worth driving to: coverage targets frontiers farther out.
+    near_robot = ((rr - cell0[0]) ** 2 + (cc - cell0[1]) ** 2) * grid.resolution ** 2 <= cfg.frontier_min_dist ** 2
+    frontier = frontier & ~near_robot
+    f_goal, has_frontier = nav.frontier_goal(grid, pose, passable, frontier, max_iters=cfg.nav_iters,
+                                             reach_cells=cfg.frontier_reach_cells)
+    covered = (mapping.coverage_fraction(fmap) >= cfg.covered_fraction) | ~has_frontier
+    # Branch and bound on the current target (used only by the search behaviours).
+    t = jnp.maximum(state.target, 0)
+    o = state.belief.objects
+    res = bnb.search(o.mean[t], o.cov[t], o.class_probs[t], pose, grid, params, cfg.planner, k_plan)
+    k_prim, _ = jax.random.split(k_plan)
+    prims = bnb.motion_primitives(k_prim, cfg.planner)
+    search_velocity = prims[jnp.clip(res.indices[0], 0, prims.shape[0] - 1)]
+    prior_j = (cfg.planner.w_pose * entropy.gaussian_entropy(o.cov[t])
+               + cfg.planner.w_class * entropy.categorical_entropy(o.class_probs[t]))
+    search_gain = jnp.where(res.feasible, prior_j - res.value, 0.0)
 
-        nav_passable = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells,
-                                       unknown_is_free=True).at[cell[0], cell[1]].set(True)
-        data = beh.DecisionData(grid=grid, passable=nav_passable, frontier_goal=f_goal, has_frontier=has_frontier,
-                                search_velocity=search_velocity, search_feasible=res.feasible,
-                                search_gain=search_gain, goal_reachable=state.goal_reachable,
-                                at_goal_time=state.at_goal_time, floor_at_start=state.floor_at_start,
-                                climbing=state.sim.climbing)
-        ctx = gr.Context(objects=o, robot_pose=pose, floor=floor, floor_covered=covered,
-                         behavior_done=jnp.zeros((), bool), thresholds=thresholds, extra=_Extra(data, flags))
-        done_now = gr.done(graph, state.node, state.target, ctx)
-        ctx = ctx._replace(behavior_done=done_now)
-        node, target, objects = gr.transition(graph, state.node, state.target, ctx)
+    nav_strict = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells,
+                                 unknown_is_free=True).at[cell[0], cell[1]].set(True)
+    # Paths may start through the escape cells; goals (stand-offs) are chosen on the strict map,
+    # where the robot's body fits.
+    nav_passable = nav_strict | escape
+    data = beh.DecisionData(grid=grid, passable=nav_strict, frontier_goal=f_goal, has_frontier=has_frontier,
+                            search_velocity=search_velocity, search_feasible=res.feasible,
+                            search_gain=search_gain, goal_reachable=state.goal_reachable,
+                            at_goal_time=state.at_goal_time, floor_at_start=state.floor_at_start,
+                            climbing=state.sim.climbing)
+    ctx = gr.Context(objects=o, robot_pose=pose, floor=floor, floor_covered=covered,
+                     behavior_done=jnp.zeros((), bool), thresholds=thresholds, extra=_Extra(data, flags))
+    done_now = gr.done(graph, state.node, state.target, ctx)
+    ctx = ctx._replace(behavior_done=done_now)
+    node, target, objects = gr.transition(graph, state.node, state.target, ctx)
 
-        # Inspection outcomes (truth), then the coverage baseline's "inspected on the way".
-        label_old = semantic_label[state.node]
-        finished = (label_old >= 0) & done_now & (node == idx["coverage"])
-        # The reading is of a real object only if the robot actually stands near it.
-        near = jnp.linalg.norm(world.obj_pos[:, :2] - sim.true_pose(state.sim)[:2], axis=-1) <= (
-            max(cfg.behavior.standoff_fe, cfg.behavior.standoff_door) + 1.0)
-        metrics = _truth_check(world, state.metrics, o, state.target, label_old, floor, finished, state.sim.time,
-                               cfg.inspect_tolerance, near=near)
-        for label in (FIRE_EXTINGUISHER, DOOR, STAIRS):
-            sets = bel.belief_sets(objects, pose, label, thresholds)
-            passing = sets.behavior & (objects.status == 0) & (objects.floor == floor) & flags.on_the_way
+    # Inspection outcomes (truth), then the coverage baseline's "inspected on the way".
+    label_old = semantic_label[state.node]
+    finished = (label_old >= 0) & done_now & (node == idx["coverage"])
+    # The reading is of a real object only if the robot actually stands near it.
+    near = jnp.linalg.norm(world.obj_pos[:, :2] - sim.true_pose(state.sim)[:2], axis=-1) <= (
+        max(cfg.behavior.standoff_fe, cfg.behavior.standoff_door) + 1.0)
+    metrics = _truth_check(world, state.metrics, o, state.target, label_old, floor, finished, state.sim.time,
+                           cfg.inspect_tolerance, near=near)
+    for label in (FIRE_EXTINGUISHER, DOOR, STAIRS):
+        sets = bel.belief_sets(objects, pose, label, thresholds)
+        passing = sets.behavior & (objects.status == 0) & (objects.floor == floor) & flags.on_the_way
 
-            def check(m, i, passing=passing, label=label):
-                return _truth_check(world, m, objects, i, label, floor, passing[i], state.sim.time,
-                                    cfg.inspect_tolerance), None
+        def check(m, i, passing=passing, label=label):
+            return _truth_check(world, m, objects, i, label, floor, passing[i], state.sim.time,
+                                cfg.inspect_tolerance), None
 
-            metrics, _ = jax.lax.scan(check, metrics, jnp.arange(objects.mean.shape[0]))
-            objects = objects.replace(status=jnp.where(passing, INSPECTED, objects.status))
+        metrics, _ = jax.lax.scan(check, metrics, jnp.arange(objects.mean.shape[0]))
+        objects = objects.replace(status=jnp.where(passing, INSPECTED, objects.status))
 
-        changed = node != state.node
-        at_goal_time = jnp.where(changed, 0.0, state.at_goal_time)
-        floor_at_start = jnp.where(changed, floor, state.floor_at_start)
-        belief = state.belief.replace(objects=objects)
+    changed = node != state.node
+    at_goal_time = jnp.where(changed, 0.0, state.at_goal_time)
+    floor_at_start = jnp.where(changed, floor, state.floor_at_start)
+    belief = state.belief.replace(objects=objects)
 
-        data = data._replace(at_goal_time=at_goal_time, floor_at_start=floor_at_start)
-        ctx = ctx._replace(objects=objects, extra=_Extra(data, flags))
-        plan = gr.policy(graph, node, target, ctx, k_pol)
-        field = nav.distance_field(nav_passable, plan.goal, max_iters=cfg.nav_iters)
-        goal_reachable = (plan.mode != beh.NAVIGATE) | jnp.isfinite(field[cell[0], cell[1]])
-        # Inspection: the hold timer runs while the robot stands at its stand-off facing the object.
-        standing = jnp.zeros((), bool)
-        for label, name in ((FIRE_EXTINGUISHER, "inspect_fe"), (DOOR, "inspect_door")):
-            standoff = cfg.behavior.standoff_fe if label == FIRE_EXTINGUISHER else cfg.behavior.standoff_door
-            standing = standing | ((node == idx[name]) & beh.at_standoff(ctx._replace(objects=objects), target,
-                                                                         standoff, cfg.behavior))
-        at_goal_time = jnp.where(standing, at_goal_time + cfg.planner.dt, at_goal_time)
+    data = data._replace(at_goal_time=at_goal_time, floor_at_start=floor_at_start)
+    ctx = ctx._replace(objects=objects, extra=_Extra(data, flags))
+    plan = gr.policy(graph, node, target, ctx, k_pol)
+    field = nav.distance_field(nav_passable, plan.goal, max_iters=cfg.nav_iters)
+    goal_reachable = (plan.mode != beh.NAVIGATE) | jnp.isfinite(field[cell[0], cell[1]])
+    # Inspection: the hold timer runs while the robot stands at its stand-off facing the object.
+    standing = jnp.zeros((), bool)
+    for label, name in ((FIRE_EXTINGUISHER, "inspect_fe"), (DOOR, "inspect_door")):
+        standoff = cfg.behavior.standoff_fe if label == FIRE_EXTINGUISHER else cfg.behavior.standoff_door
+        standing = standing | ((node == idx[name]) & beh.at_standoff(ctx._replace(objects=objects), target,
+                                                                     standoff, cfg.behavior))
+    at_goal_time = jnp.where(standing, at_goal_time + cfg.planner.dt, at_goal_time)
 
-        def inner(carry, i):
-            s, b, maps, m = carry
-            p = b.robot.mean
-            follow = nav.follow(field, nav_passable, grid, p, lookahead_cells=cfg.lookahead_cells,
-                                max_forward=cfg.sim.max_forward_speed, max_lateral=cfg.sim.max_lateral_speed,
-                                max_yaw_rate=cfg.sim.max_yaw_rate,
-                                goal_yaw=jnp.where(jnp.isnan(plan.goal_yaw), 0.0, plan.goal_yaw),
-                                dt=cfg.sim.control_dt)
-            velocity = jnp.where(plan.mode == beh.NAVIGATE, follow,
-                                 jnp.where(plan.mode == beh.VELOCITY, plan.velocity, 0.0))
-            control = sim.Control(velocity=velocity, climb=(plan.mode == beh.CLIMB) & (i == 0),
-                                  stair=jnp.int32(-1))
-            true_before = sim.true_pose(s)
-            s, sensor = sim.step(world, s, control, params=params, config=cfg.sim)
-            b = b.replace(robot=bel.RobotBelief(mean=sensor.odom_pose, cov=sensor.odom_cov))
-            dets = sensor.detections
-            dets = dets.replace(mask=dets.mask & ~(flags.oracle & (dets.object_id < 0)))
-            f_now = jnp.clip(_floor(sensor.odom_pose, fh), 0, world.occupancy.shape[0] - 1)
-            fm = _floor_map(maps, f_now)
-            b = bel.update(b, dets, params, mapping.occupancy_grid(fm), association=cfg.association,
+    def inner(carry, i):
+        s, b, maps, m = carry
+        p = b.robot.mean
+        follow = nav.follow(field, nav_passable, grid, p, lookahead_cells=cfg.lookahead_cells,
+                            max_forward=cfg.sim.max_forward_speed, max_lateral=cfg.sim.max_lateral_speed,
+                            max_yaw_rate=cfg.sim.max_yaw_rate,
+                            goal_yaw=jnp.where(jnp.isnan(plan.goal_yaw), 0.0, plan.goal_yaw),
+                            dt=cfg.sim.control_dt)
+        velocity = jnp.where(plan.mode == beh.NAVIGATE, follow,
+                             jnp.where(plan.mode == beh.VELOCITY, plan.velocity, 0.0))
+        control = sim.Control(velocity=velocity, climb=(plan.mode == beh.CLIMB) & (i == 0),
+                              stair=jnp.int32(-1))
+        true_before = sim.true_pose(s)
+        s, sensor = sim.step(world, s, control, params=params, config=cfg.sim,
+                         odom_noise_scale=jnp.where(flags.oracle, 0.0, 1.0))
+        b = b.replace(robot=bel.RobotBelief(mean=sensor.odom_pose, cov=sensor.odom_cov))
+        dets = sensor.detections
+        dets = dets.replace(mask=dets.mask & ~(flags.oracle & (dets.object_id < 0)))
+        f_now = jnp.clip(_floor(sensor.odom_pose, fh), 0, world.occupancy.shape[0] - 1)
+        fm = _floor_map(maps, f_now)
+        b_new = bel.update(b, dets, params, mapping.occupancy_grid(fm), association=cfg.association,
                            floor_height=fh)
-            scan = mapping.LidarScan(pose=sensor.odom_pose, angles=sensor.lidar_angles, ranges=sensor.lidar_ranges,
-                                     hit=sensor.lidar_hit)
-            fm_new = mapping.update_occupancy(fm, scan, max_range=cfg.sim.lidar_range, num_samples=lidar_samples)
-            fm_new = mapping.update_coverage(fm_new, sensor.odom_pose, cams, coverage_range=cfg.coverage_range,
-                                             num_rays_per_camera=cfg.coverage_rays, num_samples=cov_samples)
-            keep = sensor.sensed
-            fm_new = jax.tree.map(lambda a, c: jnp.where(keep, a, c), fm_new, fm)
-            maps = _set_floor_map(maps, f_now, fm_new)
-            true_after = sensor.true_pose
-            step_len = jnp.where(sensor.climbing, 0.0, jnp.linalg.norm(true_after[:2] - true_before[:2]))
-            f_true = _floor(true_after, fh)
-            dist = jnp.linalg.norm(world.obj_pos[:, :2] - true_after[:2], axis=-1)
-            dist = jnp.where((world.obj_floor == f_true) & interest, dist, jnp.inf)
-            m = m._replace(path_length=m.path_length + step_len, closest=jnp.minimum(m.closest, dist),
-                           failed=m.failed | sensor.failed)
-            return (s, b, maps, m), None
+        # The oracle knows its objects exactly: detections change nothing of what it believes.
+        b = jax.tree.map(lambda old, new: jnp.where(flags.oracle, old, new), b, b_new)
+        scan = mapping.LidarScan(pose=sensor.odom_pose, angles=sensor.lidar_angles, ranges=sensor.lidar_ranges,
+                                 hit=sensor.lidar_hit)
+        fm_new = mapping.update_occupancy(fm, scan, max_range=cfg.sim.lidar_range, num_samples=lidar_samples)
+        fm_new = mapping.update_coverage(fm_new, sensor.odom_pose, cams, coverage_range=cfg.coverage_range,
+                                         num_rays_per_camera=cfg.coverage_rays, num_samples=cov_samples)
+        keep = sensor.sensed
+        fm_new = jax.tree.map(lambda a, c: jnp.where(keep, a, c), fm_new, fm)
+        maps = _set_floor_map(maps, f_now, fm_new)
+        true_after = sensor.true_pose
+        step_len = jnp.where(sensor.climbing, 0.0, jnp.linalg.norm(true_after[:2] - true_before[:2]))
+        f_true = _floor(true_after, fh)
+        dist = jnp.linalg.norm(world.obj_pos[:, :2] - true_after[:2], axis=-1)
+        dist = jnp.where((world.obj_floor == f_true) & interest, dist, jnp.inf)
+        m = m._replace(path_length=m.path_length + step_len, closest=jnp.minimum(m.closest, dist),
+                       failed=m.failed | sensor.failed)
+        return (s, b, maps, m), None
 
-        (s, b, maps, metrics), _ = jax.lax.scan(inner, (state.sim, belief, state.maps, metrics),
-                                                jnp.arange(cfg.decision_steps))
-        # Staircases climbed count as inspected (the simulator knows which one).
-        climbed = (s.climbs > 0) & ~metrics.inspected
-        metrics = metrics._replace(inspected=metrics.inspected | (s.climbs > 0),
-                                   inspect_time=jnp.where(climbed, s.time, metrics.inspect_time))
-        new = EpisodeState(sim=s, belief=b, maps=maps, node=node, target=target, at_goal_time=at_goal_time,
-                           goal_reachable=goal_reachable, floor_at_start=floor_at_start, metrics=metrics, key=key)
-        rec = Trace(time=s.time, pose=sim.true_pose(s), node=node, target=target,
-                    inspected=jnp.sum(metrics.inspected & interest).astype(jnp.int32),
-                    closest_sum=jnp.sum(jnp.where(interest, jnp.minimum(metrics.closest, CLOSEST_CAP), 0.0)),
-                    path_length=metrics.path_length, false_inspections=metrics.false_inspections,
-                    failed=metrics.failed)
-        return new, rec
-
-    state = init_episode(world, key, flags, cfg)
-    return jax.lax.scan(decision, state, None, length=cfg.num_decisions)
+    (s, b, maps, metrics), _ = jax.lax.scan(inner, (state.sim, belief, state.maps, metrics),
+                                            jnp.arange(cfg.decision_steps))
+    # Staircases climbed count as inspected (the simulator knows which one).
+    climbed = (s.climbs > 0) & ~metrics.inspected
+    metrics = metrics._replace(inspected=metrics.inspected | (s.climbs > 0),
+                               inspect_time=jnp.where(climbed, s.time, metrics.inspect_time),
+                               inspect_path=jnp.where(climbed, metrics.path_length, metrics.inspect_path))
+    new = EpisodeState(sim=s, belief=b, maps=maps, node=node, target=target, at_goal_time=at_goal_time,
+                       goal_reachable=goal_reachable, floor_at_start=floor_at_start, metrics=metrics, key=key)
+    n_goal = jnp.sum(plan.goal)
+    goal_rc = jnp.stack([jnp.sum(plan.goal * rr), jnp.sum(plan.goal * cc)]) / jnp.maximum(n_goal, 1)
+    goal_xy = grid.origin + (goal_rc[::-1] + 0.5) * grid.resolution
+    goal_xy = jnp.where((plan.mode == beh.NAVIGATE) & (n_goal > 0), goal_xy, jnp.nan)
+    rec = Trace(time=s.time, pose=sim.true_pose(s), node=node, target=target, mode=plan.mode, goal=goal_xy, odom_pose=b.robot.mean,
+                inspected=jnp.sum(metrics.inspected & interest).astype(jnp.int32),
+                closest_sum=jnp.sum(jnp.where(interest, jnp.minimum(metrics.closest, CLOSEST_CAP), 0.0)),
+                path_length=metrics.path_length, false_inspections=metrics.false_inspections,
+                failed=metrics.failed)
+    return new, rec
 
 
 class _Extra(NamedTuple):
@@ -495,4 +535,4 @@ class _Extra(NamedTuple):
 
 
 __all__ = ["METHODS", "MethodFlags", "method_flags", "EpisodeConfig", "NODES", "build_graph", "Metrics",
-           "EpisodeState", "Trace", "interest_mask", "init_episode", "run_episode", "CLOSEST_CAP"]
+           "EpisodeState", "Trace", "interest_mask", "init_episode", "run_episode", "decide", "CLOSEST_CAP"]

@@ -367,8 +367,29 @@ def frontier_cells(grid: OccupancyGrid) -> chex.Array:
     return (grid.data == FREE) & near_unknown
 
 
+def informative_frontier(grid: OccupancyGrid, *, min_cells: int = 4, window: int = 2) -> chex.Array:
+    """Frontier cells worth driving to ``[H, W] bool``: the edge of open unknown space, not LIDAR gaps.
+
+    A free cell qualifies when a 4-neighbour is unknown and not 8-adjacent to an occupied cell
+    (unknown cells inside a wall line, left by beams grazing the wall, are not space to explore),
+    and at least ``min_cells`` such cells lie in its ``(2 window + 1)^2`` neighbourhood (isolated
+    cells between LIDAR beams are not either). ``min_cells`` and ``window`` are static ints >= 1.
+    """
+    if not (isinstance(min_cells, int) and min_cells >= 1 and isinstance(window, int) and window >= 1):
+        raise ValueError(f"informative_frontier: min_cells and window must be ints >= 1, got {min_cells}, {window}")
+    data = grid.data
+    occ = jnp.pad(data == OCCUPIED, 1, constant_values=False)
+    near_occ = jax.lax.reduce_window(occ, False, jax.lax.bitwise_or, (3, 3), (1, 1), "VALID")
+    open_unknown = jnp.pad((data == UNKNOWN) & ~near_occ, 1, constant_values=False)
+    near = open_unknown[:-2, 1:-1] | open_unknown[2:, 1:-1] | open_unknown[1:-1, :-2] | open_unknown[1:-1, 2:]
+    cand = (data == FREE) & near
+    k = 2 * window + 1
+    count = jax.lax.reduce_window(cand.astype(jnp.int32), 0, jax.lax.add, (k, k), (1, 1), "SAME")
+    return cand & (count >= min_cells)
+
+
 __all__ = [
     "MapState", "LidarScan", "init_map", "init_map_like", "cast_rays", "update_occupancy",
-    "occupancy_grid", "camera_ray_angles", "update_coverage", "coverage_fraction", "frontier_cells",
+    "occupancy_grid", "camera_ray_angles", "update_coverage", "coverage_fraction", "frontier_cells", "informative_frontier",
     "HIT_DEPTH", "L_FREE", "L_OCC", "L_MIN", "L_MAX", "OCC_THRESHOLD", "FREE_THRESHOLD",
 ]

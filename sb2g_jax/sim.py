@@ -371,15 +371,15 @@ def _start_climb(world, state: SimState, pose: chex.Array, control: Control, con
     return ok, fail, pose, goal, duration, s
 
 
-def _odometry(key, state: SimState, pose0, pose1, config: SimConfig):
+def _odometry(key, state: SimState, pose0, pose1, config: SimConfig, scale=1.0):
     """Noisy body-frame increment integrated into the odometry estimate (first-order covariance)."""
     c0, s0 = jnp.cos(pose0[3]), jnp.sin(pose0[3])
     dxw, dyw = pose1[0] - pose0[0], pose1[1] - pose0[1]
     d_body = jnp.stack([c0 * dxw + s0 * dyw, -s0 * dxw + c0 * dyw])
     d_yaw = wrap_angle(pose1[3] - pose0[3])
     dist = jnp.linalg.norm(d_body)
-    std_t = config.odom_trans_noise * dist + config.odom_floor_noise
-    std_r = config.odom_rot_noise * jnp.abs(d_yaw) + config.odom_floor_noise
+    std_t = scale * (config.odom_trans_noise * dist + config.odom_floor_noise)
+    std_r = scale * (config.odom_rot_noise * jnp.abs(d_yaw) + config.odom_floor_noise)
     n = jax.random.normal(key, (3,))
     d_body_n = d_body + std_t * n[:2]
     d_yaw_n = d_yaw + std_r * n[2]
@@ -468,7 +468,7 @@ def _clutter(key, m, d, pose, floor_base, params: SensorParams, clutter_rate, co
 
 
 def step(world, state: SimState, control, *, params: Optional[SensorParams] = None,
-         config: SimConfig = SimConfig(), clutter_rate=None):
+         config: SimConfig = SimConfig(), clutter_rate=None, odom_noise_scale=None):
     """Advances one control period (``config.control_dt``) and senses.
 
     Args:
@@ -479,6 +479,8 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
       config: static simulator settings.
       clutter_rate: expected clutter detections per frame, overriding ``config.clutter_rate``; may be
         traced (a study can sweep it), must stay in ``[0, config.max_clutter]``.
+      odom_noise_scale: factor on every odometry noise constant (default 1; may be traced; 0 gives
+        perfect odometry, e.g. for an oracle that knows where it is).
 
     Returns:
       ``(new_state, SensorData)``.
@@ -528,7 +530,8 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
     pose1 = true_pose(state.replace(data=d))
     m_ray = world_model(world, config)
     d_ray = _ray_data(m_ray)
-    odom_pose, odom_cov = _odometry(k_odom, state, pose0, pose1, config)
+    odom_pose, odom_cov = _odometry(k_odom, state, pose0, pose1, config,
+                                    1.0 if odom_noise_scale is None else odom_noise_scale)
 
     sensed = (state.step_count % config.sense_every) == 0
     floor = floor_of(world, pose1)
@@ -559,7 +562,7 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
 
 
 def rollout(world, state: SimState, controls, *, params: Optional[SensorParams] = None,
-            config: SimConfig = SimConfig(), clutter_rate=None):
+            config: SimConfig = SimConfig(), clutter_rate=None, odom_noise_scale=None):
     """Applies a sequence of controls ``[T, 3]`` (or a ``Control`` with leading axis ``T``) with ``lax.scan``.
 
     Returns ``(final_state, SensorData)`` with the sensor data stacked over the ``T`` steps.
