@@ -1,0 +1,399 @@
+"""The paper's figures from a study's results folder (``study.run_study`` or ``sb2g demo``).
+
+Three figures, each as PNG and SVG, each with a caption line saying what was run:
+
+* ``paths``: the robot's path over the floor plan, one row per method and one column per floor,
+  coloured by the active behaviour (``episode.NODES``); objects marked by class, filled when that
+  method inspected them, hollow when not (the paper's figure of robot paths). One of the first
+  ``study.TRACED_EPISODES`` episodes (the same world and seed for every method).
+* ``progress``: objects inspected over time and the sum over objects of the closest distance
+  reached so far (each capped at 5 m), mean and 95% interval over episodes, one line per method
+  (the paper's figure of inspection performance; from timeseries.npz).
+* ``objects``: for the k-th object each episode inspected, the time it took and the distance
+  travelled until then, mean and 95% interval over the episodes that got that far, one series per
+  method; single episodes as faint markers shaped by object class (the paper's figure of
+  inspection time and travel distance per object; from details.npz).
+
+``write_figures(results_dir, out_dir)`` writes ``paths.png``, ``paths.svg``, ``progress.png``, ...
+and returns their paths. Only the object-oriented matplotlib API is used (no pyplot), so nothing
+here touches a user's global matplotlib state or needs a display.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import textwrap
+from dataclasses import dataclass
+
+import numpy as np
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+
+FIGURES = ("paths", "progress", "objects")
+FORMATS = ("png", "svg")
+REQUIRED = ("spec.json", "summary.json", "timeseries.npz", "details.npz")
+
+METHOD_STYLE = {  # colour, line style, label
+    "sb2g": ("#d62728", "-", "SB2G"),
+    "coverage_inspect": ("#1f77b4", "-", "coverage + inspection"),
+    "coverage": ("#7f7f7f", "-", "coverage only"),
+    "oracle": ("#2ca02c", "--", "oracle (upper bound)"),
+}
+NODE_COLOR = {
+    "coverage": "#4c72b0", "search_fe": "#ff7f0e", "search_door": "#e6ab02", "search_stairs": "#e377c2",
+    "inspect_fe": "#d62728", "inspect_door": "#8c564b", "climb_stairs": "#17becf",
+}
+NODE_LABEL = {
+    "coverage": "coverage", "search_fe": "search: extinguisher", "search_door": "search: door",
+    "search_stairs": "search: stairs", "inspect_fe": "inspect extinguisher", "inspect_door": "inspect door",
+    "climb_stairs": "climb stairs",
+}
+CLASS_STYLE = {  # marker, colour, label
+    0: ("o", "#d62728", "fire extinguisher"),
+    1: ("s", "#8c564b", "door"),
+    2: ("^", "#17becf", "stairs"),
+    3: ("x", "#555555", "distractor"),
+}
+
+
+class NotAStudyError(ValueError):
+    """The folder is not a finished study (a file is missing or unreadable)."""
+
+
+@dataclass(frozen=True)
+class StudyData:
+    """What the figures read from a results folder."""
+
+    path: pathlib.Path
+    spec: dict  # spec.json's "spec"
+    summary: dict  # summary.json
+    series: dict  # timeseries.npz arrays
+    details: dict  # details.npz arrays
+
+    @property
+    def methods(self) -> list[str]:
+        return list(self.spec["methods"])
+
+
+def load(results_dir) -> StudyData:
+    """Reads a finished study folder; ``NotAStudyError`` (one line) when it is not one."""
+    path = pathlib.Path(results_dir)
+    if not path.is_dir():
+        raise NotAStudyError(f"{path} is not a folder")
+    missing = [name for name in REQUIRED if not (path / name).is_file()]
+    if missing:
+        hint = (" (written by an older sb2g_jax? rerun the study into a new folder)"
+                if missing == ["details.npz"] else " (is the study finished?)")
+        raise NotAStudyError(f"{path} is not a finished study: no {', '.join(missing)}{hint}")
+    try:
+        spec = json.loads((path / "spec.json").read_text())["spec"]
+        summary = json.loads((path / "summary.json").read_text())
+        with np.load(path / "timeseries.npz") as z:
+            series = {k: z[k] for k in z.files}
+        with np.load(path / "details.npz") as z:
+            details = {k: z[k] for k in z.files}
+        methods = list(spec["methods"])
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise NotAStudyError(f"{path}: unreadable study files: {err}") from err
+    need = ["time", *(f"{m}/inspected_mean" for m in methods)]
+    need_d = ["nodes", "obj_interest", "world/occupancy", *(f"{m}/{k}" for m in methods
+                                                           for k in ("pose", "node", "inspect_time", "inspect_path"))]
+    lacking = [k for k in need if k not in series] + [k for k in need_d if k not in details]
+    if lacking:
+        raise NotAStudyError(f"{path}: study files lack {lacking[:3]}{' ...' if len(lacking) > 3 else ''}")
+    return StudyData(path=path, spec=spec, summary=summary, series=series, details=details)
+
+
+def caption(data: StudyData) -> str:
+    """One line: what was run."""
+    s = data.spec
+    names = dict.fromkeys(pathlib.Path(w).name if w != "office" else "procedural office" for w in s["worlds"])
+    worlds = ", ".join(names)
+    n = s["episodes"]
+    return (f"methods: {', '.join(data.methods)} | {n} episode{'s' if n != 1 else ''} per method x "
+            f"{s['duration']:g} s simulated | world: {worlds} | seed {s['seed']} | {data.path.name}")
+
+
+def _style(method: str):
+    return METHOD_STYLE.get(method, (None, "-", method))
+
+
+def _label(method: str) -> str:
+    return _style(method)[2]
+
+
+def _figure(width: float, height: float, data: StudyData, extra: str = "") -> Figure:
+    """A constrained-layout figure of ``width`` x ``height`` inches of content, plus the caption line(s)
+    (what was run) in a band of their own at the bottom."""
+    text = caption(data) + (f" | {extra}" if extra else "")
+    lines = textwrap.wrap(text, int(width * 15))  # about 15 characters of 8 pt text per inch
+    band = 0.08 + 0.15 * len(lines)  # inches
+    fig = Figure(figsize=(width, height + band), layout="constrained")
+    fig.get_layout_engine().set(rect=(0, band / (height + band), 1, height / (height + band)))
+    fig.text(0.5, 0.02 / (height + band), "\n".join(lines), ha="center", va="bottom", fontsize=8, color="#333333")
+    return fig
+
+
+# ------------------------------------------------------------------------------------------ paths
+
+
+def _floor_of(z, floor_height):
+    return np.floor(np.asarray(z) / float(floor_height) + 1e-3).astype(int)
+
+
+def _object_marker(ax, xy, cls: int, inspected: bool, *, size=10.0):
+    marker, color, _ = CLASS_STYLE.get(cls, CLASS_STYLE[3])
+    if cls == 3:
+        ax.plot(*xy, marker=marker, color=color, markersize=size * 0.7, mew=1.5, linestyle="none", zorder=6)
+    else:
+        ax.plot(*xy, marker=marker, markersize=size, mew=1.8, linestyle="none", zorder=6,
+                markerfacecolor=color if inspected else "white", markeredgecolor="black" if inspected else color)
+
+
+def paths_figure(data: StudyData, episode: int = 0) -> Figure:
+    """Robot paths of one traced episode: rows methods, columns floors, coloured by behaviour."""
+    d = data.details
+    k = d["world/occupancy"].shape[0]
+    if not 0 <= episode < k:
+        raise ValueError(f"episode must be in 0..{k - 1} (the traced episodes), got {episode}")
+    occ = d["world/occupancy"][episode]
+    floors = [f for f in range(occ.shape[0]) if bool(d["world/floor_mask"][episode][f])]
+    res = float(d["world/resolution"][episode])
+    ox, oy = (float(v) for v in d["world/origin"][episode])
+    fh = float(d["world/floor_height"][episode])
+    h, w = occ.shape[1:]
+    extent = (ox, ox + w * res, oy, oy + h * res)
+    nodes = [str(n) for n in d["nodes"]]
+    obj_pos, obj_cls = d["world/obj_pos"][episode], d["world/obj_class"][episode]
+    obj_floor, obj_mask = d["world/obj_floor"][episode], d["world/obj_mask"][episode]
+    stair_top = d["world/stair_top"][episode] if "world/stair_top" in d else None
+    start = d["world/start_pose"][episode]
+    methods = data.methods
+
+    aspect = (extent[3] - extent[2]) / max(extent[1] - extent[0], 1e-9)
+    panel_w = 6.0
+    panel_h = panel_w * aspect + 0.5
+    legend_h = 1.0
+    fig = _figure(panel_w * len(floors) + 0.8, panel_h * len(methods) + legend_h + 0.6, data)
+    gs = fig.add_gridspec(len(methods) + 1, len(floors), height_ratios=[panel_h] * len(methods) + [legend_h])
+    axes = np.empty((len(methods), len(floors)), object)
+    for r in range(len(methods)):
+        for c in range(len(floors)):
+            axes[r, c] = fig.add_subplot(gs[r, c], sharex=axes[0, 0] if r or c else None,
+                                         sharey=axes[0, 0] if r or c else None)
+    for r, m in enumerate(methods):
+        pose = d[f"{m}/pose"][episode]
+        node = d[f"{m}/node"][episode]
+        inspected = np.isfinite(d[f"{m}/inspect_time"][episode][: obj_mask.shape[0]])
+        xy = np.concatenate([start[None, :2], pose[:, :2]])
+        fl = _floor_of(np.concatenate([start[None, 2], pose[:, 2]]), fh)
+        real = obj_mask & (obj_cls != 3)
+        count, total = int(np.sum(inspected & real)), int(np.sum(real))
+        for c, f in enumerate(floors):
+            ax = axes[r, c]
+            ax.imshow(np.where(occ[f] == 1, 1.0, 0.0), cmap="Greys", vmin=0.0, vmax=1.4, origin="lower",
+                      extent=extent, interpolation="nearest")
+            seg_ok = (fl[:-1] == f) & (fl[1:] == f)
+            segs = np.stack([xy[:-1], xy[1:]], axis=1)[seg_ok]
+            colors = [NODE_COLOR.get(nodes[int(n)], "k") for n in node[seg_ok]]
+            ax.add_collection(LineCollection(segs, colors=colors, linewidths=2.4, capstyle="round", zorder=4))
+            if f == fl[0]:
+                ax.plot(start[0], start[1], marker="*", color="k", markersize=14, linestyle="none", zorder=7)
+            if len(pose) and fl[-1] == f:
+                ax.plot(xy[-1, 0], xy[-1, 1], marker="o", markerfacecolor="white", markeredgecolor="k",
+                        markersize=8, mew=1.5, linestyle="none", zorder=7)
+            for j in np.flatnonzero(obj_mask & (obj_floor == f)):
+                _object_marker(ax, obj_pos[j, :2], int(obj_cls[j]), bool(inspected[j]))
+            if stair_top is not None:  # a staircase also shows at its top landing, one floor up
+                for j in np.flatnonzero(obj_mask & (obj_cls == 2) & (obj_floor + 1 == f)):
+                    _object_marker(ax, stair_top[j, :2], 2, bool(inspected[j]), size=8.0)
+            ax.set_xlim(extent[0], extent[1])
+            ax.set_ylim(extent[2], extent[3])
+            ax.set_aspect("equal")
+            ax.tick_params(labelsize=8)
+            if r == 0:
+                ax.set_title(f"floor {f}", fontsize=11)
+            if c == 0:
+                ax.set_ylabel(f"{_label(m)}\ninspected {count}/{total}\n\ny (m)", fontsize=10)
+            else:
+                ax.tick_params(labelleft=False)
+            if r == len(methods) - 1:
+                ax.set_xlabel("x (m)", fontsize=9)
+            else:
+                ax.tick_params(labelbottom=False)
+    used = sorted({int(n) for m in methods for n in d[f"{m}/node"][episode]})
+    behaviour = [Line2D([], [], color=NODE_COLOR.get(nodes[i], "k"), lw=3, label=NODE_LABEL.get(nodes[i], nodes[i]))
+                 for i in used]
+    objects = [Line2D([], [], marker=CLASS_STYLE[c][0], color=CLASS_STYLE[c][1], linestyle="none", markersize=9,
+                      mew=1.8, markeredgecolor="black", label=CLASS_STYLE[c][2]) for c in (0, 1, 2)]
+    objects += [Line2D([], [], marker="o", color="#d62728", markerfacecolor="white", mew=1.8, linestyle="none",
+                       markersize=9, label="hollow: not inspected"),
+                Line2D([], [], marker="x", color=CLASS_STYLE[3][1], mew=1.5, linestyle="none", markersize=7,
+                       label="distractor (look-alike)"),
+                Line2D([], [], marker="*", color="k", linestyle="none", markersize=12, label="start"),
+                Line2D([], [], marker="o", color="k", markerfacecolor="white", linestyle="none", markersize=8,
+                       label="end")]
+    lax = fig.add_subplot(gs[len(methods), :])
+    lax.axis("off")
+    first = lax.legend(handles=behaviour, loc="upper center", ncol=max(1, len(behaviour)), fontsize=9, frameon=False,
+                       title="path colour: active behaviour", title_fontsize=9)
+    lax.add_artist(first)
+    lax.legend(handles=objects, loc="lower center", ncol=len(objects), fontsize=9, frameon=False,
+               title="objects (filled: inspected by that method)", title_fontsize=9)
+    fig.suptitle(f"Robot paths per method (episode {episode}, {d['world/name'][episode]})", fontsize=13)
+    return fig
+
+
+# --------------------------------------------------------------------------------------- progress
+
+
+def progress_figure(data: StudyData) -> Figure:
+    """Objects inspected and the sum of closest distances over time, mean and 95% interval per method."""
+    ts = data.series
+    t = ts["time"]
+    n = data.spec["episodes"]
+    banded = n > 1 and all(np.all(np.isfinite(ts[f"{m}/inspected_lo"])) for m in data.methods)
+    band = "shaded: 95% interval of the mean" if banded else "no interval (one episode)"
+    fig = _figure(12.0, 4.6, data, f"mean over {n} episode{'s' if n != 1 else ''}, {band}; "
+                                   "closest distance capped at 5 m")
+    axes = fig.subplots(1, 2)
+    panels = (("inspected", "objects inspected", "Objects inspected over time"),
+              ("closest_sum", "sum of closest distances (m)", "Sum over objects of the closest distance reached"))
+    for ax, (series, ylabel, title) in zip(axes, panels):
+        for m in data.methods:
+            color, ls, label = _style(m)
+            mean = ts[f"{m}/{series}_mean"]
+            lo, hi = ts[f"{m}/{series}_lo"], ts[f"{m}/{series}_hi"]
+            ax.plot(t, mean, color=color, linestyle=ls, lw=2.0, label=label)
+            if banded:
+                ax.fill_between(t, lo, hi, color=color, alpha=0.18, lw=0)
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(title, fontsize=11)
+        ax.grid(alpha=0.3)
+        ax.set_xlim(0, float(t[-1]) if len(t) else 1.0)
+    objects = max((v.get("objects_mean") or 0.0) for v in data.summary.values()) if data.summary else 0.0
+    if objects:
+        axes[0].set_ylim(0, objects + 0.5)
+        axes[0].axhline(objects, color="k", lw=0.8, ls=":")
+        axes[1].set_ylim(0, None)
+    axes[0].legend(loc="upper left", fontsize=9)
+    fig.suptitle("Inspection progress", fontsize=13)
+    return fig
+
+
+# ---------------------------------------------------------------------------------------- objects
+
+
+def _mean_ci(x: np.ndarray):
+    if len(x) == 0:
+        return math.nan, math.nan
+    return float(np.mean(x)), (float(1.96 * np.std(x, ddof=1) / math.sqrt(len(x))) if len(x) > 1 else math.nan)
+
+
+def objects_figure(data: StudyData) -> Figure:
+    """Time and distance travelled until the k-th inspected object, per method.
+
+    With several episodes: the mean over the episodes that inspected at least k objects (diamonds)
+    with its 95% interval (bars), and each episode's object as a faint marker shaped by its class
+    (up to 50 episodes). With one episode: that episode's objects, shaped by class.
+    """
+    d = data.details
+    interest = d["obj_interest"]
+    n_obj = int(interest.sum(-1).max()) if interest.size else 0
+    methods = data.methods
+    episodes = interest.shape[0]
+    single = episodes == 1
+    note = ("markers: the objects of the one episode, shaped by class" if single else
+            "diamonds: mean over the episodes that inspected k objects, bars: 95% interval, faint: single episodes")
+    fig = _figure(12.0, 4.8, data, note)
+    axes = fig.subplots(1, 2, sharex=True)
+    offsets = np.linspace(-0.24, 0.24, len(methods)) if len(methods) > 1 else np.zeros(1)
+    rng = np.random.default_rng(0)
+    show_points = 1 < episodes <= 50
+    any_inspected = False
+    for ax, key, ylabel in zip(axes, ("inspect_time", "inspect_path"), ("time of inspection (s)",
+                                                                         "distance travelled (m)")):
+        for off, m in zip(offsets, methods):
+            color = _style(m)[0]
+            val = np.where(interest, d[f"{m}/{key}"], np.inf)
+            order = np.argsort(val, axis=1)
+            srt = np.take_along_axis(val, order, axis=1)
+            cls = np.take_along_axis(d["obj_class"], order, axis=1)
+            ks, means, cis = [], [], []
+            for k in range(n_obj):
+                col = srt[:, k]
+                ok = np.isfinite(col)
+                if not ok.any():
+                    break
+                any_inspected = True
+                mean, ci = _mean_ci(col[ok])
+                ks.append(k + 1 + off)
+                means.append(mean)
+                cis.append(0.0 if not math.isfinite(ci) else ci)
+                if single:
+                    ax.plot(k + 1 + off, col[0], marker=CLASS_STYLE.get(int(cls[0, k]), CLASS_STYLE[3])[0],
+                            color=color, markersize=8, markeredgecolor="black", mew=0.8, linestyle="none", zorder=3)
+                elif show_points:
+                    for c in np.unique(cls[ok, k]):
+                        sel = ok & (cls[:, k] == c)
+                        marker = CLASS_STYLE.get(int(c), CLASS_STYLE[3])[0]
+                        jitter = rng.uniform(-0.05, 0.05, sel.sum())
+                        ax.scatter(k + 1 + off + jitter, col[sel], marker=marker, s=16, color=color, alpha=0.35,
+                                   lw=0, zorder=2)
+            if ks and single:
+                ax.plot(ks, means, color=color, lw=1.6, zorder=2)
+            elif ks:
+                ax.errorbar(ks, means, yerr=cis, color=color, marker="D", markersize=5, lw=1.6, capsize=3, zorder=3)
+        ax.set_xlabel("k-th object inspected in the episode")
+        ax.set_ylabel(ylabel)
+        ax.set_ylim(0, None)
+        ax.grid(alpha=0.3)
+        if not any_inspected:
+            ax.text(0.5, 0.5, "no object inspected", transform=ax.transAxes, ha="center", va="center",
+                    color="#777777")
+    axes[0].set_title("Time until the k-th inspection", fontsize=11)
+    axes[1].set_title("Distance travelled until the k-th inspection", fontsize=11)
+    if n_obj:
+        axes[0].set_xlim(0.4, n_obj + 0.6)
+        axes[0].set_xticks(range(1, n_obj + 1))
+    handles = [Line2D([], [], color=_style(m)[0], marker=None if single else "D", lw=1.6, label=_label(m))
+               for m in methods]
+    if (single or show_points) and any_inspected:
+        handles += [Line2D([], [], marker=CLASS_STYLE[c][0], color="#999999", markeredgecolor="black" if single else
+                           None, linestyle="none", label=CLASS_STYLE[c][2]) for c in (0, 1, 2)]
+    axes[0].legend(handles=handles, loc="upper left", fontsize=8)
+    fig.suptitle("Inspection time and travel distance per object", fontsize=13)
+    return fig
+
+
+# ------------------------------------------------------------------------------------------ write
+
+
+def write_figures(results_dir, out_dir=None, *, episode: int = 0, formats=FORMATS) -> list[pathlib.Path]:
+    """Writes the three figures (PNG and SVG) of a finished study; returns the paths written.
+
+    Args:
+      results_dir: a study folder (spec.json, summary.json, timeseries.npz, details.npz).
+      out_dir: where to write (default ``results_dir/figures``; created).
+      episode: which traced episode the paths figure shows (0 .. TRACED_EPISODES - 1).
+      formats: file formats.
+    """
+    data = load(results_dir)
+    out = pathlib.Path(out_dir) if out_dir is not None else data.path / "figures"
+    figs = {"paths": paths_figure(data, episode), "progress": progress_figure(data), "objects": objects_figure(data)}
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, fig in figs.items():
+        for fmt in formats:
+            p = out / f"{name}.{fmt}"
+            fig.savefig(p, dpi=110 if fmt == "png" else None)
+            written.append(p)
+    return written
+
+
+__all__ = ["FIGURES", "NotAStudyError", "StudyData", "load", "caption", "paths_figure", "progress_figure",
+           "objects_figure", "write_figures"]
