@@ -1,9 +1,10 @@
 """The ``sb2g`` command.
 
-Subcommands: ``demo`` (the built-in default), ``study`` (a batched, resumable Monte Carlo
-study), ``maps`` (built-in worlds; validates a user's map), ``collect`` (detection logs from the
-simulator), ``calibrate`` (fit the observation model to a log). Wrong flags or inputs print one clear line
-and exit with status 2, touching no existing result.
+Subcommands: ``demo`` (the four methods on the default office, then the figures), ``study`` (a
+batched, resumable Monte Carlo study), ``plot`` (the figures of a study folder), ``bench`` (a quick
+benchmark with baselines), ``maps`` (built-in worlds; validates a user's map), ``collect``
+(detection logs from the simulator), ``calibrate`` (fit the observation model to a log). Wrong
+flags or inputs print one clear line and exit with status 2, touching no existing result.
 """
 
 from __future__ import annotations
@@ -11,6 +12,9 @@ from __future__ import annotations
 import argparse
 import pathlib
 import sys
+
+
+_DEMO_DURATION = 200.0  # = demo.DEFAULT_DURATION (kept here so that --help does not import JAX)
 
 
 class _UsageError(Exception):
@@ -49,10 +53,71 @@ def _load_world(spec: str, seed: int):
         raise _UsageError(f"--world {p}: {err}") from err
 
 
+def _methods(text: str) -> tuple:
+    from sb2g_jax import episode as ep
+
+    methods = tuple(m.strip() for m in text.split(","))
+    bad = [m for m in methods if m not in ep.METHODS]
+    if bad or not methods or len(set(methods)) != len(methods):
+        raise _UsageError(f"--methods must be distinct names from {','.join(ep.METHODS)}, got {text!r}")
+    return methods
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from sb2g_jax import demo
 
-    demo.run(seed=args.seed)
+    if args.belief:
+        demo.run_belief(seed=args.seed if args.seed is not None else 0)
+        return 0
+    if not args.duration > 0:
+        raise _UsageError(f"--duration must be > 0 seconds, got {args.duration}")
+    if args.seed is not None and args.seed < 0:
+        raise _UsageError(f"--seed must be >= 0, got {args.seed}")
+    out = pathlib.Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise _UsageError(f"--out {out} exists and is not a folder")
+    try:
+        demo.run(duration=args.duration, seed=args.seed or 0, out_dir=out, methods=_methods(args.methods))
+    except ValueError as err:
+        text = str(err)
+        if "different study" in text:
+            text = (f"{out} holds other results (a different study or demo settings); "
+                    "use another --out or the same flags")
+        raise _UsageError(text) from err
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from sb2g_jax import plots
+
+    out = pathlib.Path(args.out) if args.out else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise _UsageError(f"--out {out} exists and is not a folder")
+    try:
+        data = plots.load(args.results)
+    except plots.NotAStudyError as err:
+        raise _UsageError(str(err)) from err
+    k = data.details["world/occupancy"].shape[0]
+    if not 0 <= args.episode < k:
+        raise _UsageError(f"--episode must be in 0..{k - 1} (the episodes whose paths the study kept)")
+    for p in plots.write_figures(args.results, out, episode=args.episode):
+        print(p)
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from sb2g_jax import bench
+
+    parts = bench.PARTS if args.parts == "all" else tuple(p.strip() for p in args.parts.split(","))
+    cfg = bench.BenchConfig(parts=parts, belief_batch=args.belief_batch, reps=args.reps,
+                            planner_beliefs=args.planner_beliefs, sim_batch=args.sim_batch, sim_steps=args.sim_steps,
+                            episode_batch=args.episode_batch, episode_decisions=args.episode_decisions,
+                            episode_baseline=args.episode_baseline, repeats=args.repeats, seed=args.seed)
+    try:
+        cfg.validate()
+    except ValueError as err:
+        raise _UsageError(str(err)) from err
+    bench.run(cfg)
     return 0
 
 
@@ -92,7 +157,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
-_STUDY_KEYS = ("methods", "episodes", "duration", "world", "seed", "batch_size")
+_STUDY_KEYS = ("methods", "episodes", "duration", "world", "seed", "batch_size", "mix_methods")
 
 
 def _study_spec(args: argparse.Namespace):
@@ -125,7 +190,8 @@ def _study_spec(args: argparse.Namespace):
     try:
         spec = study.StudySpec(methods=methods, worlds=worlds, episodes=episodes,
                                duration=float(values.get("duration", 700.0)), seed=int(values.get("seed", 0)),
-                               batch_size=int(values.get("batch_size", min(episodes, 20))))
+                               batch_size=int(values.get("batch_size", min(episodes, 20))),
+                               mix_methods=values.get("mix_methods", False))
         return spec.validate()
     except (ValueError, TypeError) as err:
         raise _UsageError(str(err)) from err
@@ -148,7 +214,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
     for method, row in summary.items():
         print(f"  {method}: inspected {row['inspected_mean']:.2f} (+-{row['inspected_ci95'] or 0:.2f}) "
               f"over {row['episodes']} episodes")
-    print(f"results in {out}/summary.json, episodes.csv, timeseries.npz")
+    print(f"results in {out}/summary.json, episodes.csv, timeseries.npz, details.npz; figures: sb2g plot {out}")
     return 0
 
 
@@ -172,8 +238,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sb2g", description="SB2G: semantic belief behavior graph inspection in JAX")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    demo = sub.add_parser("demo", help="run the built-in default demo and print what happens")
-    demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    demo = sub.add_parser(
+        "demo", help="the four methods on the default office in one vmapped call, then figures and a table",
+        description="One episode of the default two-floor office per method (sb2g, coverage, coverage_inspect, "
+                    "oracle), all four in ONE vmapped batch (one compilation), then the three figures (robot paths, "
+                    "inspection progress, per-object time and distance) and a table of the per-method metrics. "
+                    f"About 4-5 minutes on a 2-core CPU at the default --duration ({_DEMO_DURATION:g} s simulated), "
+                    "half of it compiling. The paper's episodes are 700 s: sb2g study runs those (many episodes, "
+                    "checkpointed). The output folder is a study folder: sb2g plot redraws its figures.")
+    demo.add_argument("--duration", type=float, default=_DEMO_DURATION,
+                      help=f"simulated seconds per episode (default {_DEMO_DURATION:g}; the paper's are 700)")
+    demo.add_argument("--seed", type=int, default=None, help="random seed of the office and the episodes (default 0)")
+    demo.add_argument("--out", default="sb2g_demo", help="output folder (default ./sb2g_demo); rerunning reuses it")
+    demo.add_argument("--methods", default="sb2g,coverage,coverage_inspect,oracle",
+                      help="comma list of the methods to run (default all four)")
+    demo.add_argument("--belief", action="store_true",
+                      help="instead: the scripted demo of the belief core alone (a corridor walk, a few seconds)")
     demo.set_defaults(func=_cmd_demo)
 
     st = sub.add_parser("study", help="run a batched, checkpointed Monte Carlo study (resumes from --out)")
@@ -184,9 +264,52 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     st.add_argument("--batch-size", dest="batch_size", type=int, default=None,
                     help="episodes per vmapped batch (default min(episodes, 20))")
+    st.add_argument("--mix-methods", dest="mix_methods", action="store_const", const=True, default=None,
+                    help="let a batch hold episodes of several methods (e.g. --episodes 5 --batch-size 15 runs "
+                         "three methods in one vmapped call)")
     st.add_argument("--config", default=None, help="TOML file with any of the keys above (flags win)")
     st.add_argument("--out", required=True, help="output folder; rerunning the same command resumes")
     st.set_defaults(func=_cmd_study)
+
+    pl = sub.add_parser("plot", help="write the figures of a finished study folder (PNG and SVG)",
+                        description="Writes paths.png/.svg (robot paths per method over the floor plan, coloured by "
+                                    "behaviour), progress.png/.svg (objects inspected and sum of closest distances "
+                                    "over time, 95%% intervals) and objects.png/.svg (time and distance to the k-th "
+                                    "inspected object) from a folder written by sb2g study or sb2g demo; prints "
+                                    "their paths.")
+    pl.add_argument("results", help="a finished study folder (spec.json, summary.json, timeseries.npz, details.npz)")
+    pl.add_argument("--out", default=None, help="output folder (default RESULTS/figures)")
+    pl.add_argument("--episode", type=int, default=0,
+                    help="which of the episodes with kept paths the paths figure shows (default 0; a study keeps 2)")
+    pl.set_defaults(func=_cmd_plot)
+
+    be = sub.add_parser("bench", help="quick benchmark: belief updates, a planner decision, simulator steps, an "
+                                      "episode batch, each against a baseline timed in the same run",
+                        description="Times (after compiling) belief detection updates/s against NumPy float64, one "
+                                    "active-search decision (branch and bound) against brute force, simulator "
+                                    "steps/s of a batch against batch 1, and a short batch of closed-loop episodes "
+                                    "against real time (or batch 1 with --episode-baseline); prints a table with "
+                                    "the device, date and jax version. About two minutes on a 2-core CPU with the "
+                                    "defaults, most of it compiling the episode (--parts belief,planner,sim: under "
+                                    "a minute).")
+    be.add_argument("--parts", default="all", help="comma list of belief,planner,sim,episode (default all)")
+    be.add_argument("--belief-batch", dest="belief_batch", type=int, default=20_000,
+                    help="objects updated at once (default 20000)")
+    be.add_argument("--reps", type=int, default=20, help="fused successive belief updates per timed call (default 20)")
+    be.add_argument("--planner-beliefs", dest="planner_beliefs", type=int, default=5,
+                    help="random target beliefs, one planner decision each (default 5)")
+    be.add_argument("--sim-batch", dest="sim_batch", type=int, default=8, help="offices stepped at once (default 8)")
+    be.add_argument("--sim-steps", dest="sim_steps", type=int, default=20,
+                    help="control steps per timed simulator call (default 20)")
+    be.add_argument("--episode-batch", dest="episode_batch", type=int, default=4,
+                    help="episodes in the timed batch (default 4)")
+    be.add_argument("--episode-decisions", dest="episode_decisions", type=int, default=10,
+                    help="decisions (1 s each) per timed episode (default 10)")
+    be.add_argument("--episode-baseline", dest="episode_baseline", action="store_true",
+                    help="also time an episode batch of 1 (one more compilation)")
+    be.add_argument("--repeats", type=int, default=3, help="timed calls per measurement, best reported (default 3)")
+    be.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    be.set_defaults(func=_cmd_bench)
 
     mp = sub.add_parser("maps", help="list the built-in worlds, or validate a ROS map YAML and summarise it")
     mp.add_argument("map", nargs="?", default=None, help="a ROS map_server YAML to validate")

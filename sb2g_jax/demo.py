@@ -1,13 +1,23 @@
-"""A scripted belief demo: a robot walks a corridor past a fire extinguisher and a look-alike.
+"""``sb2g demo``: the four methods on the default office, in one vmapped call, then the paper's figures.
 
-It shows the belief core at work on the default sensor model: detections sampled from the
-observation model (with the confusion that makes a distractor look like an extinguisher), the
-update ``tau`` with gated data association, negative information from missed detections, and
-the belief sets of DESIGN section 7. The whole walk is one jitted ``lax.scan``.
+``run`` runs one episode of the default two-floor office per method (``sb2g``, ``coverage``,
+``coverage_inspect``, ``oracle``; the same world, seed and start for each) as ONE batch: the
+methods differ only by traced ``MethodFlags``, so a single compiled ``vmap`` runs all four (a
+study with ``mix_methods``; ``study.run_study`` writes a normal results folder, so ``sb2g plot``
+works on it too). It then writes the three figures of ``plots`` and prints a table of the
+per-method metrics. On a 2-core CPU the default ``DEFAULT_DURATION`` = 200 simulated seconds takes
+about 4 to 5 minutes, half of it compiling; the paper's episodes are 700 s (``sb2g study``).
+
+``run_belief`` is the earlier scripted demo of the belief core alone (``sb2g demo --belief``): a
+robot walks a corridor past a fire extinguisher and a look-alike; detections are sampled from
+the observation model (with the confusion that makes a distractor look like an extinguisher),
+the update ``tau`` with gated data association, negative information from missed detections,
+and the belief sets of DESIGN section 7. The whole walk is one jitted ``lax.scan``.
 """
 
 from __future__ import annotations
 
+import pathlib
 import time
 
 import jax
@@ -15,9 +25,62 @@ import jax.numpy as jnp
 import numpy as np
 
 from sb2g_jax import belief as bel
+from sb2g_jax import episode as ep
 from sb2g_jax import observation as obs
+from sb2g_jax import plots, study
 from sb2g_jax.config import CLASS_NAMES, FIRE_EXTINGUISHER, OTHER, SensorParams, TransitionThresholds
 from sb2g_jax.grid import OccupancyGrid
+
+DEFAULT_DURATION = 200.0  # s simulated per episode: under 5 minutes on a 2-core CPU, compile included
+DEFAULT_OUT = "sb2g_demo"
+
+
+def demo_spec(*, duration: float = DEFAULT_DURATION, seed: int = 0, methods=ep.METHODS) -> study.StudySpec:
+    """The demo as a study: one office episode per method, all methods in one batch."""
+    n = jax.local_device_count()
+    batch = -(-len(methods) // n) * n  # a multiple of the device count (padding repeats an episode)
+    return study.StudySpec(methods=tuple(methods), worlds=(study.OFFICE,), episodes=1, duration=float(duration),
+                           seed=int(seed), batch_size=batch, mix_methods=True)
+
+
+def metrics_table(summary: dict, methods) -> str:
+    """A small text table of the per-method metrics of a study (means over its episodes)."""
+    lines = [f"  {'method':<18}{'inspected':>10}{'false':>7}{'path (m)':>10}{'all done at (s)':>17}{'failed':>8}"]
+    for m in methods:
+        r = summary[m]
+        tta = r["time_to_all_mean"]
+        count = f"{r['inspected_mean']:.3g}/{r['objects_mean']:.3g}"
+        done = "-" if tta is None else f"{tta:.0f}"
+        failed = f"{r['failures_mean']:.2g}"
+        lines.append(f"  {m:<18}{count:>10}{r['false_inspections_mean']:>7.3g}{r['path_length_mean']:>10.1f}"
+                     f"{done:>17}{failed:>8}")
+    return "\n".join(lines)
+
+
+def run(*, duration: float = DEFAULT_DURATION, seed: int = 0, out_dir=DEFAULT_OUT, methods=ep.METHODS,
+        say=print, live=None) -> dict:
+    """Runs the demo into ``out_dir`` (a study folder) and writes its figures; returns a dict with the
+    ``summary``, the ``figures`` written and the ``wall`` seconds.
+
+    A folder that already holds this demo is reused (resumed or only re-plotted); one holding
+    another study raises ``ValueError`` and is not touched.
+    """
+    t0 = time.perf_counter()
+    spec = demo_spec(duration=duration, seed=seed, methods=methods).validate()
+    out = pathlib.Path(out_dir)
+    say(f"sb2g demo: {len(spec.methods)} methods ({', '.join(spec.methods)}) x 1 episode of {spec.duration:g} s "
+        f"on the default two-floor office (seed {spec.seed}), one vmapped batch on {jax.devices()[0].device_kind}")
+    summary = study.run_study(spec, out, progress=None, live=live if live is not None else study.ProgressLine())
+    figures = plots.write_figures(out)
+    wall = time.perf_counter() - t0
+    say(metrics_table(summary, spec.methods))
+    say("figures:")
+    for p in figures:
+        say(f"  {p}")
+    say(f"results in {out} (sb2g plot {out} redraws the figures); wall {wall:.0f} s. The paper's episodes are "
+        f"700 s: sb2g study --methods sb2g,coverage_inspect,coverage --episodes 5 --duration 700 --out runs/paper")
+    return {"summary": summary, "figures": figures, "wall": wall}
+
 
 # A 20 m x 4 m corridor (0.25 m cells) walled on both long sides.
 _RES = 0.25
@@ -52,7 +115,7 @@ def _walk(params, grid, key, num_steps: int):
     return jax.lax.scan(step, b0, (poses, jax.random.split(key, num_steps)))
 
 
-def run(seed: int = 0, num_steps: int = 39, out=print) -> dict:
+def run_belief(seed: int = 0, num_steps: int = 39, out=print) -> dict:
     """Runs the walk and prints what happens. Returns the final class beliefs of the opened slots."""
     params = SensorParams.default()
     thresholds = TransitionThresholds.default()

@@ -201,6 +201,16 @@ def episode_keys(spec: StudySpec):
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(spec.episodes))
 
 
+def batch_sharding() -> NamedSharding:
+    """The sharding of a batch: its leading (episode) axis split over all local devices."""
+    return NamedSharding(Mesh(np.array(jax.local_devices()), (EPISODE_AXIS,)), P(EPISODE_AXIS))
+
+
+def batch_put(tree):
+    """``tree`` on the local devices, split along its leading (episode) axis (``batch_sharding``)."""
+    return jax.device_put(tree, batch_sharding())
+
+
 def stack_flags(methods) -> ep.MethodFlags:
     """``MethodFlags`` with a leading batch axis: one method name per episode of a batch."""
     flags = [ep.method_flags(m) for m in methods]
@@ -524,8 +534,7 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
         interest = np.asarray(jax.vmap(ep.interest_mask)(worlds))
         obj_class = np.asarray(worlds.obj_class)
         keys = episode_keys(spec)
-        mesh = Mesh(np.array(jax.local_devices()), (EPISODE_AXIS,))
-        sharding = NamedSharding(mesh, P(EPISODE_AXIS))
+        sharding = batch_sharding()
         length, count = chunking(config.num_decisions, chunk)
         t0, chunk_walls = time.perf_counter(), []
         for step in range(start, total):
@@ -575,6 +584,6 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
     return summary
 
 
-__all__ = ["StudySpec", "run_study", "run_batch", "stack_flags", "chunking", "load_results", "ProgressLine",
+__all__ = ["StudySpec", "run_study", "run_batch", "stack_flags", "batch_sharding", "batch_put", "chunking", "load_results", "ProgressLine",
            "maybe_initialize_distributed", "study_worlds", "episode_keys", "summarize", "timeseries", "details",
            "TRACED_EPISODES", "CHUNK_DECISIONS"]
