@@ -350,7 +350,9 @@ def objects_figure(data: StudyData) -> Figure:
                 ax.errorbar(ks, means, yerr=cis, color=color, marker="D", markersize=5, lw=1.6, capsize=3, zorder=3)
         ax.set_xlabel("k-th object inspected in the episode")
         ax.set_ylabel(ylabel)
-        ax.set_ylim(0, None)
+        finite = np.where(interest, np.stack([d[f"{m}/{key}"] for m in methods]), np.inf)
+        finite = finite[np.isfinite(finite)]
+        ax.set_ylim(0, 1.15 * float(finite.max()) + 1e-3 if finite.size else 1.0)
         ax.grid(alpha=0.3)
         if not any_inspected:
             ax.text(0.5, 0.5, "no object inspected", transform=ax.transAxes, ha="center", va="center",
@@ -365,7 +367,7 @@ def objects_figure(data: StudyData) -> Figure:
     if (single or show_points) and any_inspected:
         handles += [Line2D([], [], marker=CLASS_STYLE[c][0], color="#999999", markeredgecolor="black" if single else
                            None, linestyle="none", label=CLASS_STYLE[c][2]) for c in (0, 1, 2)]
-    axes[0].legend(handles=handles, loc="upper left", fontsize=8)
+    axes[0].legend(handles=handles, loc="best", fontsize=8)
     fig.suptitle("Inspection time and travel distance per object", fontsize=13)
     return fig
 
