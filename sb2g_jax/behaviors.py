@@ -34,6 +34,7 @@ IDLE = 0
 NAVIGATE = 1
 VELOCITY = 2
 CLIMB = 3
+APPROACH = 4  # closed-loop drive to an exact point and yaw (the last metres before a staircase)
 
 
 class Plan(NamedTuple):
@@ -44,6 +45,7 @@ class Plan(NamedTuple):
     goal_yaw: chex.Array  # [] yaw to take at the goal (nan: any)
     velocity: chex.Array  # [3] body-frame (vx, vy, wz) (VELOCITY)
     stair: chex.Array  # [] int32 slot of the staircase (CLIMB), or -1
+    point: chex.Array  # [2] world xy to reach exactly (APPROACH)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +61,11 @@ class BehaviorParams:
     stair_yaw_tol: float = 0.08  # rad
     standoff_window: int = 12  # cells searched around an object for a stand-off cell
     min_gain: float = 1e-3  # nats: a search plan expecting less walks to the stand-off instead
+    stair_view: float = 1.5  # m before the stair bottom: where the robot looks at the staircase before it
+    stair_pos_std: float = 0.1  # m: believed stair position precise enough to commit to the approach
+    stair_yaw_std: float = 0.05  # rad: same for its yaw
+    approach_gain: float = 2.0  # 1/s, proportional gain of the APPROACH controller
+    approach_speed: float = 0.4  # m/s cap of the APPROACH controller
 
 
 class DecisionData(NamedTuple):
@@ -77,11 +84,29 @@ class DecisionData(NamedTuple):
     climbing: chex.Array  # [] bool
 
 
-def _plan(grid_shape, mode, goal=None, goal_yaw=jnp.nan, velocity=None, stair=-1) -> Plan:
+def _plan(grid_shape, mode, goal=None, goal_yaw=jnp.nan, velocity=None, stair=-1, point=None) -> Plan:
     h, w = grid_shape
     return Plan(mode=jnp.int32(mode), goal=jnp.zeros((h, w), bool) if goal is None else goal,
                 goal_yaw=jnp.asarray(goal_yaw, jnp.float32),
-                velocity=jnp.zeros(3) if velocity is None else velocity, stair=jnp.asarray(stair, jnp.int32))
+                velocity=jnp.zeros(3) if velocity is None else velocity, stair=jnp.asarray(stair, jnp.int32),
+                point=jnp.zeros(2) if point is None else jnp.asarray(point, jnp.float32))
+
+
+def approach_velocity(pose, point, goal_yaw, sim_config, params: "BehaviorParams") -> chex.Array:
+    """Body-frame ``(vx, vy, wz)`` driving ``pose`` straight to ``point`` (xy) while turning to ``goal_yaw``.
+
+    A proportional controller run at every control step (the APPROACH mode): the staircase's
+    approach tolerances are finer than a map cell, which cell-based navigation cannot meet.
+    """
+    d = point - pose[:2]
+    c, s = jnp.cos(pose[3]), jnp.sin(pose[3])
+    body = jnp.stack([c * d[0] + s * d[1], -s * d[0] + c * d[1]]) * params.approach_gain
+    body = body * jnp.minimum(1.0, params.approach_speed / jnp.maximum(jnp.linalg.norm(body), 1e-9))
+    vx = jnp.clip(body[0], -sim_config.max_backward_speed, sim_config.max_forward_speed)
+    vy = jnp.clip(body[1], -sim_config.max_lateral_speed, sim_config.max_lateral_speed)
+    yaw = jnp.where(jnp.isnan(goal_yaw), pose[3], goal_yaw)
+    wz = jnp.clip(params.approach_gain * wrap_angle(yaw - pose[3]), -sim_config.max_yaw_rate, sim_config.max_yaw_rate)
+    return jnp.stack([vx, vy, wz])
 
 
 def _standoff(ctx: Context, target, standoff_m, params: BehaviorParams):
@@ -157,7 +182,11 @@ def active_search(label: int, params: BehaviorParams = BehaviorParams()) -> Beha
 
 
 def inspection(label: int, params: BehaviorParams = BehaviorParams()) -> Behavior:
-    """Extinguisher or door inspection: reach the stand-off pose facing the object, hold, measure."""
+    """Extinguisher or door inspection: reach the stand-off pose facing the object, hold, measure.
+
+    Done after ``inspect_hold`` s at the stand-off with the class still confirmed; a target that
+    turns out to be no such object, or whose stand-off has no path, is left to the graph's edges.
+    """
     standoff = params.standoff_fe if label == FIRE_EXTINGUISHER else params.standoff_door
 
     def policy(ctx: Context, target, key):
@@ -166,9 +195,13 @@ def inspection(label: int, params: BehaviorParams = BehaviorParams()) -> Behavio
         return _plan(goal.shape, NAVIGATE, goal=goal, goal_yaw=yaw)
 
     def done(ctx: Context, target):
-        # Measured after holding the stand-off; or given up when no path leads there (time wasted).
+        # Measured after holding the stand-off with the class confirmed (p > behavior_prob): while
+        # the robot stands facing a doubtful target its detections (or misses) settle the class,
+        # and the graph's reject edge (B^a) or unreachable edge ends the behaviour instead.
         data: DecisionData = ctx.extra
-        return (data.at_goal_time >= params.inspect_hold) | ~data.goal_reachable
+        t = jnp.maximum(target, 0)
+        confirmed = ctx.objects.class_probs[t, label] > ctx.thresholds.behavior_prob
+        return (data.at_goal_time >= params.inspect_hold) & confirmed
 
     return Behavior(name=f"inspect_{_NAMES[label]}", policy=policy, done=done)
 
@@ -190,18 +223,32 @@ def stair_aligned(ctx: Context, target, params: BehaviorParams) -> chex.Array:
 
 
 def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
-    """Align with the believed stair pose, switch gait and climb; done once on the next floor."""
+    """Look at the staircase, align with its believed bottom pose, switch gait and climb; done on the next floor.
+
+    Phases: navigate to the viewpoint ``stair_view`` before the bottom, facing up the stairs, and
+    stand there while the detections refine the belief (a climb from a pose error above the
+    simulator's tolerance is catastrophic); once the believed position and yaw are precise
+    (``stair_pos_std``, ``stair_yaw_std``), drive the last metres closed-loop (APPROACH) to the exact
+    bottom pose, and climb when aligned within ``stair_pos_tol`` / ``stair_yaw_tol``.
+    """
     def policy(ctx: Context, target, key):
         del key
         data: DecisionData = ctx.extra
         t = jnp.maximum(target, 0)
         o = ctx.objects
-        goal = _stair_goal(data.grid, o.mean[t])
+        yaw = o.yaw[t]
+        heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
+        view_xy = o.mean[t, :2] - params.stair_view * heading
+        view = _stair_goal(data.grid, jnp.concatenate([view_xy, o.mean[t, 2:]]))
+        view = jnp.where(jnp.any(view & data.passable), view, _stair_goal(data.grid, o.mean[t]))
+        precise = (bel.max_std(o.cov[t]) < params.stair_pos_std) & (jnp.sqrt(o.yaw_var[t]) < params.stair_yaw_std)
+        near = jnp.linalg.norm(ctx.robot_pose[:2] - o.mean[t, :2]) <= params.stair_view + 0.5
         aligned = stair_aligned(ctx, target, params)
-        climb = aligned | data.climbing
-        nav_plan = _plan(goal.shape, NAVIGATE, goal=goal, goal_yaw=o.yaw[t])
-        climb_plan = _plan(goal.shape, CLIMB, stair=target)
-        return jax.tree.map(lambda a, b: jnp.where(climb, a, b), climb_plan, nav_plan)
+        nav_plan = _plan(view.shape, NAVIGATE, goal=view, goal_yaw=yaw)
+        approach_plan = _plan(view.shape, APPROACH, goal_yaw=yaw, point=o.mean[t, :2])
+        climb_plan = _plan(view.shape, CLIMB, stair=target)
+        plan = jax.tree.map(lambda a, b: jnp.where(precise & near, a, b), approach_plan, nav_plan)
+        return jax.tree.map(lambda a, b: jnp.where(aligned | data.climbing, a, b), climb_plan, plan)
 
     def done(ctx: Context, target):
         data: DecisionData = ctx.extra
@@ -212,5 +259,5 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
 
 _NAMES = {FIRE_EXTINGUISHER: "fe", DOOR: "door", STAIRS: "stairs"}
 
-__all__ = ["IDLE", "NAVIGATE", "VELOCITY", "CLIMB", "Plan", "BehaviorParams", "DecisionData", "coverage",
+__all__ = ["IDLE", "NAVIGATE", "VELOCITY", "CLIMB", "APPROACH", "Plan", "approach_velocity", "BehaviorParams", "DecisionData", "coverage",
            "active_search", "inspection", "stair_climbing", "at_standoff", "stair_aligned"]

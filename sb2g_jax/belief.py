@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sb2g_jax import observation as obs
-from sb2g_jax.config import TO_INSPECT, SensorParams, TransitionThresholds
+from sb2g_jax.config import INSPECTED, OTHER, TO_INSPECT, SensorParams, TransitionThresholds
 from sb2g_jax.grid import OccupancyGrid
 
 NO_SOURCE = -1  # source_id of a slot opened by a detection of unknown origin
@@ -342,7 +342,7 @@ class _ScanCarry(NamedTuple):
 
 def update(belief: Belief, detections: Detections, params: SensorParams, grid: Optional[OccupancyGrid] = None,
            *, association: str = "gated", floor_height=DEFAULT_FLOOR_HEIGHT, gate=CHI2_3DOF_99,
-           class_prior: Optional[chex.Array] = None) -> Belief:
+           class_prior: Optional[chex.Array] = None, recycle_prob=None) -> Belief:
     """The belief update ``tau`` for one frame of padded detections.
 
     For each real detection (in order): the noise ``R(label)`` at each candidate slot's mean plus
@@ -363,6 +363,10 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
       floor_height: metres floor to floor, for the same-floor rule.
       gate: chi-square gate on the squared Mahalanobis distance (default 99%, 3 dof).
       class_prior: ``[L]`` class prior of a new slot (default uniform).
+      recycle_prob: when every slot is in use, a new detection may take over the active slot most
+        certainly ``OTHER`` (``class_probs[OTHER] > recycle_prob``, not inspected, not joined this
+        frame): clutter and rejected look-alikes would otherwise fill the belief and shut out real
+        objects. ``None`` (default): never; the detection is dropped.
 
     Returns:
       The posterior ``Belief``.
@@ -407,8 +411,15 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
             best, found = best_gated, found_gated
 
         free = ~objs.active
-        new_slot = jnp.argmax(free)
-        can_open = jnp.any(free)
+        if recycle_prob is None:
+            new_slot = jnp.argmax(free)
+            can_open = jnp.any(free)
+        else:
+            p_other = objs.class_probs[:, OTHER]
+            recyclable = objs.active & ~carry.joined & (objs.status != INSPECTED) & (p_other > recycle_prob)
+            pick = jnp.where(free, 2.0, jnp.where(recyclable, p_other, -1.0))  # a free slot first
+            new_slot = jnp.argmax(pick)
+            can_open = jnp.any(free | recyclable)
         do_join = real & found
         do_open = real & ~found & can_open
         do_drop = real & ~found & ~can_open
@@ -438,7 +449,7 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
             class_probs=upd(objs.class_probs, sel(p_j, p_new)),
             status=upd(objs.status, sel(objs.status[slot], jnp.int32(TO_INSPECT))),
             active=upd(objs.active, True),
-            num_detections=upd(objs.num_detections, objs.num_detections[slot] + 1),
+            num_detections=upd(objs.num_detections, sel(objs.num_detections[slot] + 1, 1)),
             source_id=upd(objs.source_id, sel(objs.source_id[slot], oid.astype(jnp.int32))),
             floor=upd(objs.floor, sel(objs.floor[slot], robot_floor)),
         )

@@ -16,6 +16,9 @@ traced ``MethodFlags`` record switches edges on or off, so the four methods comp
   class nearby is a false inspection).
 * ``coverage_inspect``: coverage + semantic behaviours without active search: a slot entering
   ``B^search-l`` is inspected unconfirmed.
+Coverage drives to the nearest coverage target: the informative frontier of the robot's
+occupancy map (``mapping.informative_frontier``) or free space its cameras have not yet covered.
+
 * ``oracle``: knows the objects (its belief starts with every true object of interest, exact and
   certain), the floor plan and where it is (perfect odometry, so that what it knows stays in its
   frame), ignores clutter; otherwise as ``coverage_inspect``. An upper bound.
@@ -92,6 +95,9 @@ class EpisodeConfig:
     clearance_cells: int = 1  # static dilation half-width (cells); exact for clearance <= 1.5 cells
     escape_cells: int = 2  # free cells this close to the robot stay passable (it may stand in a margin)
     frontier_min_cells: int = 4  # frontier cells a 5x5 window needs to count (mapping.informative_frontier)
+    uncovered_window: int = 2  # camera-uncovered free cells count as coverage targets where a
+    uncovered_min_cells: int = 12  # (2 w + 1)^2 window holds at least this many of them
+    visit_radius: float = 1.0  # m: coverage targets this close to any decision pose so far are dropped
     nav_iters: int = 48  # distance-field sweeps per decision
     lookahead_cells: int = 4
     frontier_reach_cells: int = 4
@@ -101,6 +107,7 @@ class EpisodeConfig:
     covered_fraction: float = 0.8  # floor counts as covered above this camera coverage
     inspect_tolerance: float = 1.0  # m: a true object this close to the inspected slot is the one read
     association: str = "gated"
+    recycle_prob: float | None = 0.95  # a full belief reuses slots this certainly OTHER (belief.update)
 
     @property
     def decision_steps(self) -> int:
@@ -197,8 +204,9 @@ def build_graph(params: beh.BehaviorParams = beh.BehaviorParams()) -> gr.Graph:
     edges.append(gr.Edge("coverage", "climb_stairs",
                          _gated(gr.enters_search_set_for_inspection(STAIRS, require_floor_covered=True), "unconfirmed")))
     for label in (FIRE_EXTINGUISHER, DOOR):
-        edges.append(gr.Edge("coverage", _SEARCH_NODE[label],
-                             _gated(_confirmed_excluded(gr.enters_search_set(label), label), "search")))
+        # A slot in B^search-l (confirmed or not): the search behaviour refines it or, once its class
+        # and position are certain, walks to the stand-off until B^l holds.
+        edges.append(gr.Edge("coverage", _SEARCH_NODE[label], _gated(gr.enters_search_set(label), "search")))
     edges.append(gr.Edge("coverage", "search_stairs",
                          _gated(_when_covered(_confirmed_excluded(gr.enters_search_set(STAIRS), STAIRS)), "search")))
     for label in (FIRE_EXTINGUISHER, DOOR, STAIRS):
@@ -211,6 +219,10 @@ def build_graph(params: beh.BehaviorParams = beh.BehaviorParams()) -> gr.Graph:
     for label in (FIRE_EXTINGUISHER, DOOR, STAIRS):
         node = _SEMANTIC_NODE[label]
         edges.append(gr.Edge(node, "coverage", gr.target_lost))
+        # What the robot sees on the way may show the target is no such object (B^a): give it up.
+        edges.append(gr.Edge(node, "coverage", gr.target_in_reject_set(label), effect=gr.mark_rejected))
+        # No path to the stand-off (or the staircase's viewpoint): give the target up.
+        edges.append(gr.Edge(node, "coverage", _goal_unreachable, effect=gr.mark_rejected))
         edges.append(gr.Edge(node, "coverage", gr.behavior_done, effect=gr.mark_inspected))
     return gr.Graph(behaviors=behaviors, edges=tuple(edges))
 
@@ -237,6 +249,8 @@ class EpisodeState(NamedTuple):
     target: chex.Array  # [] int32
     at_goal_time: chex.Array  # [] s at the inspection stand-off
     goal_reachable: chex.Array  # [] bool the last decision's goal had a path from the robot
+    coverage_goal: chex.Array  # [2] xy of the coverage behaviour's goal at the last decision (nan: none)
+    visited: chex.Array  # [F, H, W] bool cells within visit_radius of where the robot has been
     floor_at_start: chex.Array  # [] int32
     metrics: Metrics
     key: chex.PRNGKey
@@ -311,7 +325,8 @@ def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig) -> Episo
                       false_inspections=jnp.zeros((), jnp.int32), closest=jnp.full(o, CLOSEST_CAP),
                       path_length=jnp.zeros(()), failed=jnp.zeros((), bool))
     return EpisodeState(sim=s, belief=b, maps=maps, node=jnp.int32(0), target=jnp.int32(gr.NO_TARGET),
-                        at_goal_time=jnp.zeros(()), goal_reachable=jnp.ones((), bool), floor_at_start=jnp.int32(0),
+                        at_goal_time=jnp.zeros(()), goal_reachable=jnp.ones((), bool), coverage_goal=jnp.full(2, jnp.nan),
+                        visited=jnp.zeros(world.occupancy.shape, bool), floor_at_start=jnp.int32(0),
                         metrics=metrics, key=k_ep)
 
 
@@ -335,14 +350,17 @@ def _truth_check(world, metrics: Metrics, objects: bel.ObjectBelief, slot, label
 
 
 def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None = None,
-                thresholds: TransitionThresholds | None = None, config: EpisodeConfig = EpisodeConfig()):
+                belief_params: SensorParams | None = None, thresholds: TransitionThresholds | None = None,
+                config: EpisodeConfig = EpisodeConfig()):
     """Runs one episode (Algorithm 1) and returns ``(final EpisodeState, Trace)``. Consumes ``key``.
 
     Args:
       world: a ``World`` (one element of a vmapped batch).
       key: PRNG key of the episode (simulator noise, planner primitives and samples).
       flags: ``method_flags(name)`` (traced, so methods share one compilation).
-      params: the sensor model, used by the simulated detector and by the robot's belief alike.
+      params: the true sensor model of the simulated detector (and, by default, the robot's model).
+      belief_params: the sensor model the robot believes in (belief updates, planner, camera
+        coverage), e.g. one fitted by ``calibrate``; default ``params``.
       thresholds: the belief-set thresholds (default Table I).
       config: static episode settings.
 
@@ -350,24 +368,27 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
     ``lax.scan``); call those two directly to run an episode in chunks (e.g. to report progress).
     """
     state = init_episode(world, key, flags, config)
-    step = functools.partial(decide, world, flags=flags, params=params, thresholds=thresholds, config=config)
+    step = functools.partial(decide, world, flags=flags, params=params, belief_params=belief_params,
+                             thresholds=thresholds, config=config)
     return jax.lax.scan(lambda s, _: step(s), state, None, length=config.num_decisions)
 
 
 def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorParams | None = None,
-           thresholds: TransitionThresholds | None = None, config: EpisodeConfig = EpisodeConfig()):
+           belief_params: SensorParams | None = None, thresholds: TransitionThresholds | None = None,
+           config: EpisodeConfig = EpisodeConfig()):
     """One decision period of Algorithm 1: transition, plan, then ``config.decision_steps`` simulator steps.
 
     Returns ``(next EpisodeState, Trace record of this decision)`` (the record's fields without the
     leading ``[D]`` axis). Arguments as in ``run_episode``.
     """
     params = SensorParams.default() if params is None else params
+    belief_params = params if belief_params is None else belief_params
     thresholds = TransitionThresholds.default() if thresholds is None else thresholds
     graph = build_graph(config.behavior)
     cfg = config
     fh = world.floor_height
     interest = interest_mask(world)
-    cams = params
+    cams = belief_params
     lidar_samples = int(np.ceil(cfg.sim.lidar_range / (0.25 / 2))) + 1  # fine enough for >= 0.25 m cells
     cov_samples = int(np.ceil(cfg.coverage_range / (0.25 / 2))) + 1
     idx = {name: i for i, name in enumerate(NODES)}
@@ -390,18 +411,44 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     passable = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells) | (
         escape & (grid.data == FREE))
     passable = passable.at[cell[0], cell[1]].set(True)
-    frontier = mapping.informative_frontier(grid, min_cells=cfg.frontier_min_cells)
+    # Coverage targets: the informative frontier of the occupancy map and the free space the
+    # cameras have not yet seen (objects hang on walls the LIDAR mapped from afar).
+    uncovered = (grid.data == FREE) & ~fmap.coverage
+    k = 2 * cfg.uncovered_window + 1
+    n_unc = jax.lax.reduce_window(uncovered.astype(jnp.int32), 0, jax.lax.add, (k, k), (1, 1), "SAME")
+    explore = mapping.informative_frontier(grid, min_cells=cfg.frontier_min_cells)
+    unseen = uncovered & (n_unc >= cfg.uncovered_min_cells)
     # Frontier cells right around the robot are gaps between LIDAR beams or its own blind
     # spot, not unexplored space worth driving to: coverage targets frontiers farther out.
-    near_robot = ((rr - cell0[0]) ** 2 + (cc - cell0[1]) ** 2) * grid.resolution ** 2 <= cfg.frontier_min_dist ** 2
-    frontier = frontier & ~near_robot
-    f_goal, has_frontier = nav.frontier_goal(grid, pose, passable, frontier, max_iters=cfg.nav_iters,
+    dist2 = ((rr - cell0[0]) ** 2 + (cc - cell0[1]) ** 2) * grid.resolution ** 2
+    near_robot = dist2 <= cfg.frontier_min_dist ** 2
+    # Targets where the robot has already been are what its sensors cannot resolve (corners the
+    # camera rays miss, gaps the LIDAR grazes): going back would only repeat the visit.
+    visited = state.visited[floor] | (dist2 <= cfg.visit_radius ** 2)
+    near_robot = near_robot | visited
+    # Exploration first (the LIDAR maps rooms through their doorways from the corridor), then the
+    # space the cameras have not seen.
+    g_explore, has_explore = nav.frontier_goal(grid, pose, passable, explore & ~near_robot, max_iters=cfg.nav_iters,
+                                               reach_cells=cfg.frontier_reach_cells)
+    g_unseen, has_unseen = nav.frontier_goal(grid, pose, passable, unseen & ~near_robot, max_iters=cfg.nav_iters,
                                              reach_cells=cfg.frontier_reach_cells)
-    covered = (mapping.coverage_fraction(fmap) >= cfg.covered_fraction) | ~has_frontier
+    f_goal = jnp.where(has_explore, g_explore, g_unseen)
+    has_frontier = has_explore | has_unseen
+    # Commitment: keep driving to the previous coverage goal while it is still a target and was
+    # reachable, instead of switching whenever another target becomes marginally nearer.
+    prev = state.coverage_goal
+    d_prev = jnp.hypot((cc + 0.5) * grid.resolution + grid.origin[0] - prev[0],
+                       (rr + 0.5) * grid.resolution + grid.origin[1] - prev[1])
+    targets = jnp.where(has_explore, explore, unseen) & ~near_robot
+    kept = passable & nav.dilate(targets, cfg.frontier_reach_cells) & (d_prev <= 1.0)
+    keep = (state.node == 0) & state.goal_reachable & jnp.any(kept) & jnp.isfinite(prev[0])
+    f_goal = jnp.where(keep, kept, f_goal)
+    # The oracle knows the floor plan and its objects: there is nothing to discover.
+    covered = (mapping.coverage_fraction(fmap) >= cfg.covered_fraction) | ~has_frontier | flags.oracle
     # Branch and bound on the current target (used only by the search behaviours).
     t = jnp.maximum(state.target, 0)
     o = state.belief.objects
-    res = bnb.search(o.mean[t], o.cov[t], o.class_probs[t], pose, grid, params, cfg.planner, k_plan)
+    res = bnb.search(o.mean[t], o.cov[t], o.class_probs[t], pose, grid, belief_params, cfg.planner, k_plan)
     k_prim, _ = jax.random.split(k_plan)
     prims = bnb.motion_primitives(k_prim, cfg.planner)
     search_velocity = prims[jnp.clip(res.indices[0], 0, prims.shape[0] - 1)]
@@ -470,8 +517,10 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
                             max_yaw_rate=cfg.sim.max_yaw_rate,
                             goal_yaw=jnp.where(jnp.isnan(plan.goal_yaw), 0.0, plan.goal_yaw),
                             dt=cfg.sim.control_dt)
+        approach = beh.approach_velocity(p, plan.point, plan.goal_yaw, cfg.sim, cfg.behavior)
         velocity = jnp.where(plan.mode == beh.NAVIGATE, follow,
-                             jnp.where(plan.mode == beh.VELOCITY, plan.velocity, 0.0))
+                             jnp.where(plan.mode == beh.VELOCITY, plan.velocity,
+                                       jnp.where(plan.mode == beh.APPROACH, approach, 0.0)))
         control = sim.Control(velocity=velocity, climb=(plan.mode == beh.CLIMB) & (i == 0),
                               stair=jnp.int32(-1))
         true_before = sim.true_pose(s)
@@ -482,8 +531,8 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
         dets = dets.replace(mask=dets.mask & ~(flags.oracle & (dets.object_id < 0)))
         f_now = jnp.clip(_floor(sensor.odom_pose, fh), 0, world.occupancy.shape[0] - 1)
         fm = _floor_map(maps, f_now)
-        b_new = bel.update(b, dets, params, mapping.occupancy_grid(fm), association=cfg.association,
-                           floor_height=fh)
+        b_new = bel.update(b, dets, belief_params, mapping.occupancy_grid(fm), association=cfg.association,
+                           floor_height=fh, recycle_prob=cfg.recycle_prob)
         # The oracle knows its objects exactly: detections change nothing of what it believes.
         b = jax.tree.map(lambda old, new: jnp.where(flags.oracle, old, new), b, b_new)
         scan = mapping.LidarScan(pose=sensor.odom_pose, angles=sensor.lidar_angles, ranges=sensor.lidar_ranges,
@@ -505,17 +554,29 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
 
     (s, b, maps, metrics), _ = jax.lax.scan(inner, (state.sim, belief, state.maps, metrics),
                                             jnp.arange(cfg.decision_steps))
+    # Objects are believed in the odometry frame, which drifts from the world: what was seen long
+    # ago is known less precisely now. Their covariances grow by the robot's odometry covariance
+    # growth over this decision (isotropic, so they stay SPD), so old estimates get re-observed
+    # (e.g. a staircase before the climb) instead of trusted.
+    d_cov = s.odom_cov - state.sim.odom_cov
+    q_xy = jnp.maximum(0.0, 0.5 * (d_cov[0, 0] + d_cov[1, 1]))
+    q_yaw = jnp.maximum(0.0, d_cov[3, 3])
+    ob = b.objects
+    grow = ob.active[:, None, None] * jnp.diag(jnp.array([1.0, 1.0, 0.0]))[None] * q_xy
+    b = b.replace(objects=ob.replace(cov=ob.cov + grow, yaw_var=ob.yaw_var + jnp.where(ob.active, q_yaw, 0.0)))
     # Staircases climbed count as inspected (the simulator knows which one).
     climbed = (s.climbs > 0) & ~metrics.inspected
     metrics = metrics._replace(inspected=metrics.inspected | (s.climbs > 0),
                                inspect_time=jnp.where(climbed, s.time, metrics.inspect_time),
                                inspect_path=jnp.where(climbed, metrics.path_length, metrics.inspect_path))
-    new = EpisodeState(sim=s, belief=b, maps=maps, node=node, target=target, at_goal_time=at_goal_time,
-                       goal_reachable=goal_reachable, floor_at_start=floor_at_start, metrics=metrics, key=key)
     n_goal = jnp.sum(plan.goal)
     goal_rc = jnp.stack([jnp.sum(plan.goal * rr), jnp.sum(plan.goal * cc)]) / jnp.maximum(n_goal, 1)
     goal_xy = grid.origin + (goal_rc[::-1] + 0.5) * grid.resolution
     goal_xy = jnp.where((plan.mode == beh.NAVIGATE) & (n_goal > 0), goal_xy, jnp.nan)
+    new = EpisodeState(sim=s, belief=b, maps=maps, node=node, target=target, at_goal_time=at_goal_time,
+                       goal_reachable=goal_reachable, coverage_goal=jnp.where(node == 0, goal_xy, jnp.nan),
+                       visited=state.visited.at[floor].set(visited),
+                       floor_at_start=floor_at_start, metrics=metrics, key=key)
     rec = Trace(time=s.time, pose=sim.true_pose(s), node=node, target=target, mode=plan.mode, goal=goal_xy, odom_pose=b.robot.mean,
                 inspected=jnp.sum(metrics.inspected & interest).astype(jnp.int32),
                 closest_sum=jnp.sum(jnp.where(interest, jnp.minimum(metrics.closest, CLOSEST_CAP), 0.0)),

@@ -453,6 +453,11 @@ def _dilate_square(mask: chex.Array, radius: int) -> chex.Array:
     return out
 
 
+def dilate(mask: chex.Array, radius: int) -> chex.Array:
+    """``[H, W] bool``: cells within Chebyshev distance ``radius`` (static int >= 0) of a True cell."""
+    return _dilate_square(mask.astype(bool), _check_static_int("dilate: radius", radius, 0))
+
+
 def frontier_goal(grid: OccupancyGrid, robot_pose: chex.Array, passable: chex.Array, frontier: chex.Array, *,
                   max_iters: int, reach_cells: int = 3, cluster_m=1.0):
     """Coverage target: the approach cells of the geodesically nearest frontier.
@@ -552,5 +557,5 @@ def standoff_goal(grid: OccupancyGrid, target_xy: chex.Array, facing_yaw, stando
 
 __all__ = [
     "NavInfo", "SQRT2", "clearance_cells", "traversable", "distance_field", "follow", "follow_info", "at_goal",
-    "frontier_goal", "standoff_goal",
+    "frontier_goal", "standoff_goal", "dilate",
 ]

@@ -12,7 +12,7 @@ import pytest
 
 from sb2g_jax import belief as bel
 from sb2g_jax import observation as obs
-from sb2g_jax.config import DOOR, FIRE_EXTINGUISHER, OTHER, STAIRS, SensorParams, TransitionThresholds
+from sb2g_jax.config import DOOR, FIRE_EXTINGUISHER, INSPECTED, OTHER, STAIRS, TO_INSPECT, SensorParams, TransitionThresholds
 
 PARAMS = SensorParams.default()
 MAX_DET = 3
@@ -96,6 +96,30 @@ def test_full_belief_drops_and_counts():
     assert int(b.dropped) == 1
     b = UPDATE(b, frame([[-3.0, 0.0, 0.5], [-6.0, 5.0, 0.5]], [2, 2]))
     assert int(b.dropped) == 3
+
+
+UPDATE_RECYCLE = jax.jit(lambda b, f: bel.update(b, f, PARAMS, recycle_prob=0.95))
+
+
+def test_full_belief_recycles_the_most_certain_other_slot():
+    b = bel.init_belief(3, [0.0, 0.0, 0.0, 0.0])
+    b = UPDATE(b, frame([[3.0, -3.0, 0.5], [3.0, 3.0, 0.5], [-3.0, 0.0, 0.5]], [0, 1, 2]))
+    o = b.objects
+    # Slot 0 most certainly OTHER, slot 1 inspected (kept even though OTHER), slot 2 uncertain.
+    probs = jnp.array([[0.005, 0.005, 0.0, 0.99], [0.0, 0.01, 0.0, 0.99], [0.3, 0.2, 0.2, 0.3]])
+    b = b.replace(objects=o.replace(class_probs=probs, status=o.status.at[1].set(INSPECTED)))
+    new_det = frame([[-6.0, 5.0, 0.5]], [FIRE_EXTINGUISHER])
+    dropped = UPDATE(b, new_det)
+    assert int(dropped.dropped) == int(b.dropped) + 1
+    rec = UPDATE_RECYCLE(b, new_det)
+    assert int(rec.dropped) == int(b.dropped)
+    np.testing.assert_allclose(rec.objects.mean[0], [-6.0, 5.0, 0.5], atol=1e-5)
+    assert int(rec.objects.num_detections[0]) == 1 and int(rec.objects.status[0]) == TO_INSPECT
+    np.testing.assert_allclose(float(jnp.sum(rec.objects.class_probs[0])), 1.0, rtol=1e-5)
+    np.testing.assert_array_equal(rec.objects.mean[1:], b.objects.mean[1:])
+    # Nothing certain enough: dropped as before.
+    b2 = b.replace(objects=b.objects.replace(class_probs=jnp.full((3, 4), 0.25)))
+    assert int(UPDATE_RECYCLE(b2, new_det).dropped) == int(b.dropped) + 1
 
 
 def test_one_detection_per_slot_per_frame():

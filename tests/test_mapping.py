@@ -385,3 +385,57 @@ def test_static_argument_validation():
             max_range=1.0, num_samples=1)
     with pytest.raises(ValueError, match="height and width"):
         mapping.init_map(0, 4)
+
+
+def _informative_reference(data: np.ndarray, min_cells: int, window: int) -> np.ndarray:
+    """Loops over cells: the rule of ``mapping.informative_frontier`` written out directly."""
+    h, w = data.shape
+
+    def at(r, c):
+        return data[r, c] if 0 <= r < h and 0 <= c < w else None
+
+    def open_unknown(r, c):
+        if at(r, c) != UNKNOWN:
+            return False
+        return not any(at(r + dr, c + dc) == OCCUPIED for dr in (-1, 0, 1) for dc in (-1, 0, 1))
+
+    cand = np.zeros((h, w), bool)
+    for r in range(h):
+        for c in range(w):
+            cand[r, c] = data[r, c] == FREE and any(open_unknown(r + dr, c + dc)
+                                                    for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1)))
+    out = np.zeros((h, w), bool)
+    for r in range(h):
+        for c in range(w):
+            win = cand[max(0, r - window):r + window + 1, max(0, c - window):c + window + 1]
+            out[r, c] = cand[r, c] and win.sum() >= min_cells
+    return out
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_informative_frontier_matches_loop_reference(seed):
+    rng = np.random.default_rng(seed)
+    data = rng.choice(np.array([UNKNOWN, FREE, OCCUPIED], np.int8), size=(17, 23), p=[0.3, 0.55, 0.15])
+    grid = OccupancyGrid(data=jnp.asarray(data), resolution=jnp.float32(0.25), origin=jnp.zeros(2))
+    for min_cells, window in ((1, 1), (4, 2), (6, 2)):
+        got = np.asarray(mapping.informative_frontier(grid, min_cells=min_cells, window=window))
+        np.testing.assert_array_equal(got, _informative_reference(data, min_cells, window))
+
+
+def test_informative_frontier_ignores_gaps_in_a_wall_line():
+    # A corridor (free) along a wall line with unknown gaps, unknown space behind the wall: the
+    # gap cells touch wall cells, so the corridor next to them is not an exploration target; an
+    # open doorway onto a wide unknown room is.
+    data = np.full((12, 30), UNKNOWN, np.int8)
+    data[:4, :] = FREE  # corridor, rows 0-3
+    data[4, :] = OCCUPIED  # wall line
+    data[4, 5] = UNKNOWN  # LIDAR gaps in the wall
+    data[4, 12] = UNKNOWN
+    data[4, 20:25] = FREE  # a doorway, open onto the unknown room (rows 5-11)
+    grid = OccupancyGrid(data=jnp.asarray(data), resolution=jnp.float32(0.25), origin=jnp.zeros(2))
+    got = np.asarray(mapping.informative_frontier(grid, min_cells=3))
+    assert not got[3, 5] and not got[3, 12], "wall gaps are not frontiers"
+    assert got[4, 21:24].all(), "the doorway is"
+    assert np.asarray(mapping.frontier_cells(grid))[3, 5], "(the plain frontier does count the gap)"
+    with pytest.raises(ValueError, match="min_cells"):
+        mapping.informative_frontier(grid, min_cells=0)

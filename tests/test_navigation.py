@@ -405,3 +405,34 @@ def test_static_argument_errors():
     with pytest.raises(ValueError, match="radius_cells"):
         jax.jit(lambda g: nav.traversable(g, clearance=0.3))(grid)
     assert np.asarray(nav.traversable(grid, clearance=0.3)).sum() == 9  # concrete: radius computed
+
+
+def test_dilate_matches_bruteforce():
+    rng = np.random.default_rng(3)
+    mask = rng.random((13, 17)) < 0.05
+    for radius in (0, 1, 3):
+        got = np.asarray(nav.dilate(jnp.asarray(mask), radius))
+        want = np.zeros_like(mask)
+        for r, c in np.argwhere(mask):
+            want[max(0, r - radius):r + radius + 1, max(0, c - radius):c + radius + 1] = True
+        np.testing.assert_array_equal(got, want)
+    with pytest.raises(ValueError, match="radius"):
+        nav.dilate(jnp.asarray(mask), -1)
+
+
+def test_approach_velocity_converges_to_the_point_and_yaw():
+    from sb2g_jax import behaviors as beh
+    from sb2g_jax import sim
+
+    cfg, params = sim.SimConfig(), beh.BehaviorParams()
+    point, yaw_goal = jnp.array([1.3, -0.4]), jnp.float32(2.0)
+    pose = jnp.array([0.0, 0.0, 0.4, -0.5])
+    for _ in range(100):  # 10 s of ideal kinematics at 10 Hz
+        v = beh.approach_velocity(pose, point, yaw_goal, cfg, params)
+        assert float(v[0]) <= cfg.max_forward_speed + 1e-6 and float(v[0]) >= -cfg.max_backward_speed - 1e-6
+        assert abs(float(v[1])) <= cfg.max_lateral_speed + 1e-6 and abs(float(v[2])) <= cfg.max_yaw_rate + 1e-6
+        c, s = jnp.cos(pose[3]), jnp.sin(pose[3])
+        dxy = jnp.array([c * v[0] - s * v[1], s * v[0] + c * v[1]]) * cfg.control_dt
+        pose = pose.at[:2].add(dxy).at[3].add(v[2] * cfg.control_dt)
+    assert float(jnp.linalg.norm(pose[:2] - point)) < 0.02
+    assert abs(float(pose[3] - yaw_goal)) < 0.02
