@@ -71,7 +71,9 @@ def main(argv=None):
         wall = time.perf_counter() - t0
         s = summarize(final, trace, worlds)
         rows.append((m, s, wall))
-        print(f"  {m}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}", flush=True)
+        print(f"  {m}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}: inspected {s['inspected'][0]:.2f} "
+              f"± {s['inspected'][1]:.2f}, all inspected {s['all_done']}/{s['episodes']}, "
+              f"false {s['false_inspections'][0]:.2f}, failures {s['failures'][0]:.2f}", flush=True)
     print("\n| method | inspected (of ~{:.0f}) | 95% CI | all inspected | time to all (s) | path (m) | false inspections | failures | wall (s) |".format(rows[0][1]["objects"]))
     print("|---|---|---|---|---|---|---|---|---|")
     for m, s, wall in rows:

@@ -22,6 +22,6 @@ def test_module_all_names_exist():
 def test_cli_demo_runs(capsys):
     from sb2g_jax import cli
 
-    assert cli.main(["demo", "--seed", "1"]) == 0
+    assert cli.main(["demo", "--belief", "--seed", "1"]) == 0
     out = capsys.readouterr().out
     assert "final slot" in out
