@@ -425,13 +425,14 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     # Targets where the robot has already been are what its sensors cannot resolve (corners the
     # camera rays miss, gaps the LIDAR grazes): going back would only repeat the visit.
     visited = state.visited[floor] | (dist2 <= cfg.visit_radius ** 2)
-    near_robot = near_robot | visited
+    excluded = near_robot | visited
     # Exploration first (the LIDAR maps rooms through their doorways from the corridor), then the
-    # space the cameras have not seen.
-    g_explore, has_explore = nav.frontier_goal(grid, pose, passable, explore & ~near_robot, max_iters=cfg.nav_iters,
-                                               reach_cells=cfg.frontier_reach_cells)
-    g_unseen, has_unseen = nav.frontier_goal(grid, pose, passable, unseen & ~near_robot, max_iters=cfg.nav_iters,
-                                             reach_cells=cfg.frontier_reach_cells)
+    # space the cameras have not seen; both goals come from one distance field from the robot.
+    from_robot = nav.distance_field(passable, (rr == cell[0]) & (cc == cell[1]), max_iters=cfg.nav_iters)
+    g_explore, has_explore = nav.frontier_goal(grid, pose, passable, explore & ~excluded, max_iters=cfg.nav_iters,
+                                               reach_cells=cfg.frontier_reach_cells, from_robot=from_robot)
+    g_unseen, has_unseen = nav.frontier_goal(grid, pose, passable, unseen & ~excluded, max_iters=cfg.nav_iters,
+                                             reach_cells=cfg.frontier_reach_cells, from_robot=from_robot)
     f_goal = jnp.where(has_explore, g_explore, g_unseen)
     has_frontier = has_explore | has_unseen
     # Commitment: keep driving to the previous coverage goal while it is still a target and was
@@ -439,7 +440,7 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     prev = state.coverage_goal
     d_prev = jnp.hypot((cc + 0.5) * grid.resolution + grid.origin[0] - prev[0],
                        (rr + 0.5) * grid.resolution + grid.origin[1] - prev[1])
-    targets = jnp.where(has_explore, explore, unseen) & ~near_robot
+    targets = jnp.where(has_explore, explore, unseen) & ~excluded
     kept = passable & nav.dilate(targets, cfg.frontier_reach_cells) & (d_prev <= 1.0)
     keep = (state.node == 0) & state.goal_reachable & jnp.any(kept) & jnp.isfinite(prev[0])
     f_goal = jnp.where(keep, kept, f_goal)

@@ -459,7 +459,7 @@ def dilate(mask: chex.Array, radius: int) -> chex.Array:
 
 
 def frontier_goal(grid: OccupancyGrid, robot_pose: chex.Array, passable: chex.Array, frontier: chex.Array, *,
-                  max_iters: int, reach_cells: int = 3, cluster_m=1.0):
+                  max_iters: int, reach_cells: int = 3, cluster_m=1.0, from_robot=None):
     """Coverage target: the approach cells of the geodesically nearest frontier.
 
     Args:
@@ -473,6 +473,8 @@ def frontier_goal(grid: OccupancyGrid, robot_pose: chex.Array, passable: chex.Ar
         approach cell to exist.
       cluster_m: metres; the goal is the approach cells within this Euclidean distance of the
         nearest one.
+      from_robot: optional ``[H, W]`` field ``distance_field(passable, robot cell)`` already computed
+        (several target sets on one map share it); ``None`` computes it.
 
     Returns:
       ``(goal_mask [H, W] bool, has_goal [] bool)``; ``has_goal`` False (and an empty mask) when no
@@ -483,7 +485,8 @@ def frontier_goal(grid: OccupancyGrid, robot_pose: chex.Array, passable: chex.Ar
     robot_cell = world_to_cell(grid, robot_pose[:2])
     rr, cc = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
     seed = (rr == robot_cell[0]) & (cc == robot_cell[1])
-    from_robot = distance_field(passable, seed, max_iters=max_iters)
+    if from_robot is None:
+        from_robot = distance_field(passable, seed, max_iters=max_iters)
     approach = passable & _dilate_square(frontier.astype(bool), reach_cells)
     score = jnp.where(approach, from_robot, jnp.inf).reshape(-1)
     best = jnp.argmin(score)
