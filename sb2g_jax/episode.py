@@ -510,7 +510,7 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
                                                                      standoff, cfg.behavior))
     at_goal_time = jnp.where(standing, at_goal_time + cfg.planner.dt, at_goal_time)
 
-    def inner(carry, i):
+    def inner(carry, i, sense_step: bool):
         s, b, maps, m = carry
         p = b.robot.mean
         follow = nav.follow(field, nav_passable, grid, p, lookahead_cells=cfg.lookahead_cells,
@@ -526,24 +526,26 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
                               stair=jnp.int32(-1))
         true_before = sim.true_pose(s)
         s, sensor = sim.step(world, s, control, params=params, config=cfg.sim,
-                         odom_noise_scale=jnp.where(flags.oracle, 0.0, 1.0))
+                             odom_noise_scale=jnp.where(flags.oracle, 0.0, 1.0), sense=sense_step)
         b = b.replace(robot=bel.RobotBelief(mean=sensor.odom_pose, cov=sensor.odom_cov))
-        dets = sensor.detections
-        dets = dets.replace(mask=dets.mask & ~(flags.oracle & (dets.object_id < 0)))
-        f_now = jnp.clip(_floor(sensor.odom_pose, fh), 0, world.occupancy.shape[0] - 1)
-        fm = _floor_map(maps, f_now)
-        b_new = bel.update(b, dets, belief_params, mapping.occupancy_grid(fm), association=cfg.association,
-                           floor_height=fh, recycle_prob=cfg.recycle_prob)
-        # The oracle knows its objects exactly: detections change nothing of what it believes.
-        b = jax.tree.map(lambda old, new: jnp.where(flags.oracle, old, new), b, b_new)
-        scan = mapping.LidarScan(pose=sensor.odom_pose, angles=sensor.lidar_angles, ranges=sensor.lidar_ranges,
-                                 hit=sensor.lidar_hit)
-        fm_new = mapping.update_occupancy(fm, scan, max_range=cfg.sim.lidar_range, num_samples=lidar_samples)
-        fm_new = mapping.update_coverage(fm_new, sensor.odom_pose, cams, coverage_range=cfg.coverage_range,
-                                         num_rays_per_camera=cfg.coverage_rays, num_samples=cov_samples)
-        keep = sensor.sensed
-        fm_new = jax.tree.map(lambda a, c: jnp.where(keep, a, c), fm_new, fm)
-        maps = _set_floor_map(maps, f_now, fm_new)
+        if sense_step:
+            dets = sensor.detections
+            dets = dets.replace(mask=dets.mask & ~(flags.oracle & (dets.object_id < 0)))
+            f_now = jnp.clip(_floor(sensor.odom_pose, fh), 0, world.occupancy.shape[0] - 1)
+            fm = _floor_map(maps, f_now)
+            b_new = bel.update(b, dets, belief_params, mapping.occupancy_grid(fm), association=cfg.association,
+                               floor_height=fh, recycle_prob=cfg.recycle_prob)
+            # Only a camera frame actually taken is evidence, missed detections included (no frame
+            # between sensing steps, none while climbing); the oracle's belief does not change.
+            take = sensor.sensed & ~sensor.climbing & ~sensor.failed & ~flags.oracle
+            b = jax.tree.map(lambda old, new: jnp.where(take, new, old), b, b_new)
+            scan = mapping.LidarScan(pose=sensor.odom_pose, angles=sensor.lidar_angles, ranges=sensor.lidar_ranges,
+                                     hit=sensor.lidar_hit)
+            fm_new = mapping.update_occupancy(fm, scan, max_range=cfg.sim.lidar_range, num_samples=lidar_samples)
+            fm_new = mapping.update_coverage(fm_new, sensor.odom_pose, cams, coverage_range=cfg.coverage_range,
+                                             num_rays_per_camera=cfg.coverage_rays, num_samples=cov_samples)
+            fm_new = jax.tree.map(lambda a, c: jnp.where(sensor.sensed, a, c), fm_new, fm)
+            maps = _set_floor_map(maps, f_now, fm_new)
         true_after = sensor.true_pose
         step_len = jnp.where(sensor.climbing, 0.0, jnp.linalg.norm(true_after[:2] - true_before[:2]))
         f_true = _floor(true_after, fh)
@@ -551,10 +553,24 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
         dist = jnp.where((world.obj_floor == f_true) & interest, dist, jnp.inf)
         m = m._replace(path_length=m.path_length + step_len, closest=jnp.minimum(m.closest, dist),
                        failed=m.failed | sensor.failed)
-        return (s, b, maps, m), None
+        return s, b, maps, m
 
-    (s, b, maps, metrics), _ = jax.lax.scan(inner, (state.sim, belief, state.maps, metrics),
-                                            jnp.arange(cfg.decision_steps))
+    carry = (state.sim, belief, state.maps, metrics)
+    every = cfg.sim.sense_every
+    if cfg.decision_steps % every == 0:
+        # A decision starts on a sensing step (``step_count`` is a multiple of ``decision_steps``,
+        # hence of ``sense_every``): the schedule is known statically, so only the first step of
+        # each group of ``sense_every`` casts rays and updates the belief and the maps.
+        def group(c, g):
+            for j in range(every):
+                c = inner(c, g * every + j, sense_step=j == 0)
+            return c, None
+
+        carry, _ = jax.lax.scan(group, carry, jnp.arange(cfg.decision_steps // every))
+    else:
+        carry, _ = jax.lax.scan(lambda c, i: (inner(c, i, sense_step=True), None), carry,
+                                jnp.arange(cfg.decision_steps))
+    s, b, maps, metrics = carry
     # Objects are believed in the odometry frame, which drifts from the world: what was seen long
     # ago is known less precisely now. Their covariances grow by the robot's odometry covariance
     # growth over this decision (isotropic, so they stay SPD), so old estimates get re-observed

@@ -468,7 +468,7 @@ def _clutter(key, m, d, pose, floor_base, params: SensorParams, clutter_rate, co
 
 
 def step(world, state: SimState, control, *, params: Optional[SensorParams] = None,
-         config: SimConfig = SimConfig(), clutter_rate=None, odom_noise_scale=None):
+         config: SimConfig = SimConfig(), clutter_rate=None, odom_noise_scale=None, sense: bool = True):
     """Advances one control period (``config.control_dt``) and senses.
 
     Args:
@@ -481,10 +481,17 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
         traced (a study can sweep it), must stay in ``[0, config.max_clutter]``.
       odom_noise_scale: factor on every odometry noise constant (default 1; may be traced; 0 gives
         perfect odometry, e.g. for an oracle that knows where it is).
+      sense: static Python bool. ``True`` (default): a frame is taken when the schedule says so
+        (``step_count % sense_every == 0``). ``False``: no frame this step whatever the schedule,
+        and the ray casts are not computed at all (``sensed`` False, no LIDAR hits, no
+        detections) -- for callers that know the step is off the schedule and want its cost saved.
+        The physics, odometry and keys are the same either way.
 
     Returns:
       ``(new_state, SensorData)``.
     """
+    if not isinstance(sense, bool):
+        raise TypeError(f"sim.step: sense must be a Python bool (static), got {type(sense).__name__}")
     params = SensorParams.default() if params is None else params
     clutter_rate = config.clutter_rate if clutter_rate is None else clutter_rate
     control = _as_control(control)
@@ -528,28 +535,38 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
     d = mjx.kinematics(m, d)
 
     pose1 = true_pose(state.replace(data=d))
-    m_ray = world_model(world, config)
-    d_ray = _ray_data(m_ray)
     odom_pose, odom_cov = _odometry(k_odom, state, pose0, pose1, config,
                                     1.0 if odom_noise_scale is None else odom_noise_scale)
 
-    sensed = (state.step_count % config.sense_every) == 0
+    sensed = ((state.step_count % config.sense_every) == 0) & sense
     floor = floor_of(world, pose1)
     floor_base = floor * world.floor_height
-    with jax.named_scope("sim_sense"):
-        angles, ranges, hit = _lidar(m_ray, d_ray, pose1, floor_base, config)
-        det = _detect_objects(k_det, m_ray, d_ray, world, pose1, floor, params, config)
-        c_on, c_pos, c_yaw, c_label, c_score = _clutter(k_clut, m_ray, d_ray, pose1, floor_base, params, clutter_rate,
-                                                         config)
-        pos = jnp.concatenate([det.pos, c_pos])
-        yaw = jnp.concatenate([det.yaw, c_yaw])
-        pos, yaw = jax.vmap(lambda p, y: _to_odom_frame(pose1, odom_pose, p, y))(pos, yaw)
-        num_obj = world.obj_pos.shape[-2]
+    num_obj = world.obj_pos.shape[-2]
+    if not sense:
+        m_det = num_obj + config.max_clutter
+        angles = lidar_angles(config)
+        ranges = jnp.full(angles.shape, config.lidar_range, jnp.float32)
+        hit = jnp.zeros(angles.shape, bool)
         detections = Detections(
-            pos=pos, yaw=yaw, label=jnp.concatenate([det.label, c_label]),
-            score=jnp.concatenate([det.score, c_score]),
-            mask=jnp.concatenate([det.detected, c_on]) & sensed & ~climbing & ~failed,
+            pos=jnp.zeros((m_det, 3)), yaw=jnp.zeros(m_det), label=jnp.zeros(m_det, jnp.int32),
+            score=jnp.zeros(m_det), mask=jnp.zeros(m_det, bool),
             object_id=jnp.concatenate([jnp.arange(num_obj, dtype=jnp.int32), jnp.full(config.max_clutter, -1, jnp.int32)]))
+    else:
+        m_ray = world_model(world, config)
+        d_ray = _ray_data(m_ray)
+        with jax.named_scope("sim_sense"):
+            angles, ranges, hit = _lidar(m_ray, d_ray, pose1, floor_base, config)
+            det = _detect_objects(k_det, m_ray, d_ray, world, pose1, floor, params, config)
+            c_on, c_pos, c_yaw, c_label, c_score = _clutter(k_clut, m_ray, d_ray, pose1, floor_base, params, clutter_rate,
+                                                             config)
+            pos = jnp.concatenate([det.pos, c_pos])
+            yaw = jnp.concatenate([det.yaw, c_yaw])
+            pos, yaw = jax.vmap(lambda p, y: _to_odom_frame(pose1, odom_pose, p, y))(pos, yaw)
+            detections = Detections(
+                pos=pos, yaw=yaw, label=jnp.concatenate([det.label, c_label]),
+                score=jnp.concatenate([det.score, c_score]),
+                mask=jnp.concatenate([det.detected, c_on]) & sensed & ~climbing & ~failed,
+                object_id=jnp.concatenate([jnp.arange(num_obj, dtype=jnp.int32), jnp.full(config.max_clutter, -1, jnp.int32)]))
 
     new_state = state.replace(
         data=d, odom_pose=odom_pose, odom_cov=odom_cov, key=key, time=state.time + config.control_dt,

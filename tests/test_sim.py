@@ -219,6 +219,32 @@ def test_same_key_same_run_bit_for_bit_and_different_keys_differ():
     assert not np.array_equal(a.detections.mask, c.detections.mask) or not np.array_equal(a.detections.pos, c.detections.pos)
 
 
+def test_sense_false_skips_the_frame_and_changes_nothing_else():
+    """``step(sense=False)``: no frame (no hits, no detections, ``sensed`` False) on a step the
+    schedule would sense, the same physics, odometry and keys as the sensing step."""
+    w = OFFICES[0]
+    cfg = sim.SimConfig(sense_every=1)
+    s0 = sim.reset(w, jax.random.PRNGKey(3), config=cfg)
+    control = jnp.array([0.6, 0.1, 0.3])
+
+    @jax.jit
+    def both(s):
+        s_on, on = sim.step(w, s, control, config=cfg)
+        s_off, off = sim.step(w, s, control, config=cfg, sense=False)
+        return s_on, on, s_off, off
+
+    s_on, on, s_off, off = both(s0)
+    assert bool(on.sensed) and not bool(off.sensed)
+    assert bool(np.any(on.lidar_hit)) and not bool(np.any(off.lidar_hit))
+    assert not bool(np.any(off.detections.mask))
+    assert off.detections.pos.shape == on.detections.pos.shape
+    for a, b in zip(jax.tree.leaves(s_on), jax.tree.leaves(s_off)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(on.odom_pose), np.asarray(off.odom_pose))
+    with pytest.raises(TypeError, match="sense"):
+        sim.step(w, s0, control, config=cfg, sense=jnp.bool_(True))
+
+
 def test_lidar_map_agrees_with_truth():
     """Occupancy from MJX LIDAR along a fixed route agrees with the true map on >= 95% of known cells."""
     w = OFFICES[0]
