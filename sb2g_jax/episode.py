@@ -449,7 +449,13 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     # Branch and bound on the current target (used only by the search behaviours).
     t = jnp.maximum(state.target, 0)
     o = state.belief.objects
-    res = bnb.search(o.mean[t], o.cov[t], o.class_probs[t], pose, grid, belief_params, cfg.planner, k_plan)
+    # Only methods with search edges use it. Under vmap with per-episode flags the cond becomes a
+    # select (both run); with the flags shared by the batch (``study.run_batch`` of one method) it
+    # is a real branch, and the other methods skip the planner's cost altogether.
+    res = jax.lax.cond(
+        flags.search,
+        lambda: bnb.search(o.mean[t], o.cov[t], o.class_probs[t], pose, grid, belief_params, cfg.planner, k_plan),
+        lambda: _no_search(cfg.planner))
     k_prim, _ = jax.random.split(k_plan)
     prims = bnb.motion_primitives(k_prim, cfg.planner)
     search_velocity = prims[jnp.clip(res.indices[0], 0, prims.shape[0] - 1)]
@@ -600,6 +606,14 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
                 path_length=metrics.path_length, false_inspections=metrics.false_inspections,
                 failed=metrics.failed)
     return new, rec
+
+
+def _no_search(planner: PlannerConfig) -> bnb.SearchResult:
+    """What ``decide`` uses in place of a plan for methods without active search (never read)."""
+    h = planner.horizon
+    return bnb.SearchResult(indices=jnp.full(h, bnb.NO_PRIMITIVE, jnp.int32), poses=jnp.zeros((h, 4)),
+                            value=jnp.float32(jnp.inf), lower_bound=jnp.float32(jnp.inf),
+                            nodes_expanded=jnp.int32(0), optimal=jnp.ones((), bool), feasible=jnp.zeros((), bool))
 
 
 class _Extra(NamedTuple):

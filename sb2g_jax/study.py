@@ -234,8 +234,13 @@ def _programs(config: ep.EpisodeConfig, length: int):
     handles that), so callers pass a config whose duration is normalised: studies of any duration then
     share one compilation per (settings, batch shape, chunk length).
     """
+    def flag_axis(flags):
+        # Flags of one method for the whole batch come unbatched (see ``run_batch``).
+        return 0 if jnp.ndim(flags.search) else None
+
     def init(worlds, keys, flags):
-        states = jax.vmap(lambda w, k, f: ep.init_episode(w, k, f, config))(worlds, keys, flags)
+        states = jax.vmap(lambda w, k, f: ep.init_episode(w, k, f, config),
+                          in_axes=(0, 0, flag_axis(flags)))(worlds, keys, flags)
         # Strong types (init_episode has weakly typed constants; the chunk's outputs are strong), so
         # that the first and the later chunks hit one compilation.
         return jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), states)
@@ -248,7 +253,7 @@ def _programs(config: ep.EpisodeConfig, length: int):
                 s = jax.tree.map(lambda a, b: jnp.where(i < valid, a, b), new, s)
                 return s, {k: getattr(rec, k) for k in TRACE_FIELDS}
             return jax.lax.scan(body, state, jnp.arange(length))
-        return jax.vmap(one)(worlds, states, flags)
+        return jax.vmap(one, in_axes=(0, 0, flag_axis(flags)))(worlds, states, flags)
 
     return jax.jit(init), jax.jit(chunk)
 
@@ -265,7 +270,9 @@ def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, 
       config: episode settings; ``config.num_decisions`` decisions are run.
       worlds: a stacked ``World`` ``[B, ...]`` (may be sharded along the batch axis).
       keys: ``[B, 2]`` episode keys (consumed).
-      flags: ``MethodFlags`` with leading axis ``B`` (``stack_flags``): methods may differ per episode.
+      flags: ``MethodFlags`` with leading axis ``B`` (``stack_flags``): methods may differ per episode;
+        or one method's unbatched ``method_flags(m)`` for all ``B`` episodes (the same results, and
+        work only some methods need, such as the search planner, is then skipped by the others).
       chunk: decisions per compiled call (the chunk length is ``chunking(num_decisions, chunk)[0]``).
       on_chunk: called as ``on_chunk(decisions_done, num_decisions)`` after each chunk.
 
@@ -543,7 +550,12 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
             idx = np.array([i for _, i in padded])
             w_b = jax.device_put(jax.tree.map(lambda a: a[idx], worlds), sharding)
             k_b = jax.device_put(keys[idx], sharding)
-            f_b = jax.device_put(stack_flags([m for m, _ in padded]), sharding)
+            if len({m for m, _ in padded}) == 1:
+                # One method: its flags are shared by the batch, so per-method work (the search
+                # planner) is a real branch instead of a per-episode select.
+                f_b = ep.method_flags(padded[0][0])
+            else:
+                f_b = jax.device_put(stack_flags([m for m, _ in padded]), sharding)
             label = _batch_label(items)
             if step == start:
                 live(f"batch {step + 1}/{total} {label}: compiling (a minute or more on a CPU), then "
