@@ -23,9 +23,13 @@ occupancy map (``mapping.informative_frontier``) or free space its cameras have 
   certain), the floor plan and where it is (perfect odometry, so that what it knows stays in its
   frame), ignores clutter; otherwise as ``coverage_inspect``. An upper bound.
 
-Stairs are a task choice as well as a belief condition: the robot searches for and climbs a
+Stairs are a task choice as well as a belief condition: the robot searches for and traverses a
 staircase only once its floor is covered (camera coverage of known free space >= 0.8, or no
-frontier left). A climb counts as inspecting the staircase.
+frontier left). A traversal, up or down, counts as inspecting the staircase (DESIGN section 7).
+Both ends of a staircase are seen (its bottom from its floor, its top end from the floor above;
+``sim``), so after climbing one staircase and covering the floor above, the robot can go down
+another. When a traversal ends, the end the robot arrived at is marked traversed in its belief
+(``mark_arrival``), so that it does not take the same staircase back.
 
 Inspection outcome: when an inspection behaviour completes on slot ``i`` of class ``l``, the
 nearest true object of class ``l`` on the robot's floor within ``inspect_tolerance`` of the slot's
@@ -53,6 +57,7 @@ from sb2g_jax import navigation as nav
 from sb2g_jax.grid import FREE, OCCUPIED, world_to_cell
 from sb2g_jax.config import (DOOR, FIRE_EXTINGUISHER, INSPECTED, NUM_CLASSES, OTHER, STAIRS, PlannerConfig,
                              SensorParams, TransitionThresholds)
+from sb2g_jax.observation import wrap_angle
 
 METHODS = ("sb2g", "coverage", "coverage_inspect", "oracle")
 CLOSEST_CAP = 5.0  # m: each object's closest-distance metric is capped here
@@ -106,6 +111,7 @@ class EpisodeConfig:
     coverage_rays: int = 9  # rays per camera for coverage
     covered_fraction: float = 0.8  # floor counts as covered above this camera coverage
     inspect_tolerance: float = 1.0  # m: a true object this close to the inspected slot is the one read
+    arrival_radius: float = 2.0  # m: stair slots this close to where a traversal ends are that staircase
     association: str = "gated"
     recycle_prob: float | None = 0.95  # a full belief reuses slots this certainly OTHER (belief.update)
 
@@ -305,7 +311,54 @@ def _oracle_belief(world, b: bel.Belief, num_slots: int) -> bel.Belief:
         class_probs=o.class_probs.at[:k].set(jnp.where(keep[:, None], onehot, o.class_probs[:k])),
         active=o.active.at[:k].set(keep), source_id=o.source_id.at[:k].set(jnp.where(keep, jnp.arange(k), -1)),
         floor=o.floor.at[:k].set(jnp.where(keep, world.obj_floor[:k], 0)))
+    # The staircases' top ends (to descend them) in the slots after the objects, as far as they fit.
+    j = min(k, n - k)
+    if j > 0:
+        top = keep[:j] & (world.obj_class[:j] == STAIRS)
+        top_pos = jnp.concatenate([world.stair_top[:j, :2], ((world.obj_floor[:j] + 1) * world.floor_height)[:, None]], -1)
+        sl = slice(k, k + j)
+        o = o.replace(
+            mean=o.mean.at[sl].set(jnp.where(top[:, None], top_pos, o.mean[sl])),
+            cov=o.cov.at[sl].set(jnp.where(top[:, None, None], 1e-3 * jnp.eye(3), o.cov[sl])),
+            yaw=o.yaw.at[sl].set(jnp.where(top, wrap_angle(world.stair_top[:j, 3] + jnp.pi), o.yaw[sl])),
+            yaw_var=o.yaw_var.at[sl].set(jnp.where(top, 1e-4, o.yaw_var[sl])),
+            class_probs=o.class_probs.at[sl].set(jnp.where(
+                top[:, None], jax.nn.one_hot(STAIRS, NUM_CLASSES) * (1 - 1e-4) + 1e-4 / NUM_CLASSES, o.class_probs[sl])),
+            active=o.active.at[sl].set(top),
+            source_id=o.source_id.at[sl].set(jnp.where(top, k + jnp.arange(j), -1)),
+            floor=o.floor.at[sl].set(jnp.where(top, world.obj_floor[:j] + 1, 0)))
     return b.replace(objects=o)
+
+
+def mark_arrival(objects: bel.ObjectBelief, pose: chex.Array, floor, radius: float,
+                 floor_height=bel.DEFAULT_FLOOR_HEIGHT) -> bel.ObjectBelief:
+    """After a stair traversal: the staircase end the robot stands on is traversed, on its floor too.
+
+    Slots of ``floor`` believed to be stairs (``p(STAIRS) > 0.5``) within ``radius`` of ``pose``
+    (the arrival pose, ``[4]``) become ``INSPECTED``; when there is none, the first free slot is
+    opened there as an inspected staircase end (at the floor's height ``floor * floor_height``,
+    position certain to 0.25 m, yaw pointing back down or up the stairs, i.e. opposite to the
+    arrival heading). Without this the robot, once its new floor is covered, would take the
+    staircase it just came by back instead of another one.
+    """
+    near = (objects.active & (objects.floor == floor) & (objects.class_probs[:, STAIRS] > 0.5)
+            & (jnp.linalg.norm(objects.mean[:, :2] - pose[:2], axis=-1) <= radius))
+    status = jnp.where(near, INSPECTED, objects.status)
+    free = ~objects.active
+    slot = jnp.argmax(free)
+    opened = ~jnp.any(near) & jnp.any(free)
+    cls = jax.nn.one_hot(STAIRS, objects.class_probs.shape[-1]) * 0.99 + 0.01 / objects.class_probs.shape[-1]
+
+    def put(arr, val):
+        return arr.at[slot].set(jnp.where(opened, jnp.asarray(val, arr.dtype), arr[slot]))
+
+    return objects.replace(
+        status=put(status, INSPECTED), mean=put(objects.mean, jnp.stack([pose[0], pose[1], floor * floor_height])),
+        cov=put(objects.cov, 0.0625 * jnp.eye(3)),
+        yaw=put(objects.yaw, wrap_angle(pose[3] + jnp.pi)), yaw_var=put(objects.yaw_var, 0.01),
+        class_probs=put(objects.class_probs, cls), active=put(objects.active, True),
+        num_detections=put(objects.num_detections, 1), source_id=put(objects.source_id, -1),
+        floor=put(objects.floor, floor))
 
 
 def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig) -> EpisodeState:
@@ -336,8 +389,13 @@ def _truth_check(world, metrics: Metrics, objects: bel.ObjectBelief, slot, label
     ``near`` ``[O]`` (or True) restricts the objects the robot can physically read from where it is.
     """
     t = jnp.maximum(slot, 0)
-    d = jnp.linalg.norm(world.obj_pos[:, :2] - objects.mean[t, :2], axis=-1)
-    ok = world.obj_mask & (world.obj_class == label) & (world.obj_floor == floor) & (d <= tol) & near
+    d_bottom = jnp.linalg.norm(world.obj_pos[:, :2] - objects.mean[t, :2], axis=-1)
+    # A staircase is also what its top end on the floor above shows (sim: both ends are seen).
+    d_top = jnp.linalg.norm(world.stair_top[:, :2] - objects.mean[t, :2], axis=-1)
+    at_bottom = (world.obj_floor == floor) & (d_bottom <= tol)
+    at_top = (world.obj_class == STAIRS) & (world.obj_floor + 1 == floor) & (d_top <= tol)
+    d = jnp.where(at_bottom, d_bottom, d_top)
+    ok = world.obj_mask & (world.obj_class == label) & (at_bottom | at_top) & near
     best = jnp.argmin(jnp.where(ok, d, jnp.inf))
     hit = fire & jnp.any(ok)
     new = hit & ~metrics.inspected[best]
@@ -587,6 +645,11 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     ob = b.objects
     grow = ob.active[:, None, None] * jnp.diag(jnp.array([1.0, 1.0, 0.0]))[None] * q_xy
     b = b.replace(objects=ob.replace(cov=ob.cov + grow, yaw_var=ob.yaw_var + jnp.where(ob.active, q_yaw, 0.0)))
+    # A traversal ended in this decision: the end the robot arrived at is traversed too.
+    arrived = jnp.sum(s.climbs) > jnp.sum(state.sim.climbs)
+    f_arr = jnp.clip(_floor(b.robot.mean, fh), 0, world.occupancy.shape[0] - 1)
+    marked = mark_arrival(b.objects, b.robot.mean, f_arr, cfg.arrival_radius, fh)
+    b = b.replace(objects=jax.tree.map(lambda new, old: jnp.where(arrived, new, old), marked, b.objects))
     # Staircases climbed count as inspected (the simulator knows which one).
     climbed = (s.climbs > 0) & ~metrics.inspected
     metrics = metrics._replace(inspected=metrics.inspected | (s.climbs > 0),
@@ -627,4 +690,5 @@ class _Extra(NamedTuple):
 
 
 __all__ = ["METHODS", "MethodFlags", "method_flags", "EpisodeConfig", "NODES", "build_graph", "Metrics",
-           "EpisodeState", "Trace", "interest_mask", "init_episode", "run_episode", "decide", "CLOSEST_CAP"]
+           "EpisodeState", "Trace", "interest_mask", "init_episode", "run_episode", "decide", "mark_arrival",
+           "CLOSEST_CAP"]

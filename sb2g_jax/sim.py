@@ -38,9 +38,14 @@ pose) one ``mjx.ray`` towards it checks the line of sight (clear when nothing is
 with probability ``clutter_rate / max_clutter`` (so ``clutter_rate`` is the expected number of
 clutter detections per frame), placed in a random camera's cone on the visible free space (a
 uniform fraction of the free distance along a random bearing, capped at ``max_range``), labelled
-by the confusion row of ``OTHER`` and scored by the ``OTHER`` score model. Detections are reported
-in the world frame *through the odometry estimate* (what a robot's detector would report), in
-the ``belief.Detections`` format with ``object_id`` the world's object index (``-1`` clutter).
+by the confusion row of ``OTHER`` and scored by the ``OTHER`` score model. A staircase is seen
+from both of its ends: from its bottom floor as the stair object (its position, yaw the climbing
+direction) and from the floor above as its top end (``stair_top``'s position at that floor's
+height, yaw the direction *down* the stairs, class ``STAIRS``), so a robot can find a staircase
+to descend as it finds one to climb. Detections are reported in the world frame *through the
+odometry estimate* (what a robot's detector would report), in the ``belief.Detections`` format
+with ``object_id`` the world's object index ``i`` for an object, ``O + i`` for the top end of
+staircase ``i`` (``O`` = ``obj_pos.shape[0]``) and ``-1`` for clutter; ``M = 2 O + max_clutter``.
 
 Odometry. The true body-frame increment of each control step is corrupted with Gaussian noise
 (``odom_trans_noise`` per metre travelled and ``odom_rot_noise`` per radian turned, plus a small
@@ -166,7 +171,7 @@ class SensorData:
     lidar_angles: chex.Array  # [B] beam angles relative to the heading
     lidar_ranges: chex.Array  # [B] m (lidar_range where nothing was hit)
     lidar_hit: chex.Array  # [B] bool
-    detections: Detections  # [M = O + max_clutter] padded, world frame through the odometry
+    detections: Detections  # [M = 2 O + max_clutter] padded (objects, stair tops, clutter), world frame through the odometry
     sensed: chex.Array  # [] bool: a sensing frame was taken this step
     failed: chex.Array  # [] bool
     climbing: chex.Array  # [] bool
@@ -424,7 +429,8 @@ def _lidar(m, d, pose, floor_z, config: SimConfig):
 def _detect_objects(key, m, d, world, pose, floor, params, config: SimConfig):
     """Detections of the world's objects from the true pose (before the odometry re-expression)."""
     num_obj = world.obj_pos.shape[-2]
-    keys = jax.random.split(key, num_obj)
+    # Objects keep the key stream they always had; staircase top ends get their own.
+    keys = jnp.concatenate([jax.random.split(key, num_obj), jax.random.split(jax.random.fold_in(key, 1), num_obj)])
     cam = jnp.stack([pose[0], pose[1], floor * world.floor_height + config.camera_height])
 
     def one(k, y, yaw, cls, on_floor):
@@ -437,7 +443,14 @@ def _detect_objects(key, m, d, world, pose, floor, params, config: SimConfig):
         return det.replace(detected=det.detected & clear & on_floor & geo.in_cone)
 
     on_floor = world.obj_mask & (world.obj_floor == floor)
-    return jax.vmap(one)(keys, world.obj_pos, world.obj_yaw, world.obj_class, on_floor)
+    # Top ends of the staircases, seen from the floor above their bottom.
+    top_on = world.obj_mask & (world.obj_class == STAIRS) & (world.obj_floor + 1 == floor)
+    top_pos = jnp.concatenate([world.stair_top[:, :2], ((world.obj_floor + 1) * world.floor_height)[:, None]], -1)
+    top_yaw = wrap_angle(world.stair_top[:, 3] + jnp.pi)
+    pos = jnp.concatenate([world.obj_pos, top_pos.astype(world.obj_pos.dtype)])
+    yaw = jnp.concatenate([world.obj_yaw, top_yaw.astype(world.obj_yaw.dtype)])
+    cls = jnp.concatenate([world.obj_class, jnp.full(num_obj, STAIRS, world.obj_class.dtype)])
+    return jax.vmap(one)(keys, pos, yaw, cls, jnp.concatenate([on_floor, top_on]))
 
 
 def _clutter(key, m, d, pose, floor_base, params: SensorParams, clutter_rate, config: SimConfig):
@@ -542,15 +555,16 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
     floor = floor_of(world, pose1)
     floor_base = floor * world.floor_height
     num_obj = world.obj_pos.shape[-2]
+    ids = jnp.concatenate([jnp.arange(2 * num_obj, dtype=jnp.int32), jnp.full(config.max_clutter, -1, jnp.int32)])
     if not sense:
-        m_det = num_obj + config.max_clutter
+        m_det = 2 * num_obj + config.max_clutter
         angles = lidar_angles(config)
         ranges = jnp.full(angles.shape, config.lidar_range, jnp.float32)
         hit = jnp.zeros(angles.shape, bool)
         detections = Detections(
             pos=jnp.zeros((m_det, 3)), yaw=jnp.zeros(m_det), label=jnp.zeros(m_det, jnp.int32),
             score=jnp.zeros(m_det), mask=jnp.zeros(m_det, bool),
-            object_id=jnp.concatenate([jnp.arange(num_obj, dtype=jnp.int32), jnp.full(config.max_clutter, -1, jnp.int32)]))
+            object_id=ids)
     else:
         m_ray = world_model(world, config)
         d_ray = _ray_data(m_ray)
@@ -566,7 +580,7 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
                 pos=pos, yaw=yaw, label=jnp.concatenate([det.label, c_label]),
                 score=jnp.concatenate([det.score, c_score]),
                 mask=jnp.concatenate([det.detected, c_on]) & sensed & ~climbing & ~failed,
-                object_id=jnp.concatenate([jnp.arange(num_obj, dtype=jnp.int32), jnp.full(config.max_clutter, -1, jnp.int32)]))
+                object_id=ids)
 
     new_state = state.replace(
         data=d, odom_pose=odom_pose, odom_cov=odom_cov, key=key, time=state.time + config.control_dt,

@@ -34,6 +34,8 @@ Choices (the paper and DESIGN.md leave these open):
   ``door_open_prob`` defaults to 0 (the paper's closed doors). A staircase object is its bottom
   (z = floor's height), ``obj_yaw`` the climbing direction, ``stair_top`` the pose (x, y, z, yaw)
   reached on the next floor, ``stair_length`` the horizontal run and ``stair_width`` its width.
+  The simulator's detector also shows the top end from the floor above (``sim``), so a staircase
+  can be found and traversed downwards as well.
   The stairwell (the stair's rectangle) is free on every floor, so the floor above can be walked
   over it: a 2-D abstraction. ``gauge_pressure`` (bar) is drawn in the green zone [12, 15] with
   probability 0.8, else in [0, 10] (under-charged); 0 for non-extinguishers.

@@ -162,3 +162,41 @@ def test_episode_runs_under_jit_vmap_for_every_method():
         assert np.isfinite(np.asarray(trace.pose)).all()
         assert (np.asarray(trace.path_length)[:, -1] >= 0).all()
     assert run._cache_size() == 1
+
+
+def test_arrival_marks_the_staircase_end_the_robot_came_by():
+    """After a traversal, a stair slot at the arrival pose is inspected; with none, one is opened."""
+    from sb2g_jax.config import STAIRS
+    pose = jnp.array([3.0, 2.0, 5.4, 0.5])
+    o = bel.init_objects(4)
+    stair = jnp.array([0.0, 0.0, 1.0, 0.0])
+    o_near = o.replace(active=o.active.at[:2].set(True), floor=o.floor.at[:2].set(1),
+                       mean=o.mean.at[0].set(jnp.array([3.5, 2.5, 5.0])).at[1].set(jnp.array([9.0, 2.0, 5.0])),
+                       class_probs=o.class_probs.at[0].set(stair).at[1].set(stair))
+    out = ep.mark_arrival(o_near, pose, 1, 2.0, 5.0)
+    assert int(out.status[0]) == INSPECTED and int(out.status[1]) == 0  # the far staircase stays to do
+    assert int(out.active.sum()) == 2  # nothing opened
+    out = ep.mark_arrival(o, pose, 1, 2.0, 5.0)
+    assert bool(out.active[0]) and int(out.status[0]) == INSPECTED and int(out.floor[0]) == 1
+    np.testing.assert_allclose(np.asarray(out.mean[0]), [3.0, 2.0, 5.0])
+    assert float(out.class_probs[0, STAIRS]) > 0.9 and abs(float(out.class_probs[0].sum()) - 1) < 1e-6
+    np.testing.assert_allclose(float(jnp.cos(out.yaw[0] - (0.5 + np.pi))), 1.0, atol=1e-6)
+    assert int(out.active.sum()) == 1
+
+
+def test_a_staircase_read_at_its_top_end_is_that_staircase():
+    """``_truth_check``: a stair slot on the floor above at a staircase's top is that staircase."""
+    from sb2g_jax.config import STAIRS
+    w = world.office(jax.random.PRNGKey(0))
+    i = int(np.flatnonzero((np.asarray(w.obj_class) == STAIRS) & np.asarray(w.obj_mask))[0])
+    o = bel.init_objects(2)
+    top = jnp.concatenate([w.stair_top[i, :2], jnp.array([5.0])])
+    o = o.replace(active=o.active.at[0].set(True), mean=o.mean.at[0].set(top), floor=o.floor.at[0].set(1))
+    m0 = ep.Metrics(inspected=jnp.zeros(w.obj_pos.shape[0], bool), inspect_time=jnp.full(w.obj_pos.shape[0], jnp.inf),
+                    inspect_path=jnp.full(w.obj_pos.shape[0], jnp.inf), false_inspections=jnp.int32(0),
+                    closest=jnp.full(w.obj_pos.shape[0], 5.0), path_length=jnp.float32(0.0),
+                    failed=jnp.zeros((), bool))
+    m = ep._truth_check(w, m0, o, jnp.int32(0), STAIRS, jnp.int32(1), jnp.bool_(True), 12.0, 1.0)
+    assert bool(m.inspected[i]) and int(m.inspected.sum()) == 1 and int(m.false_inspections) == 0
+    m = ep._truth_check(w, m0, o, jnp.int32(0), STAIRS, jnp.int32(0), jnp.bool_(True), 12.0, 1.0)
+    assert int(m.inspected.sum()) == 0 and int(m.false_inspections) == 1  # not on the bottom floor

@@ -308,3 +308,32 @@ def test_stair_climb_aligned_succeeds_and_misaligned_fails():
     assert int(sim.floor_of(w, sensor.true_pose[0, -1])) == int(w.obj_floor[s_idx]) + 1
     assert bool(final.failed[1]) and int(final.climbs[1].sum()) == 0
     assert not np.asarray(sensor.detections.mask[1, 2:]).any()  # a failed robot stops; the episode is over
+
+
+def test_stair_top_is_seen_from_the_floor_above_and_can_be_descended():
+    """From the floor above, a staircase shows its top end (id ``O + i``, class STAIRS, yaw down the
+    stairs); standing at the top facing down, a climb takes the robot back to the bottom floor."""
+    w = OFFICES[0]
+    num_obj = w.obj_pos.shape[0]
+    s_idx = int(np.flatnonzero((np.asarray(w.obj_class) == 2) & np.asarray(w.obj_mask))[0])
+    top = np.asarray(w.stair_top[s_idx])
+    down = float(top[3]) + np.pi
+    z1 = (int(w.obj_floor[s_idx]) + 1) * float(w.floor_height)
+    back = top[:2] - 2.0 * np.array([np.cos(down), np.sin(down)])  # 2 m before the top, facing down
+    look = w.replace(start_pose=jnp.array([back[0], back[1], z1, down], jnp.float32))
+    descend = w.replace(start_pose=jnp.array([top[0], top[1], z1, down], jnp.float32))
+    climb = np.zeros((2, T), bool)
+    climb[1, 1] = True
+    params = SensorParams.default().replace(confusion=jnp.eye(NUM_CLASSES))
+    final, sensor = roll([look, descend], np.zeros((2, T, 3)), params=params, clutter_rate=0.0, climb=climb,
+                         stair=np.full((2, T), -1))
+    det = sensor.detections
+    seen = det.mask[0] & (det.object_id[0] == num_obj + s_idx)
+    assert seen.sum() > 5  # a stationary robot 2 m from the top end sees it in many frames
+    assert not (det.mask[0] & (det.object_id[0] == s_idx)).any()  # the bottom is a floor below
+    assert (det.label[0][seen] == 2).all()
+    np.testing.assert_allclose(det.pos[0][seen][:, :2].mean(0), top[:2], atol=0.3)
+    assert float(np.mean(np.cos(det.yaw[0][seen] - down))) > 0.95  # yaw: the direction down the stairs
+    assert not bool(final.failed[1]) and int(final.climbs[1, s_idx]) == 1
+    assert int(sim.floor_of(w, sensor.true_pose[1, -1])) == int(w.obj_floor[s_idx])
+    np.testing.assert_allclose(np.asarray(sensor.true_pose[1, -1, :2]), np.asarray(w.obj_pos[s_idx, :2]), atol=0.05)
