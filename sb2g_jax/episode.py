@@ -14,14 +14,18 @@ traced ``MethodFlags`` record switches edges on or off, so the four methods comp
 * ``coverage``: coverage only; an object counts as inspected when its belief passes through
   ``B^l`` on the way (checked against the truth: a slot in ``B^l`` with no true object of that
   class nearby is a false inspection).
-* ``coverage_inspect``: coverage + semantic behaviours without active search: a slot entering
-  ``B^search-l`` is inspected unconfirmed.
+* ``coverage_inspect``: coverage + semantic behaviours without active search: coverage switches
+  to the class's semantic behaviour when a slot is in ``B^l`` (the paper: "when the robot has
+  high confidence in performing the inspection (b in B^l)"), and climbs a staircase once it is
+  certain and the floor is covered; nothing steers the robot towards a detection that is not yet
+  confirmed.
 Coverage drives to the nearest coverage target: the informative frontier of the robot's
 occupancy map (``mapping.informative_frontier``) or free space its cameras have not yet covered.
 
 * ``oracle``: knows the objects (its belief starts with every true object of interest, exact and
   certain), the floor plan and where it is (perfect odometry, so that what it knows stays in its
-  frame), ignores clutter; otherwise as ``coverage_inspect``. An upper bound.
+  frame), ignores clutter; otherwise as ``coverage_inspect``, except that it goes to inspect each
+  object it knows of (``B^search-l`` holds for all of them from the start). An upper bound.
 
 Stairs are a task choice as well as a belief condition: the robot searches for and traverses a
 staircase only once its floor is covered (camera coverage of known free space >= 0.8, or no
@@ -32,8 +36,10 @@ another. When a traversal ends, the end the robot arrived at is marked traversed
 (``mark_arrival``), so that it does not take the same staircase back.
 
 Inspection outcome: when an inspection behaviour completes on slot ``i`` of class ``l``, the
-nearest true object of class ``l`` on the robot's floor within ``inspect_tolerance`` of the slot's
-mean is inspected (its hidden attribute is read); none there is a false inspection. Time is wasted
+nearest true object of class ``l`` on the robot's floor within ``inspect_tolerance`` of where the
+slot is relative to the robot (its mean relative to the odometry pose, placed at the true pose:
+what the robot reads is what stands in front of it, however far its odometry has drifted) is
+inspected (its hidden attribute is read); none there is a false inspection. Time is wasted
 either way. Metrics per decision: objects inspected, the sum over objects of the closest distance
 reached so far (each capped at 5 m), path length, false inspections, failures.
 """
@@ -69,14 +75,14 @@ class MethodFlags:
 
     search: chex.Array  # [] bool active semantic search edges
     inspect: chex.Array  # [] bool semantic behaviours
-    unconfirmed: chex.Array  # [] bool inspect on entering B^search-l (no search)
+    unconfirmed: chex.Array  # [] bool inspect on entering B^search-l (no search; the oracle, whose belief is certain)
     on_the_way: chex.Array  # [] bool count B^l passes as inspections (coverage baseline)
     oracle: chex.Array  # [] bool start from the true objects and map, ignore clutter
 
 
 def method_flags(method: str) -> MethodFlags:
     """The flags of a method name in ``METHODS``."""
-    table = {"sb2g": (1, 1, 0, 0, 0), "coverage": (0, 0, 0, 1, 0), "coverage_inspect": (0, 1, 1, 0, 0),
+    table = {"sb2g": (1, 1, 0, 0, 0), "coverage": (0, 0, 0, 1, 0), "coverage_inspect": (0, 1, 0, 0, 0),
              "oracle": (0, 1, 1, 0, 1)}
     if method not in table:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -107,8 +113,13 @@ class EpisodeConfig:
     lookahead_cells: int = 4
     frontier_reach_cells: int = 4
     frontier_min_dist: float = 2.0  # m: frontier cells closer to the robot are ignored by coverage
-    coverage_range: float = 4.0  # m: cameras "cover" free cells this close
-    coverage_rays: int = 9  # rays per camera for coverage
+    # m: cameras "cover" free cells this close. 6 m: the detector's per-frame probability there is
+    # still >= 1/3 for each class of interest (FE 0.33, door 0.57, stairs 0.42 by DESIGN's
+    # defaults), so a few frames find what is there; a room is covered from its doorway and the
+    # robot need not walk to its far end (on four offices, 700 s: sb2g inspected 3.0 of 10 with
+    # 4 m, 4.5 with 6 m).
+    coverage_range: float = 6.0
+    coverage_rays: int = 13  # rays per camera for coverage (about 0.7 m apart at 6 m)
     covered_fraction: float = 0.8  # floor counts as covered above this camera coverage
     inspect_tolerance: float = 1.0  # m: a true object this close to the inspected slot is the one read
     arrival_radius: float = 2.0  # m: stair slots this close to where a traversal ends are that staircase
@@ -383,15 +394,26 @@ def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig) -> Episo
                         metrics=metrics, key=k_ep)
 
 
-def _truth_check(world, metrics: Metrics, objects: bel.ObjectBelief, slot, label, floor, fire, time, tol, near=True):
+def _truth_check(world, metrics: Metrics, objects: bel.ObjectBelief, slot, label, floor, fire, time, tol, near=True,
+                 frame=None):
     """Inspection of ``slot`` (believed class ``label``): read the nearest true object there, or count a false one.
 
     ``near`` ``[O]`` (or True) restricts the objects the robot can physically read from where it is.
+    ``frame``: ``(odom_pose [4], true_pose [4])``: the slot is where the robot believes it is
+    *relative to itself*, placed in the world from the robot's true pose (what it reads is what is
+    in front of it, whatever its odometry drift); ``None``: the slot's mean as a world position.
     """
     t = jnp.maximum(slot, 0)
-    d_bottom = jnp.linalg.norm(world.obj_pos[:, :2] - objects.mean[t, :2], axis=-1)
+    xy = objects.mean[t, :2]
+    if frame is not None:
+        odom, true = frame
+        rel = xy - odom[:2]
+        a = true[3] - odom[3]
+        c, s_ = jnp.cos(a), jnp.sin(a)
+        xy = true[:2] + jnp.stack([c * rel[0] - s_ * rel[1], s_ * rel[0] + c * rel[1]])
+    d_bottom = jnp.linalg.norm(world.obj_pos[:, :2] - xy, axis=-1)
     # A staircase is also what its top end on the floor above shows (sim: both ends are seen).
-    d_top = jnp.linalg.norm(world.stair_top[:, :2] - objects.mean[t, :2], axis=-1)
+    d_top = jnp.linalg.norm(world.stair_top[:, :2] - xy, axis=-1)
     at_bottom = (world.obj_floor == floor) & (d_bottom <= tol)
     at_top = (world.obj_class == STAIRS) & (world.obj_floor + 1 == floor) & (d_top <= tol)
     d = jnp.where(at_bottom, d_bottom, d_top)
@@ -543,15 +565,16 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     # The reading is of a real object only if the robot actually stands near it.
     near = jnp.linalg.norm(world.obj_pos[:, :2] - sim.true_pose(state.sim)[:2], axis=-1) <= (
         max(cfg.behavior.standoff_fe, cfg.behavior.standoff_door) + 1.0)
+    frame = (pose, sim.true_pose(state.sim))
     metrics = _truth_check(world, state.metrics, o, state.target, label_old, floor, finished, state.sim.time,
-                           cfg.inspect_tolerance, near=near)
+                           cfg.inspect_tolerance, near=near, frame=frame)
     for label in (FIRE_EXTINGUISHER, DOOR, STAIRS):
         sets = bel.belief_sets(objects, pose, label, thresholds)
         passing = sets.behavior & (objects.status == 0) & (objects.floor == floor) & flags.on_the_way
 
         def check(m, i, passing=passing, label=label):
             return _truth_check(world, m, objects, i, label, floor, passing[i], state.sim.time,
-                                cfg.inspect_tolerance), None
+                                cfg.inspect_tolerance, frame=frame), None
 
         metrics, _ = jax.lax.scan(check, metrics, jnp.arange(objects.mean.shape[0]))
         objects = objects.replace(status=jnp.where(passing, INSPECTED, objects.status))
