@@ -199,7 +199,9 @@ def test_clutter_and_confusion_rates_match_configuration():
     assert np.all(det.pos[clutter][:, 2] >= 0.0)
     # Confusion: a true object's detections carry a wrong label at the confusion matrix's rate.
     real = det.mask & (det.object_id >= 0)
-    true_cls = np.stack([np.asarray(w.obj_class) for w in worlds])[np.arange(B)[:, None, None], np.maximum(det.object_id, 0)]
+    # Ids O + i are staircase i's top end (class STAIRS like the staircase).
+    source = np.maximum(det.object_id, 0) % worlds[0].obj_pos.shape[0]
+    true_cls = np.stack([np.asarray(w.obj_class) for w in worlds])[np.arange(B)[:, None, None], source]
     conf = np.asarray(PARAMS.confusion)
     expected = (1 - conf[true_cls[real], true_cls[real]]).mean()
     observed = (det.label[real] != true_cls[real]).mean()
