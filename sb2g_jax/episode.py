@@ -307,37 +307,37 @@ def _set_floor_map(maps: mapping.MapState, f, m: mapping.MapState) -> mapping.Ma
     return jax.tree.map(lambda a, b: a.at[f].set(b), maps, m)
 
 
+def _certain_slots(o: bel.ObjectBelief, start: int, on, pos, yaw, cls, floor, source) -> bel.ObjectBelief:
+    """Slots ``start .. start + len(on)`` set, where ``on``, to known objects (exact and certain)."""
+    sl = slice(start, start + on.shape[0])
+    probs = jax.nn.one_hot(cls, NUM_CLASSES) * (1 - 1e-4) + 1e-4 / NUM_CLASSES
+
+    def put(arr, val):
+        mask = on.reshape(on.shape + (1,) * (arr.ndim - 1))
+        return arr.at[sl].set(jnp.where(mask, jnp.asarray(val, arr.dtype), arr[sl]))
+
+    return o.replace(mean=put(o.mean, pos), cov=put(o.cov, 1e-3 * jnp.eye(3)), yaw=put(o.yaw, yaw),
+                     yaw_var=put(o.yaw_var, 1e-4), class_probs=put(o.class_probs, probs),
+                     active=o.active.at[sl].set(on), source_id=o.source_id.at[sl].set(jnp.where(on, source, -1)),
+                     floor=o.floor.at[sl].set(jnp.where(on, floor, 0)))
+
+
 def _oracle_belief(world, b: bel.Belief, num_slots: int) -> bel.Belief:
-    """Every true object of interest as a certain slot (first ``num_slots``)."""
+    """Every true object of interest as a certain slot (first ``num_slots``), then the staircases'
+    top ends (to descend them) in the slots after the objects, as far as they fit."""
     o = b.objects
     n = o.mean.shape[0]
     k = min(n, world.obj_pos.shape[0])
     keep = interest_mask(world)[:k]
-    onehot = jax.nn.one_hot(world.obj_class[:k], NUM_CLASSES) * (1 - 1e-4) + 1e-4 / NUM_CLASSES
-    o = o.replace(
-        mean=o.mean.at[:k].set(jnp.where(keep[:, None], world.obj_pos[:k], o.mean[:k])),
-        cov=o.cov.at[:k].set(jnp.where(keep[:, None, None], 1e-3 * jnp.eye(3), o.cov[:k])),
-        yaw=o.yaw.at[:k].set(jnp.where(keep, world.obj_yaw[:k], o.yaw[:k])),
-        yaw_var=o.yaw_var.at[:k].set(jnp.where(keep, 1e-4, o.yaw_var[:k])),
-        class_probs=o.class_probs.at[:k].set(jnp.where(keep[:, None], onehot, o.class_probs[:k])),
-        active=o.active.at[:k].set(keep), source_id=o.source_id.at[:k].set(jnp.where(keep, jnp.arange(k), -1)),
-        floor=o.floor.at[:k].set(jnp.where(keep, world.obj_floor[:k], 0)))
-    # The staircases' top ends (to descend them) in the slots after the objects, as far as they fit.
+    o = _certain_slots(o, 0, keep, world.obj_pos[:k], world.obj_yaw[:k], world.obj_class[:k], world.obj_floor[:k],
+                       jnp.arange(k))
     j = min(k, n - k)
     if j > 0:
         top = keep[:j] & (world.obj_class[:j] == STAIRS)
-        top_pos = jnp.concatenate([world.stair_top[:j, :2], ((world.obj_floor[:j] + 1) * world.floor_height)[:, None]], -1)
-        sl = slice(k, k + j)
-        o = o.replace(
-            mean=o.mean.at[sl].set(jnp.where(top[:, None], top_pos, o.mean[sl])),
-            cov=o.cov.at[sl].set(jnp.where(top[:, None, None], 1e-3 * jnp.eye(3), o.cov[sl])),
-            yaw=o.yaw.at[sl].set(jnp.where(top, wrap_angle(world.stair_top[:j, 3] + jnp.pi), o.yaw[sl])),
-            yaw_var=o.yaw_var.at[sl].set(jnp.where(top, 1e-4, o.yaw_var[sl])),
-            class_probs=o.class_probs.at[sl].set(jnp.where(
-                top[:, None], jax.nn.one_hot(STAIRS, NUM_CLASSES) * (1 - 1e-4) + 1e-4 / NUM_CLASSES, o.class_probs[sl])),
-            active=o.active.at[sl].set(top),
-            source_id=o.source_id.at[sl].set(jnp.where(top, k + jnp.arange(j), -1)),
-            floor=o.floor.at[sl].set(jnp.where(top, world.obj_floor[:j] + 1, 0)))
+        top_floor = world.obj_floor[:j] + 1
+        top_pos = jnp.concatenate([world.stair_top[:j, :2], (top_floor * world.floor_height)[:, None]], -1)
+        o = _certain_slots(o, k, top, top_pos, wrap_angle(world.stair_top[:j, 3] + jnp.pi),
+                           jnp.full(j, STAIRS), top_floor, k + jnp.arange(j))
     return b.replace(objects=o)
 
 
@@ -407,10 +407,7 @@ def _truth_check(world, metrics: Metrics, objects: bel.ObjectBelief, slot, label
     xy = objects.mean[t, :2]
     if frame is not None:
         odom, true = frame
-        rel = xy - odom[:2]
-        a = true[3] - odom[3]
-        c, s_ = jnp.cos(a), jnp.sin(a)
-        xy = true[:2] + jnp.stack([c * rel[0] - s_ * rel[1], s_ * rel[0] + c * rel[1]])
+        xy = sim.to_odom_frame(odom, true, objects.mean[t], 0.0)[0][:2]  # odometry frame -> world
     d_bottom = jnp.linalg.norm(world.obj_pos[:, :2] - xy, axis=-1)
     # A staircase is also what its top end on the floor above shows (sim: both ends are seen).
     d_top = jnp.linalg.norm(world.stair_top[:, :2] - xy, axis=-1)
@@ -563,9 +560,10 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     label_old = semantic_label[state.node]
     finished = (label_old >= 0) & done_now & (node == idx["coverage"])
     # The reading is of a real object only if the robot actually stands near it.
-    near = jnp.linalg.norm(world.obj_pos[:, :2] - sim.true_pose(state.sim)[:2], axis=-1) <= (
+    true_now = sim.true_pose(state.sim)
+    near = jnp.linalg.norm(world.obj_pos[:, :2] - true_now[:2], axis=-1) <= (
         max(cfg.behavior.standoff_fe, cfg.behavior.standoff_door) + 1.0)
-    frame = (pose, sim.true_pose(state.sim))
+    frame = (pose, true_now)
     metrics = _truth_check(world, state.metrics, o, state.target, label_old, floor, finished, state.sim.time,
                            cfg.inspect_tolerance, near=near, frame=frame)
     for label in (FIRE_EXTINGUISHER, DOOR, STAIRS):

@@ -67,7 +67,7 @@ import mujoco
 from mujoco import mjx
 
 from sb2g_jax import observation as obs
-from sb2g_jax.belief import Detections
+from sb2g_jax.belief import Detections, empty_detections
 from sb2g_jax.config import OTHER, STAIRS, SensorParams
 from sb2g_jax.observation import wrap_angle
 
@@ -401,8 +401,12 @@ def _odometry(key, state: SimState, pose0, pose1, config: SimConfig, scale=1.0):
     return new, 0.5 * (cov + cov.T)
 
 
-def _to_odom_frame(true_p, odom_p, z_pos, z_yaw):
-    """Re-expresses a world point seen from the true pose through the odometry pose."""
+def to_odom_frame(true_p, odom_p, z_pos, z_yaw):
+    """Re-expresses a world point ``z_pos [3]`` and yaw seen from pose ``true_p`` through pose ``odom_p``.
+
+    (The same point relative to the robot, placed at the other pose; swapping the poses undoes it.)
+    Returns ``(pos [3], yaw [])``.
+    """
     c, s = jnp.cos(true_p[3]), jnp.sin(true_p[3])
     rel = z_pos[:2] - true_p[:2]
     body = jnp.stack([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]])
@@ -557,14 +561,10 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
     num_obj = world.obj_pos.shape[-2]
     ids = jnp.concatenate([jnp.arange(2 * num_obj, dtype=jnp.int32), jnp.full(config.max_clutter, -1, jnp.int32)])
     if not sense:
-        m_det = 2 * num_obj + config.max_clutter
         angles = lidar_angles(config)
         ranges = jnp.full(angles.shape, config.lidar_range, jnp.float32)
         hit = jnp.zeros(angles.shape, bool)
-        detections = Detections(
-            pos=jnp.zeros((m_det, 3)), yaw=jnp.zeros(m_det), label=jnp.zeros(m_det, jnp.int32),
-            score=jnp.zeros(m_det), mask=jnp.zeros(m_det, bool),
-            object_id=ids)
+        detections = empty_detections(ids.shape[0]).replace(object_id=ids)
     else:
         m_ray = world_model(world, config)
         d_ray = _ray_data(m_ray)
@@ -575,7 +575,7 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
                                                              config)
             pos = jnp.concatenate([det.pos, c_pos])
             yaw = jnp.concatenate([det.yaw, c_yaw])
-            pos, yaw = jax.vmap(lambda p, y: _to_odom_frame(pose1, odom_pose, p, y))(pos, yaw)
+            pos, yaw = jax.vmap(lambda p, y: to_odom_frame(pose1, odom_pose, p, y))(pos, yaw)
             detections = Detections(
                 pos=pos, yaw=yaw, label=jnp.concatenate([det.label, c_label]),
                 score=jnp.concatenate([det.score, c_score]),
@@ -610,4 +610,4 @@ def rollout(world, state: SimState, controls, *, params: Optional[SensorParams] 
 
 
 __all__ = ["SimConfig", "Control", "SimState", "SensorData", "reset", "step", "rollout", "true_pose",
-           "floor_of", "world_model", "contact_model", "mjcf", "lidar_angles", "PARK_DEPTH"]
+           "floor_of", "world_model", "contact_model", "mjcf", "lidar_angles", "to_odom_frame", "PARK_DEPTH"]

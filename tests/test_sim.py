@@ -172,7 +172,7 @@ def test_detection_noise_follows_the_observation_model(clean_detector_run):
             oid = det.object_id[i, t, j]
             # Detections come through the odometry: undo the drift to compare with the truth.
             true_p, odom_p = sensor.true_pose[i, t], sensor.odom_pose[i, t]
-            pos, _ = sim._to_odom_frame(jnp.asarray(odom_p), jnp.asarray(true_p), jnp.asarray(det.pos[i, t, j]), 0.0)
+            pos, _ = sim.to_odom_frame(jnp.asarray(odom_p), jnp.asarray(true_p), jnp.asarray(det.pos[i, t, j]), 0.0)
             errs.append(np.asarray(pos) - np.asarray(w.obj_pos[oid]))
             sigmas.append(float(jnp.sqrt(sim.obs.position_covariance(params, jnp.asarray(true_p), w.obj_pos[oid],
                                                                     det.label[i, t, j])[0, 0])))
