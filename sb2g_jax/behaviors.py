@@ -64,6 +64,11 @@ class BehaviorParams:
     stair_view: float = 1.5  # m before the stair bottom: where the robot looks at the staircase before it
     stair_pos_std: float = 0.1  # m: believed stair position precise enough to commit to the approach
     stair_yaw_std: float = 0.05  # rad: same for its yaw
+    # Once on the final approach (closer to the bottom than the viewpoint), the approach goes on
+    # while the belief stays within this factor of the precision that started it: the covariance
+    # grows with the odometry as the robot moves, and without the margin it would hover around the
+    # threshold and the robot shuttle between viewpoint and approach (seen: stalls of 300 s).
+    stair_std_hysteresis: float = 2.0
     approach_gain: float = 2.0  # 1/s, proportional gain of the APPROACH controller
     approach_speed: float = 0.4  # m/s cap of the APPROACH controller
 
@@ -227,9 +232,12 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
 
     Phases: navigate to the viewpoint ``stair_view`` before the bottom, facing up the stairs, and
     stand there while the detections refine the belief (a climb from a pose error above the
-    simulator's tolerance is catastrophic); once the believed position and yaw are precise
-    (``stair_pos_std``, ``stair_yaw_std``), drive the last metres closed-loop (APPROACH) to the exact
-    bottom pose, and climb when aligned within ``stair_pos_tol`` / ``stair_yaw_tol``.
+    simulator's tolerance is catastrophic); once the believed planar position and yaw are precise
+    (``stair_pos_std``, ``stair_yaw_std``; the height does not enter the alignment), drive the last
+    metres closed-loop (APPROACH) to the exact bottom pose, and climb when aligned within
+    ``stair_pos_tol`` / ``stair_yaw_tol``. The phase follows from where the robot stands, not from a
+    clock: closer to the bottom than the viewpoint, the approach continues while the belief stays
+    within ``stair_std_hysteresis`` times those precisions.
     """
     def policy(ctx: Context, target, key):
         del key
@@ -241,8 +249,12 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
         view_xy = o.mean[t, :2] - params.stair_view * heading
         view = _stair_goal(data.grid, jnp.concatenate([view_xy, o.mean[t, 2:]]))
         view = jnp.where(jnp.any(view & data.passable), view, _stair_goal(data.grid, o.mean[t]))
-        precise = (bel.max_std(o.cov[t]) < params.stair_pos_std) & (jnp.sqrt(o.yaw_var[t]) < params.stair_yaw_std)
-        near = jnp.linalg.norm(ctx.robot_pose[:2] - o.mean[t, :2]) <= params.stair_view + 0.5
+        to_bottom = jnp.linalg.norm(ctx.robot_pose[:2] - o.mean[t, :2])
+        started = to_bottom <= params.stair_view - 0.25  # past the viewpoint: on the final approach
+        slack = jnp.where(started, params.stair_std_hysteresis, 1.0)
+        precise = ((bel.max_std(o.cov[t, :2, :2]) < params.stair_pos_std * slack)
+                   & (jnp.sqrt(o.yaw_var[t]) < params.stair_yaw_std * slack))
+        near = to_bottom <= params.stair_view + 0.5
         aligned = stair_aligned(ctx, target, params)
         nav_plan = _plan(view.shape, NAVIGATE, goal=view, goal_yaw=yaw)
         approach_plan = _plan(view.shape, APPROACH, goal_yaw=yaw, point=o.mean[t, :2])

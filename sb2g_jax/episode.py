@@ -426,6 +426,28 @@ def _truth_check(world, metrics: Metrics, objects: bel.ObjectBelief, slot, label
                             false_inspections=false)
 
 
+def drift_growth(objects: bel.ObjectBelief, robot_pose: chex.Array, d_odom_cov: chex.Array) -> bel.ObjectBelief:
+    """Object covariances grown by the odometry drift of one decision.
+
+    Objects are believed in the odometry frame, which drifts from the world: what was seen long
+    ago is known less precisely now, relative to where the robot now believes it is. Over the
+    decision the odometry's position variance grew by ``q_xy`` (the mean of the planar diagonal
+    of ``d_odom_cov [4, 4]``, the growth of the robot's pose covariance) and its heading variance
+    by ``q_yaw``; a heading error turns everything the robot believes about its surroundings
+    about the robot, so an object at planar distance ``d`` from ``robot_pose [4]`` moves by ``d``
+    times it. Active slots' planar covariances grow by ``(q_xy + d^2 q_yaw) I2`` and their yaw
+    variances by ``q_yaw`` (isotropic additions, so covariances stay SPD; the height is not
+    affected), so that old estimates get re-observed (e.g. a staircase before its climb) instead
+    of trusted. Without the distance term a staircase was believed to 3 cm while 0.4 m off, and
+    the climb from it failed.
+    """
+    q_xy = jnp.maximum(0.0, 0.5 * (d_odom_cov[0, 0] + d_odom_cov[1, 1]))
+    q_yaw = jnp.maximum(0.0, d_odom_cov[3, 3])
+    d2 = jnp.sum((objects.mean[:, :2] - robot_pose[None, :2]) ** 2, axis=-1)  # [N]
+    grow = (objects.active * (q_xy + d2 * q_yaw))[:, None, None] * jnp.diag(jnp.array([1.0, 1.0, 0.0]))[None]
+    return objects.replace(cov=objects.cov + grow, yaw_var=objects.yaw_var + jnp.where(objects.active, q_yaw, 0.0))
+
+
 def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None = None,
                 belief_params: SensorParams | None = None, thresholds: TransitionThresholds | None = None,
                 config: EpisodeConfig = EpisodeConfig()):
@@ -656,16 +678,7 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
         carry, _ = jax.lax.scan(lambda c, i: (inner(c, i, sense_step=True), None), carry,
                                 jnp.arange(cfg.decision_steps))
     s, b, maps, metrics = carry
-    # Objects are believed in the odometry frame, which drifts from the world: what was seen long
-    # ago is known less precisely now. Their covariances grow by the robot's odometry covariance
-    # growth over this decision (isotropic, so they stay SPD), so old estimates get re-observed
-    # (e.g. a staircase before the climb) instead of trusted.
-    d_cov = s.odom_cov - state.sim.odom_cov
-    q_xy = jnp.maximum(0.0, 0.5 * (d_cov[0, 0] + d_cov[1, 1]))
-    q_yaw = jnp.maximum(0.0, d_cov[3, 3])
-    ob = b.objects
-    grow = ob.active[:, None, None] * jnp.diag(jnp.array([1.0, 1.0, 0.0]))[None] * q_xy
-    b = b.replace(objects=ob.replace(cov=ob.cov + grow, yaw_var=ob.yaw_var + jnp.where(ob.active, q_yaw, 0.0)))
+    b = b.replace(objects=drift_growth(b.objects, b.robot.mean, s.odom_cov - state.sim.odom_cov))
     # A traversal ended in this decision: the end the robot arrived at is traversed too.
     arrived = jnp.sum(s.climbs) > jnp.sum(state.sim.climbs)
     f_arr = jnp.clip(_floor(b.robot.mean, fh), 0, world.occupancy.shape[0] - 1)
@@ -712,4 +725,5 @@ class _Extra(NamedTuple):
 
 __all__ = ["METHODS", "MethodFlags", "method_flags", "EpisodeConfig", "NODES", "build_graph", "Metrics",
            "EpisodeState", "Trace", "interest_mask", "init_episode", "run_episode", "decide", "mark_arrival",
+           "drift_growth",
            "CLOSEST_CAP"]

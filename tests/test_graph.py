@@ -224,3 +224,46 @@ def test_inspection_reads_what_stands_in_front_of_the_robot_despite_odometry_dri
     assert bool(m.inspected[i]) and int(m.false_inspections) == 0
     m = ep._truth_check(*args)  # the drifted odometry-frame mean is 3.6 m off the truth
     assert not bool(m.inspected[i]) and int(m.false_inspections) == 1
+
+
+def test_drift_growth_is_larger_far_from_the_robot_and_keeps_covariances_spd():
+    """Odometry drift grows object covariances by ``q_xy + d^2 q_yaw`` (planar, isotropic)."""
+    o = bel.init_objects(4)
+    means = jnp.array([[1.0, 0.0, 0.5], [0.0, 8.0, 0.5], [3.0, 4.0, 0.5], [9.0, 9.0, 0.5]])
+    o = o.replace(active=jnp.array([True, True, True, False]), mean=means, cov=jnp.broadcast_to(0.01 * jnp.eye(3), (4, 3, 3)))
+    d_cov = jnp.diag(jnp.array([2e-3, 4e-3, 0.0, 1e-4]))
+    out = ep.drift_growth(o, jnp.zeros(4), d_cov)
+    d2 = np.array([1.0, 64.0, 25.0])
+    expect = 3e-3 + d2 * 1e-4
+    np.testing.assert_allclose(np.asarray(out.cov[:3, 0, 0]) - 0.01, expect, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(out.cov[:3, 1, 1]) - 0.01, expect, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(out.cov[:, 2, 2]), 0.01)  # the height does not drift
+    np.testing.assert_allclose(np.asarray(out.cov[3]), 0.01 * np.eye(3))  # free slots untouched
+    np.testing.assert_allclose(np.asarray(out.yaw_var - o.yaw_var), [1e-4, 1e-4, 1e-4, 0.0], rtol=1e-3, atol=1e-9)
+    assert np.all(np.linalg.eigvalsh(np.asarray(out.cov)) > 0)
+
+
+def test_stair_approach_continues_once_started_and_ignores_the_height():
+    """The climb behaviour approaches from the viewpoint only with a precise planar belief; once past
+    the viewpoint it keeps approaching within the hysteresis factor (no shuttling around a threshold)."""
+    params = beh.BehaviorParams()
+    policy = jax.jit(beh.stair_climbing(params).policy)
+    o = bel.init_objects(4)
+
+    def ctx(robot_x, std_xy, std_z=0.05):
+        cov = jnp.diag(jnp.array([std_xy ** 2, std_xy ** 2, std_z ** 2]))
+        obj = o.replace(active=o.active.at[0].set(True), mean=o.mean.at[0].set(jnp.array([2.0, 0.0, 0.0])),
+                        cov=o.cov.at[0].set(cov), yaw=o.yaw.at[0].set(0.0), yaw_var=o.yaw_var.at[0].set(1e-4),
+                        class_probs=o.class_probs.at[0].set(jnp.array([0.0, 0.0, 1.0, 0.0])))
+        return gr.Context(objects=obj, robot_pose=jnp.array([robot_x, 0.0, 0.0, 0.0]), floor=jnp.int32(0),
+                          floor_covered=jnp.asarray(True), behavior_done=jnp.asarray(False), thresholds=TH,
+                          extra=ep._Extra(_data(), ep.method_flags("sb2g")))
+
+    view_x = 2.0 - params.stair_view
+    mode = lambda *a: int(policy(ctx(*a), jnp.int32(0), jax.random.PRNGKey(0)).mode)  # noqa: E731
+    loose = 0.5 * (1.0 + params.stair_std_hysteresis) * params.stair_pos_std  # between the two thresholds
+    assert mode(view_x, 0.5 * params.stair_pos_std) == beh.APPROACH
+    assert mode(view_x, 0.5 * params.stair_pos_std, 1.0) == beh.APPROACH  # height uncertainty is irrelevant
+    assert mode(view_x, loose) == beh.NAVIGATE  # at the viewpoint: wait for the strict precision
+    assert mode(2.0 - 0.5 * params.stair_view, loose) == beh.APPROACH  # started: the approach goes on
+    assert mode(2.0 - 0.5 * params.stair_view, 1.2 * params.stair_std_hysteresis * params.stair_pos_std) == beh.NAVIGATE
