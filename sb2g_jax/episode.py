@@ -29,7 +29,8 @@ occupancy map (``mapping.informative_frontier``) or free space its cameras have 
 
 Stairs are a task choice as well as a belief condition: the robot searches for and traverses a
 staircase only once its floor is covered (camera coverage of known free space >= 0.8, or no
-frontier left). A traversal, up or down, counts as inspecting the staircase (DESIGN section 7).
+frontier left), and until the climb starts a slot of the floor entering ``B^l`` (or, with active
+search, ``B^search-l``) takes precedence, as it would over coverage. A traversal, up or down, counts as inspecting the staircase (DESIGN section 7).
 Both ends of a staircase are seen (its bottom from its floor, its top end from the floor above;
 ``sim``), so after climbing one staircase and covering the floor above, the robot can go down
 another. When a traversal ends, the end the robot arrived at is marked traversed in its belief
@@ -186,6 +187,13 @@ def _when_covered(cond):
     return wrapped
 
 
+def _not_climbing(cond):
+    def wrapped(ctx, target):
+        res = cond(ctx, target)
+        return res._replace(fire=res.fire & ~ctx.extra.climbing)
+    return wrapped
+
+
 def _stairs_confirmed(ctx, target):
     """A stair slot whose class and position are certain (B^STAIRS less the distance condition)."""
     del target
@@ -241,6 +249,15 @@ def build_graph(params: beh.BehaviorParams = beh.BehaviorParams()) -> gr.Graph:
         # No path to the stand-off (or the staircase's viewpoint): give the target up.
         edges.append(gr.Edge(node, "coverage", _goal_unreachable, effect=gr.mark_rejected))
         edges.append(gr.Edge(node, "coverage", gr.behavior_done, effect=gr.mark_inspected))
+    # On the way to a staircase (before the climb starts; after the edges above, so that an arrival
+    # is marked done first) the floor's objects still come first: a slot that enters B^l or
+    # B^search-l interrupts the stair behaviour as it would coverage (without this, an
+    # extinguisher confirmed while the robot walked to the stairs was left behind).
+    for label in (FIRE_EXTINGUISHER, DOOR):
+        edges.append(gr.Edge("climb_stairs", _SEMANTIC_NODE[label],
+                             _not_climbing(_gated(gr.enters_behavior_set(label), "inspect"))))
+        edges.append(gr.Edge("climb_stairs", _SEARCH_NODE[label],
+                             _not_climbing(_gated(gr.enters_search_set(label), "search"))))
     return gr.Graph(behaviors=behaviors, edges=tuple(edges))
 
 

@@ -267,3 +267,23 @@ def test_stair_approach_continues_once_started_and_ignores_the_height():
     assert mode(view_x, loose) == beh.NAVIGATE  # at the viewpoint: wait for the strict precision
     assert mode(2.0 - 0.5 * params.stair_view, loose) == beh.APPROACH  # started: the approach goes on
     assert mode(2.0 - 0.5 * params.stair_view, 1.2 * params.stair_std_hysteresis * params.stair_pos_std) == beh.NAVIGATE
+
+
+def test_walk_to_the_stairs_yields_to_a_slot_entering_the_search_set_until_the_climb_starts():
+    """climb_stairs -> search_fe when an extinguisher slot enters B^search-l before the climb; not while climbing."""
+    far = (3.0, 0.0, 0.5)
+    o = _objects(0.71, mean=far)
+    o = o.replace(active=o.active.at[1].set(True), mean=o.mean.at[1].set(jnp.array([-3.0, 0.0, 0.0])),
+                  cov=o.cov.at[1].set(0.01 * jnp.eye(3)), class_probs=o.class_probs.at[1].set(jnp.array([0.0, 0.0, 1.0, 0.0])))
+    node, stair = jnp.int32(IDX["climb_stairs"]), jnp.int32(1)
+    walking = TRANSITION(node, stair, _ctx(o, covered=True))
+    assert int(walking[0]) == IDX["search_fe"] and int(walking[1]) == 0
+    below = TRANSITION(node, stair, _ctx(_objects(0.69, mean=far).replace(
+        active=o.active, mean=o.mean, cov=o.cov, class_probs=o.class_probs.at[0].set(jnp.array([0.69, 0.0, 0.0, 0.31]))),
+        covered=True))
+    assert int(below[0]) == IDX["climb_stairs"] and int(below[1]) == 1
+    climbing = TRANSITION(node, stair, _ctx(o, covered=True, data=_data(climbing=jnp.ones((), bool))))
+    assert int(climbing[0]) == IDX["climb_stairs"] and int(climbing[1]) == 1
+    # coverage_inspect has no search edges: it stays on its way to the stairs.
+    baseline = TRANSITION(node, stair, _ctx(o, flags="coverage_inspect", covered=True))
+    assert int(baseline[0]) == IDX["climb_stairs"]
