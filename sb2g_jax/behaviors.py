@@ -120,8 +120,12 @@ def _standoff(ctx: Context, target, standoff_m, params: BehaviorParams):
     o = ctx.objects
     goal, yaw = nav.standoff_goal(data.grid, o.mean[t, :2], o.yaw[t], standoff_m, passable=data.passable,
                                   window_cells=params.standoff_window)
-    # No stand-off cell fits (e.g. the object is in unexplored space): head for the object itself.
-    cell = _stair_goal(data.grid, o.mean[t])
+    # No stand-off cell fits (e.g. the object is in unexplored space, or its believed position and
+    # facing are still poor -- a mean off the map or inside a wall): head for the passable cell
+    # nearest to it, from where it is seen better; the object's own cell when none is passable.
+    # (Heading for the object's cell itself made such a target unreachable, and search gave up on
+    # a real extinguisher.)
+    cell = _nearest_cell(data.grid, data.passable, o.mean[t, :2])
     empty = ~jnp.any(goal)
     to_obj = jnp.arctan2(o.mean[t, 1] - ctx.robot_pose[1], o.mean[t, 0] - ctx.robot_pose[0])
     return jnp.where(empty, cell, goal), jnp.where(empty, to_obj, yaw)
@@ -209,6 +213,19 @@ def inspection(label: int, params: BehaviorParams = BehaviorParams()) -> Behavio
         return (data.at_goal_time >= params.inspect_hold) & confirmed
 
     return Behavior(name=f"inspect_{_NAMES[label]}", policy=policy, done=done)
+
+
+def _nearest_cell(grid: OccupancyGrid, passable: chex.Array, xy: chex.Array) -> chex.Array:
+    """``[H, W]`` mask of the passable cell whose centre is nearest to ``xy [2]`` (ties by index), or of
+    the cell containing ``xy`` when no cell is passable (possibly none, off the grid)."""
+    h, w = grid.data.shape
+    rr, cc = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
+    cx = grid.origin[0] + (cc + 0.5) * grid.resolution
+    cy = grid.origin[1] + (rr + 0.5) * grid.resolution
+    d2 = jnp.where(passable, (cx - xy[0]) ** 2 + (cy - xy[1]) ** 2, jnp.inf).reshape(-1)
+    best = jnp.argmin(d2)
+    found = (rr.reshape(-1) == best // w) & (cc.reshape(-1) == best % w) & jnp.isfinite(d2[best])
+    return jnp.where(jnp.isfinite(d2[best]), found.reshape(h, w), _stair_goal(grid, xy))
 
 
 def _stair_goal(grid: OccupancyGrid, bottom: chex.Array) -> chex.Array:

@@ -287,3 +287,17 @@ def test_walk_to_the_stairs_yields_to_a_slot_entering_the_search_set_until_the_c
     # coverage_inspect has no search edges: it stays on its way to the stairs.
     baseline = TRANSITION(node, stair, _ctx(o, flags="coverage_inspect", covered=True))
     assert int(baseline[0]) == IDX["climb_stairs"]
+
+
+def test_inspection_without_a_stand_off_heads_for_the_nearest_passable_cell():
+    """A target believed off the map (no stand-off cell fits) still gives a goal: the passable cell nearest to it."""
+    policy = jax.jit(beh.inspection(0).policy)
+    o = _objects(0.95, std=0.3, mean=(0.1, -4.6, 1.0))  # below the grid's lower edge (y >= -4)
+    o = o.replace(yaw=o.yaw.at[0].set(-jnp.pi / 2))  # facing off the map
+    rows = jnp.arange(H)[:, None] * jnp.ones((1, W), bool)
+    passable = rows >= 8  # only the upper half (y >= 0) is passable: no cell within 1.5 m of the target
+    ctx = _ctx(o, data=_data(passable=passable))
+    plan = policy(ctx, jnp.int32(0), jax.random.PRNGKey(0))
+    goal = np.argwhere(np.asarray(plan.goal))
+    assert int(plan.mode) == beh.NAVIGATE and goal.shape == (1, 2)
+    assert tuple(goal[0]) == (8, 8)  # row 8 is y in [0, 0.5); column 8 is x in [0, 0.5), nearest to x = 0.1
