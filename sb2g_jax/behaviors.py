@@ -254,7 +254,8 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
     metres closed-loop (APPROACH) to the exact bottom pose, and climb when aligned within
     ``stair_pos_tol`` / ``stair_yaw_tol``. The phase follows from where the robot stands, not from a
     clock: closer to the bottom than the viewpoint, the approach continues while the belief stays
-    within ``stair_std_hysteresis`` times those precisions.
+    within ``stair_std_hysteresis`` times those precisions, and the climb starts only once it is
+    aligned and the belief is within the precisions themselves.
     """
     def policy(ctx: Context, target, key):
         del key
@@ -268,16 +269,20 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
         view = jnp.where(jnp.any(view & data.passable), view, _stair_goal(data.grid, o.mean[t]))
         to_bottom = jnp.linalg.norm(ctx.robot_pose[:2] - o.mean[t, :2])
         started = to_bottom <= params.stair_view - 0.25  # past the viewpoint: on the final approach
-        slack = jnp.where(started, params.stair_std_hysteresis, 1.0)
-        precise = ((bel.max_std(o.cov[t, :2, :2]) < params.stair_pos_std * slack)
-                   & (jnp.sqrt(o.yaw_var[t]) < params.stair_yaw_std * slack))
+        pos_std, yaw_std = bel.max_std(o.cov[t, :2, :2]), jnp.sqrt(o.yaw_var[t])
+        strict = (pos_std < params.stair_pos_std) & (yaw_std < params.stair_yaw_std)
+        slack = params.stair_std_hysteresis
+        precise = strict | (started & (pos_std < params.stair_pos_std * slack) & (yaw_std < params.stair_yaw_std * slack))
         near = to_bottom <= params.stair_view + 0.5
         aligned = stair_aligned(ctx, target, params)
         nav_plan = _plan(view.shape, NAVIGATE, goal=view, goal_yaw=yaw)
         approach_plan = _plan(view.shape, APPROACH, goal_yaw=yaw, point=o.mean[t, :2])
         climb_plan = _plan(view.shape, CLIMB, stair=target)
         plan = jax.tree.map(lambda a, b: jnp.where(precise & near, a, b), approach_plan, nav_plan)
-        return jax.tree.map(lambda a, b: jnp.where(aligned | data.climbing, a, b), climb_plan, plan)
+        # The climb itself needs the strict precision: aligned with a looser belief, the approach holds
+        # the bottom pose while the detections refine it (a climb from a pose error above the
+        # simulator's tolerance is catastrophic).
+        return jax.tree.map(lambda a, b: jnp.where((aligned & strict) | data.climbing, a, b), climb_plan, plan)
 
     def done(ctx: Context, target):
         data: DecisionData = ctx.extra

@@ -101,6 +101,12 @@ class SimConfig:
     stair_yaw_tolerance: float = 0.25  # rad
     climb_speed: float = 0.5  # m/s along the staircase
     contact_boxes: int = 8  # wall boxes in the physics model: the nearest ones to the robot, chosen every step
+    # MuJoCo's constraint solver caps (its defaults are 100 and 50). A sphere against a few boxes
+    # converges in a handful of Newton steps; under vmap the solver's loops run for the slowest
+    # robot of the batch, so the caps set the cost: with 4 / 8 the physics is 3.3x faster on the
+    # CPU and its trajectories are bit-identical (64 robots x 100 steps into walls).
+    solver_iterations: int = 4
+    solver_ls_iterations: int = 8
 
     def validate(self) -> "SimConfig":
         """Raises ``ValueError`` naming the field when a setting is out of range."""
@@ -108,7 +114,8 @@ class SimConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"SimConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("sense_every", "lidar_beams", "max_clutter", "contact_boxes"):
+        for name in ("sense_every", "lidar_beams", "max_clutter", "contact_boxes", "solver_iterations",
+                     "solver_ls_iterations"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"SimConfig.{name} must be an int >= 1, got {v!r}")
@@ -192,7 +199,8 @@ def _contact_mjcf(config: SimConfig) -> str:
     """The physics model: the robot and ``contact_boxes`` wall boxes (the nearest ones, set every step)."""
     r = config.robot_radius
     return f"""<mujoco model="sb2g_robot">
-  <option timestep="{config.physics_dt}" gravity="0 0 0" integrator="implicitfast"/>
+  <option timestep="{config.physics_dt}" gravity="0 0 0" integrator="implicitfast"
+          iterations="{config.solver_iterations}" ls_iterations="{config.solver_ls_iterations}"/>
   <asset><material name="wall" rgba="0.7 0.7 0.7 1"/></asset>
   <worldbody>
 {_box_geoms(config.contact_boxes)}

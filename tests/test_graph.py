@@ -301,3 +301,23 @@ def test_inspection_without_a_stand_off_heads_for_the_nearest_passable_cell():
     goal = np.argwhere(np.asarray(plan.goal))
     assert int(plan.mode) == beh.NAVIGATE and goal.shape == (1, 2)
     assert tuple(goal[0]) == (8, 8)  # row 8 is y in [0, 0.5); column 8 is x in [0, 0.5), nearest to x = 0.1
+
+
+def test_stair_climb_starts_only_with_the_strict_precision():
+    """Aligned with the believed bottom pose: climb with a precise belief, hold the pose with a looser one."""
+    params = beh.BehaviorParams()
+    policy = jax.jit(beh.stair_climbing(params).policy)
+    o = bel.init_objects(4)
+
+    def mode(std_xy):
+        obj = o.replace(active=o.active.at[0].set(True), mean=o.mean.at[0].set(jnp.array([2.0, 0.0, 0.0])),
+                        cov=o.cov.at[0].set(std_xy ** 2 * jnp.eye(3)), yaw=o.yaw.at[0].set(0.0),
+                        yaw_var=o.yaw_var.at[0].set(1e-4),
+                        class_probs=o.class_probs.at[0].set(jnp.array([0.0, 0.0, 1.0, 0.0])))
+        ctx = gr.Context(objects=obj, robot_pose=jnp.array([2.0, 0.0, 0.0, 0.0]), floor=jnp.int32(0),
+                         floor_covered=jnp.asarray(True), behavior_done=jnp.asarray(False), thresholds=TH,
+                         extra=ep._Extra(_data(), ep.method_flags("sb2g")))
+        return int(policy(ctx, jnp.int32(0), jax.random.PRNGKey(0)).mode)
+
+    assert mode(0.5 * params.stair_pos_std) == beh.CLIMB
+    assert mode(0.5 * (1.0 + params.stair_std_hysteresis) * params.stair_pos_std) == beh.APPROACH
