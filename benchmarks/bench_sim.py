@@ -46,13 +46,18 @@ def main(argv=None):
     ap.add_argument("--lidar-beams", type=int, default=sim.SimConfig.lidar_beams)
     ap.add_argument("--physics-dt", type=float, default=sim.SimConfig.physics_dt)
     ap.add_argument("--contact-boxes", type=int, default=sim.SimConfig.contact_boxes)
+    ap.add_argument("--solver-iterations", type=int, default=sim.SimConfig.solver_iterations,
+                    help="MuJoCo solver Newton iterations (MuJoCo's default: 100)")
+    ap.add_argument("--solver-ls-iterations", type=int, default=sim.SimConfig.solver_ls_iterations,
+                    help="MuJoCo solver line-search iterations (MuJoCo's default: 50)")
     ap.add_argument("--record", action="store_true", help="append the table to benchmarks/RESULTS.md")
     args = ap.parse_args(argv)
     if args.quick:
         args.sizes, args.steps = [1, 8, 32], 20
 
     config = sim.SimConfig(sense_every=args.sense_every, lidar_beams=args.lidar_beams, physics_dt=args.physics_dt,
-                           contact_boxes=args.contact_boxes).validate()
+                           contact_boxes=args.contact_boxes, solver_iterations=args.solver_iterations,
+                           solver_ls_iterations=args.solver_ls_iterations).validate()
     device = jax.devices()[0].device_kind
 
     @jax.jit
