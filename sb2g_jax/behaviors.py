@@ -224,8 +224,8 @@ def _nearest_cell(grid: OccupancyGrid, passable: chex.Array, xy: chex.Array) -> 
     cy = grid.origin[1] + (rr + 0.5) * grid.resolution
     d2 = jnp.where(passable, (cx - xy[0]) ** 2 + (cy - xy[1]) ** 2, jnp.inf).reshape(-1)
     best = jnp.argmin(d2)
-    found = (rr.reshape(-1) == best // w) & (cc.reshape(-1) == best % w) & jnp.isfinite(d2[best])
-    return jnp.where(jnp.isfinite(d2[best]), found.reshape(h, w), _stair_goal(grid, xy))
+    nearest = (rr == best // w) & (cc == best % w)
+    return jnp.where(jnp.isfinite(d2[best]), nearest, _stair_goal(grid, xy))
 
 
 def _stair_goal(grid: OccupancyGrid, bottom: chex.Array) -> chex.Array:

@@ -30,7 +30,8 @@ occupancy map (``mapping.informative_frontier``) or free space its cameras have 
 Stairs are a task choice as well as a belief condition: the robot searches for and traverses a
 staircase only once its floor is covered (camera coverage of known free space >= 0.8, or no
 frontier left), and until the climb starts a slot of the floor entering ``B^l`` (or, with active
-search, ``B^search-l``) takes precedence, as it would over coverage. A traversal, up or down, counts as inspecting the staircase (DESIGN section 7).
+search, ``B^search-l``) takes precedence, as it would over coverage. A traversal, up or down,
+counts as inspecting the staircase (DESIGN section 7).
 Both ends of a staircase are seen (its bottom from its floor, its top end from the floor above;
 ``sim``), so after climbing one staircase and covering the floor above, the robot can go down
 another. When a traversal ends, the end the robot arrived at is marked traversed in its belief
@@ -162,11 +163,25 @@ _SEARCH_NODE = {FIRE_EXTINGUISHER: "search_fe", DOOR: "search_door", STAIRS: "se
 _SEMANTIC_NODE = {FIRE_EXTINGUISHER: "inspect_fe", DOOR: "inspect_door", STAIRS: "climb_stairs"}
 
 
-def _gated(cond, flag):
+def _also(cond, pred):
+    """``cond`` that fires only where ``pred(ctx)`` (a ``[]`` bool) holds too."""
     def wrapped(ctx, target):
         res = cond(ctx, target)
-        return res._replace(fire=res.fire & getattr(ctx.extra.flags, flag))
+        return res._replace(fire=res.fire & pred(ctx))
     return wrapped
+
+
+def _gated(cond, flag):
+    """``cond`` switched by the method flag ``flag``."""
+    return _also(cond, lambda ctx: getattr(ctx.extra.flags, flag))
+
+
+def _when_covered(cond):
+    return _also(cond, lambda ctx: ctx.floor_covered)
+
+
+def _not_climbing(cond):
+    return _also(cond, lambda ctx: ~ctx.extra.climbing)
 
 
 def _confirmed_excluded(cond, label):
@@ -177,20 +192,6 @@ def _confirmed_excluded(cond, label):
         confirmed = (o.class_probs[:, label] > th.behavior_prob) & (jax.vmap(bel.max_std)(o.cov) < th.behavior_std)
         res = cond(ctx._replace(objects=o.replace(active=o.active & ~confirmed)), target)
         return res
-    return wrapped
-
-
-def _when_covered(cond):
-    def wrapped(ctx, target):
-        res = cond(ctx, target)
-        return res._replace(fire=res.fire & ctx.floor_covered)
-    return wrapped
-
-
-def _not_climbing(cond):
-    def wrapped(ctx, target):
-        res = cond(ctx, target)
-        return res._replace(fire=res.fire & ~ctx.extra.climbing)
     return wrapped
 
 
