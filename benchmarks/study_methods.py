@@ -10,12 +10,19 @@ failures; plus the wall time of the batch.
 Usage:
   python benchmarks/study_methods.py --worlds 20 --duration 700        # the issue's study (GPU)
   python benchmarks/study_methods.py --worlds 2 --duration 60          # a CPU smoke run
+  python benchmarks/study_methods.py --worlds 20 --out runs/methods    # also save per-episode arrays
+
+With ``--out DIR`` each method's episodes are saved to ``DIR/{method}.npz`` for per-object analysis:
+the per-decision trace (``trace_<field>``, ``[E, T, ...]``), the final per-slot metrics
+(``inspected``, ``inspect_time``: ``[E, N]``), the final object beliefs (``belief_<field>``) and the
+worlds' hidden objects (``world_<field>``).
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import os
 import time
 
 import jax
@@ -47,12 +54,25 @@ def summarize(final, trace, worlds) -> dict:
     }
 
 
+def save_episodes(path: str, final, trace, worlds) -> None:
+    """Write one method's episodes (trace, final metrics and beliefs, hidden objects) to ``path``."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    arrays = {f"trace_{k}": np.asarray(v) for k, v in trace._asdict().items()}
+    arrays.update(inspected=np.asarray(final.metrics.inspected), inspect_time=np.asarray(final.metrics.inspect_time))
+    for k in ("mean", "cov", "class_probs", "status", "active", "floor"):
+        arrays[f"belief_{k}"] = np.asarray(getattr(final.belief.objects, k))
+    for k in ("obj_pos", "obj_class", "obj_floor", "obj_mask", "stair_top"):
+        arrays[f"world_{k}"] = np.asarray(getattr(worlds, k))
+    np.savez_compressed(path, **arrays)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--worlds", type=int, default=20)
     ap.add_argument("--duration", type=float, default=700.0)
     ap.add_argument("--methods", default=",".join(ep.METHODS))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help="folder for per-episode arrays ({method}.npz); none by default")
     args = ap.parse_args(argv)
     methods = args.methods.split(",")
     for m in methods:
@@ -70,6 +90,8 @@ def main(argv=None):
         final, trace = jax.block_until_ready(run(worlds, keys, ep.method_flags(m)))
         wall = time.perf_counter() - t0
         s = summarize(final, trace, worlds)
+        if args.out:
+            save_episodes(os.path.join(args.out, f"{m}.npz"), final, trace, worlds)
         rows.append((m, s, wall))
         print(f"  {m}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}: inspected {s['inspected'][0]:.2f} "
               f"± {s['inspected'][1]:.2f}, all inspected {s['all_done']}/{s['episodes']}, "
