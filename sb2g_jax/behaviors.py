@@ -57,18 +57,25 @@ class BehaviorParams:
     inspect_hold: float = 3.0  # s standing at the stand-off pose to read a gauge / measure a door
     arrive_tol: float = 0.45  # m: at the goal
     yaw_tol: float = 0.2  # rad: facing the object
-    stair_pos_tol: float = 0.15  # m: aligned with the believed stair pose before climbing
-    stair_yaw_tol: float = 0.08  # rad
+    # Aligned with the believed stair pose before climbing. Tight: the errors of the alignment
+    # and of the belief add up against the simulator's 0.3 m / 0.25 rad, and the APPROACH
+    # controller (gain 2/s) closes the last centimetres in about a second.
+    stair_pos_tol: float = 0.08  # m
+    stair_yaw_tol: float = 0.05  # rad
     standoff_window: int = 12  # cells searched around an object for a stand-off cell
     min_gain: float = 1e-3  # nats: a search plan expecting less walks to the stand-off instead
     stair_view: float = 1.5  # m before the stair bottom: where the robot looks at the staircase before it
     stair_pos_std: float = 0.1  # m: believed stair position precise enough to commit to the approach
     stair_yaw_std: float = 0.05  # rad: same for its yaw
-    # Once on the final approach (closer to the bottom than the viewpoint), the approach goes on
-    # while the belief stays within this factor of the precision that started it: the covariance
-    # grows with the odometry as the robot moves, and without the margin it would hover around the
-    # threshold and the robot shuttle between viewpoint and approach (seen: stalls of 300 s).
-    stair_std_hysteresis: float = 2.0
+    # Once on the final approach (closer to the bottom than the viewpoint), the approach goes on,
+    # and the climb may start, while the belief stays within this factor of the precision that
+    # started it: the covariance grows with the odometry as the robot moves, and without the
+    # margin it would hover around the threshold and the robot shuttle between viewpoint and
+    # approach (seen: stalls of 300 s). The climb needs the band too: at the bottom the cameras no
+    # longer see the staircase, so a belief just above the strict precision never got below it
+    # again (seen: robots holding the bottom pose for up to 360 s). Outside the band the robot
+    # goes back to the viewpoint, where its detections refine the belief.
+    stair_std_hysteresis: float = 1.25
     approach_gain: float = 2.0  # 1/s, proportional gain of the APPROACH controller
     approach_speed: float = 0.4  # m/s cap of the APPROACH controller
 
@@ -253,9 +260,9 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
     (``stair_pos_std``, ``stair_yaw_std``; the height does not enter the alignment), drive the last
     metres closed-loop (APPROACH) to the exact bottom pose, and climb when aligned within
     ``stair_pos_tol`` / ``stair_yaw_tol``. The phase follows from where the robot stands, not from a
-    clock: closer to the bottom than the viewpoint, the approach continues while the belief stays
-    within ``stair_std_hysteresis`` times those precisions, and the climb starts only once it is
-    aligned and the belief is within the precisions themselves.
+    clock: closer to the bottom than the viewpoint, the approach continues, and the climb starts
+    once aligned, while the belief stays within ``stair_std_hysteresis`` times those precisions;
+    outside that band the robot returns to the viewpoint.
     """
     def policy(ctx: Context, target, key):
         del key
@@ -279,10 +286,10 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
         approach_plan = _plan(view.shape, APPROACH, goal_yaw=yaw, point=o.mean[t, :2])
         climb_plan = _plan(view.shape, CLIMB, stair=target)
         plan = jax.tree.map(lambda a, b: jnp.where(precise & near, a, b), approach_plan, nav_plan)
-        # The climb itself needs the strict precision: aligned with a looser belief, the approach holds
-        # the bottom pose while the detections refine it (a climb from a pose error above the
-        # simulator's tolerance is catastrophic).
-        return jax.tree.map(lambda a, b: jnp.where((aligned & strict) | data.climbing, a, b), climb_plan, plan)
+        # Aligned implies started, so ``precise`` is the band here: a climb from a pose error above
+        # the simulator's tolerance is catastrophic, and a looser belief sends the robot back to
+        # the viewpoint (``precise`` is false, the navigation plan) rather than holding the bottom.
+        return jax.tree.map(lambda a, b: jnp.where((aligned & precise) | data.climbing, a, b), climb_plan, plan)
 
     def done(ctx: Context, target):
         data: DecisionData = ctx.extra

@@ -469,6 +469,72 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
     return belief.replace(objects=objs, dropped=carry.dropped)
 
 
+def merge_duplicates(objects: ObjectBelief, fresh: chex.Array, radius: chex.Array, prob=0.7
+                     ) -> tuple[ObjectBelief, chex.Array]:
+    """Track management: merge slots that are one object seen twice.
+
+    Gated association opens a second slot for an object when a detection falls outside the
+    gate of its slot (odometry drift between visits; an early slot overconfident about a far
+    object). Both slots then become certain, and a behaviour may walk to the stale one (seen:
+    a stair climb aligned with a staircase's stale twin 0.5 m off, and failed). Two active slots
+    ``i, j`` on the same floor are one object when some class ``l`` has ``radius[l] > 0`` and
+    ``class_probs > prob`` in both and their means are less than ``radius[l]`` apart in the
+    plane (``radius`` below the closest two distinct objects of the class can stand: the world
+    generator keeps wall objects 2 m apart).
+
+    The slot kept is the preferred one by (joined a detection recently (``fresh``), more
+    detections, lower index): its position and yaw stay (the fresher estimate is in the
+    current odometry frame; fusing with a stale, drifted one would pull it back), its class
+    belief becomes the normalised product of both (independent evidence under a uniform prior),
+    detection counts add, and it is ``INSPECTED`` when either was. The other slot is freed
+    (reset as in ``init_objects``). Slots are visited in index order against the slots still
+    active, so a chain of duplicates collapses into one slot.
+
+    Args:
+      objects: ``ObjectBelief`` with ``N`` slots and ``L`` classes.
+      fresh: ``[N]`` bool slots that joined a detection since the last merge.
+      radius: ``[L]`` m merge radius per class (``0``: never merge on that class, e.g. ``OTHER``).
+      prob: class probability both slots need.
+
+    Returns:
+      ``(objects, into)``: the merged belief and ``[N]`` int32, the slot each slot's object is in
+      now (``into[i] == i`` for slots kept or inactive); use it to follow a behaviour's target.
+    """
+    n, num_classes = objects.class_probs.shape
+    radius = jnp.asarray(radius, jnp.float32)
+    if radius.shape != (num_classes,):
+        raise ValueError(f"merge_duplicates: radius must have shape ({num_classes},) (one per class), got {radius.shape}")
+    empty = init_objects(n, num_classes)
+    idx = jnp.arange(n)
+    # A strict total order on the slots: fresh first, then more detections, then lower index.
+    rank = (fresh.astype(jnp.int32) * (n + 1) * (2 ** 20) + jnp.minimum(objects.num_detections, 2 ** 20 - 1) * (n + 1)
+            + (n - idx))
+
+    def visit(carry, j):
+        o, into = carry
+        d = jnp.linalg.norm(o.mean[:, :2] - o.mean[j, :2], axis=-1)
+        both = (o.class_probs > prob) & (o.class_probs[j] > prob)[None, :] & (radius > 0)[None, :]
+        same = jnp.any(both & (d[:, None] < radius[None, :]), axis=-1)
+        cand = o.active & o.active[j] & (o.floor == o.floor[j]) & same & (idx != j) & (rank > rank[j])
+        i = jnp.argmax(jnp.where(cand, rank, -1))
+        go = jnp.any(cand)
+        fused = o.class_probs[i] * o.class_probs[j]
+        fused = fused / jnp.maximum(jnp.sum(fused), 1e-30)
+        status_i = jnp.where((o.status[j] == INSPECTED) | (o.status[i] == INSPECTED), INSPECTED, o.status[i])
+
+        def put(arr, at, val):
+            return arr.at[at].set(jnp.where(go, jnp.asarray(val, arr.dtype), arr[at]))
+
+        o = o.replace(class_probs=put(o.class_probs, i, fused), status=put(o.status, i, status_i),
+                      num_detections=put(o.num_detections, i, o.num_detections[i] + o.num_detections[j]))
+        o = jax.tree.map(lambda a, e: put(a, j, e[j]), o, empty)
+        into = jnp.where(go & (into == j), i, into)
+        return (o, into), None
+
+    (merged, into), _ = jax.lax.scan(visit, (objects, idx.astype(jnp.int32)), idx)
+    return merged, into
+
+
 # --------------------------------------------------------------------------------------------
 # Belief sets (DESIGN section 7).
 
@@ -536,5 +602,5 @@ __all__ = [
     "RobotBelief", "ObjectBelief", "chol3", "spd_solve3", "mahalanobis_sq", "Belief", "Detections", "BeliefSets", "NO_SOURCE", "CHI2_3DOF_99",
     "init_objects", "init_belief", "empty_detections", "detection_update", "miss_update", "yaw_update",
     "detection_log_likelihood", "pose_jacobian", "detection_noise", "predict_robot", "floor_index", "update",
-    "max_std", "expected_distance", "in_search_set", "in_behavior_set", "in_reject_set", "belief_sets",
+    "merge_duplicates", "max_std", "expected_distance", "in_search_set", "in_behavior_set", "in_reject_set", "belief_sets",
 ]

@@ -63,7 +63,7 @@ from sb2g_jax import bnb, entropy, mapping, sim
 from sb2g_jax import graph as gr
 from sb2g_jax import navigation as nav
 from sb2g_jax.grid import FREE, OCCUPIED, world_to_cell
-from sb2g_jax.config import (DOOR, FIRE_EXTINGUISHER, INSPECTED, NUM_CLASSES, OTHER, STAIRS, PlannerConfig,
+from sb2g_jax.config import (DOOR, FIRE_EXTINGUISHER, INSPECTED, NUM_CLASSES, OTHER, REJECTED, STAIRS, TO_INSPECT, PlannerConfig,
                              SensorParams, TransitionThresholds)
 from sb2g_jax.observation import wrap_angle
 
@@ -127,6 +127,12 @@ class EpisodeConfig:
     arrival_radius: float = 2.0  # m: stair slots this close to where a traversal ends are that staircase
     association: str = "gated"
     recycle_prob: float | None = 0.95  # a full belief reuses slots this certainly OTHER (belief.update)
+    # Duplicate slots of one object (bel.merge_duplicates, once per decision): m per class
+    # (extinguisher, door, stairs, other), below the 2 m the world keeps wall objects apart; a
+    # staircase's twin slot had sent the climb 0.5 m off.
+    merge_radius: tuple = (1.0, 1.0, 1.5, 0.0)
+    merge_prob: float = 0.7  # both slots this certain of the class
+    max_rejections: int = 2  # a slot is given up as one class at most this often (reopen_rejected)
 
     @property
     def decision_steps(self) -> int:
@@ -150,6 +156,13 @@ class EpisodeConfig:
             raise ValueError(f"EpisodeConfig.num_slots must be >= 1, got {self.num_slots}")
         if self.frontier_reach_cells <= self.clearance_cells:
             raise ValueError("EpisodeConfig.frontier_reach_cells must exceed clearance_cells")
+        if len(self.merge_radius) != NUM_CLASSES or any(not r >= 0 for r in self.merge_radius):
+            raise ValueError(f"EpisodeConfig.merge_radius must be {NUM_CLASSES} radii >= 0 m (one per class), "
+                             f"got {self.merge_radius}")
+        if not 0.5 <= self.merge_prob < 1:
+            raise ValueError(f"EpisodeConfig.merge_prob must be in [0.5, 1), got {self.merge_prob}")
+        if not (isinstance(self.max_rejections, int) and self.max_rejections >= 1):
+            raise ValueError(f"EpisodeConfig.max_rejections must be an int >= 1, got {self.max_rejections!r}")
         if self.association not in bel.ASSOCIATIONS:
             raise ValueError(f"EpisodeConfig.association must be one of {bel.ASSOCIATIONS}")
         return self
@@ -287,6 +300,7 @@ class EpisodeState(NamedTuple):
     coverage_goal: chex.Array  # [2] xy of the coverage behaviour's goal at the last decision (nan: none)
     visited: chex.Array  # [F, H, W] bool cells within visit_radius of where the robot has been
     floor_at_start: chex.Array  # [] int32
+    rejections: chex.Array  # [N, L] int32 times each slot was given up as each class (reopen_rejected)
     metrics: Metrics
     key: chex.PRNGKey
 
@@ -306,6 +320,7 @@ class Trace(NamedTuple):
     path_length: chex.Array  # [D] m
     false_inspections: chex.Array  # [D] int32
     failed: chex.Array  # [D] bool
+    covered: chex.Array  # [D] camera coverage of the known free space of the robot's floor (0..1), at the decision
 
 
 def interest_mask(world) -> chex.Array:
@@ -390,6 +405,46 @@ def mark_arrival(objects: bel.ObjectBelief, pose: chex.Array, floor, radius: flo
         floor=put(objects.floor, floor))
 
 
+def reopen_rejected(objects: bel.ObjectBelief, before: bel.ObjectBelief, rejections: chex.Array, label,
+                    thresholds: TransitionThresholds, max_rejections: int = 2) -> tuple[bel.ObjectBelief, chex.Array]:
+    """Per-class rejection: a slot given up as one class may still be another, or turn out that class after all.
+
+    ``B^a`` (``p < reject_prob``) and an unreachable goal reject a slot *as the class of the
+    behaviour that gave it up* (``label``, ``-1`` for coverage). ``rejections`` counts, per slot and
+    class, how often that happened (``decide`` clears a slot's row when the slot is freed or taken
+    over by a new detection, i.e. its detection count drops). A ``REJECTED`` slot whose most
+    probable class ``l`` (not ``OTHER``) was rejected fewer than ``max_rejections`` times is
+    ``TO_INSPECT`` again once ``p_l > search_prob`` (never rejected as ``l``: a new hypothesis, e.g. a
+    slot given up as a staircase that the detections show is an extinguisher) or ``p_l >
+    behavior_prob`` (rejected as ``l`` before: new detections make it certain, e.g. a real
+    extinguisher whose probability had dropped while it hid behind a wall the map did not have yet).
+    Each reopening needs the belief to change, and a slot is searched as one class at most
+    ``max_rejections`` times: no loop between rejection and search, no transition on elapsed time.
+
+    Args:
+      objects: the belief's slots after the transition (``N`` slots, ``L`` classes).
+      before: the slots before it (a rejection is the status change to ``REJECTED``).
+      rejections: ``[N, L]`` int32 so far.
+      label: ``[]`` int32 class of the behaviour active before the transition (``-1``: none).
+      thresholds: ``TransitionThresholds``.
+      max_rejections: static, >= 1.
+
+    Returns:
+      ``(objects, rejections)``.
+    """
+    num_classes = objects.class_probs.shape[-1]
+    now = (objects.status == REJECTED) & (before.status != REJECTED)
+    mark = now[:, None] & (jnp.arange(num_classes) == label)[None, :] & (label >= 0)
+    rejections = rejections + mark.astype(rejections.dtype)
+    best = jnp.argmax(objects.class_probs, axis=-1)
+    p_best = jnp.max(objects.class_probs, axis=-1)
+    count = jnp.take_along_axis(rejections, best[:, None], -1)[:, 0]
+    needed = jnp.where(count == 0, thresholds.search_prob, thresholds.behavior_prob)
+    again = ((objects.status == REJECTED) & ~now & objects.active & (best != OTHER) & (count < max_rejections)
+             & (p_best > needed))
+    return objects.replace(status=jnp.where(again, TO_INSPECT, objects.status)), rejections
+
+
 def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig) -> EpisodeState:
     """The episode's initial state. Consumes ``key``."""
     k_sim, k_ep = jax.random.split(key)
@@ -409,7 +464,7 @@ def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig) -> Episo
     return EpisodeState(sim=s, belief=b, maps=maps, node=jnp.int32(0), target=jnp.int32(gr.NO_TARGET),
                         at_goal_time=jnp.zeros(()), goal_reachable=jnp.ones((), bool), coverage_goal=jnp.full(2, jnp.nan),
                         visited=jnp.zeros(world.occupancy.shape, bool), floor_at_start=jnp.int32(0),
-                        metrics=metrics, key=k_ep)
+                        rejections=jnp.zeros(b.objects.class_probs.shape, jnp.int32), metrics=metrics, key=k_ep)
 
 
 def _truth_check(world, metrics: Metrics, objects: bel.ObjectBelief, slot, label, floor, fire, time, tol, near=True,
@@ -497,7 +552,19 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
 
     Returns ``(next EpisodeState, Trace record of this decision)`` (the record's fields without the
     leading ``[D]`` axis). Arguments as in ``run_episode``.
+
+    Traced with float32 matrix products at full precision (``jax.default_matmul_precision
+    ("highest")``): on GPUs XLA's default may use TF32 (10-bit mantissa), too coarse for the 3x3
+    covariance algebra of the belief and the physics; the products here are tiny, so it costs
+    nothing measurable.
     """
+    with jax.default_matmul_precision("highest"):
+        return _decide(world, state, flags=flags, params=params, belief_params=belief_params,
+                       thresholds=thresholds, config=config)
+
+
+def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorParams | None,
+            belief_params: SensorParams | None, thresholds: TransitionThresholds | None, config: EpisodeConfig):
     params = SensorParams.default() if params is None else params
     belief_params = params if belief_params is None else belief_params
     thresholds = TransitionThresholds.default() if thresholds is None else thresholds
@@ -510,6 +577,7 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     cov_samples = int(np.ceil(cfg.coverage_range / (0.25 / 2))) + 1
     idx = {name: i for i, name in enumerate(NODES)}
     semantic_label = jnp.array([-1, -1, -1, -1, FIRE_EXTINGUISHER, DOOR, -1])
+    node_label = jnp.array([-1, FIRE_EXTINGUISHER, DOOR, STAIRS, FIRE_EXTINGUISHER, DOOR, STAIRS])
 
     key, k_plan, k_pol = jax.random.split(state.key, 3)
     pose = state.belief.robot.mean
@@ -562,7 +630,8 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     keep = (state.node == 0) & state.goal_reachable & jnp.any(kept) & jnp.isfinite(prev[0])
     f_goal = jnp.where(keep, kept, f_goal)
     # The oracle knows the floor plan and its objects: there is nothing to discover.
-    covered = (mapping.coverage_fraction(fmap) >= cfg.covered_fraction) | ~has_frontier | flags.oracle
+    covered_frac = mapping.coverage_fraction(fmap)
+    covered = (covered_frac >= cfg.covered_fraction) | ~has_frontier | flags.oracle
     # Branch and bound on the current target (used only by the search behaviours).
     t = jnp.maximum(state.target, 0)
     o = state.belief.objects
@@ -595,6 +664,11 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     done_now = gr.done(graph, state.node, state.target, ctx)
     ctx = ctx._replace(behavior_done=done_now)
     node, target, objects = gr.transition(graph, state.node, state.target, ctx)
+    # REJECTED is a verdict on one class at one time: a slot given up as a staircase had stayed
+    # rejected once it was an extinguisher, and real extinguishers given up while they hid behind
+    # unmapped walls stayed rejected once seen well (8 of 50 missed objects on 20 offices).
+    objects, rejections = reopen_rejected(objects, o, state.rejections, node_label[state.node], thresholds,
+                                          cfg.max_rejections)
 
     # Inspection outcomes (truth), then the coverage baseline's "inspected on the way".
     label_old = semantic_label[state.node]
@@ -696,6 +770,14 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
         carry, _ = jax.lax.scan(lambda c, i: (inner(c, i, sense_step=True), None), carry,
                                 jnp.arange(cfg.decision_steps))
     s, b, maps, metrics = carry
+    # One object seen twice (a detection outside its slot's gate opened another): keep one slot.
+    fresh = b.objects.num_detections != state.belief.objects.num_detections
+    merged, into = bel.merge_duplicates(b.objects, fresh, jnp.asarray(cfg.merge_radius, jnp.float32), cfg.merge_prob)
+    b = b.replace(objects=merged)
+    target = jnp.where(target >= 0, into[jnp.maximum(target, 0)], target)
+    # A slot freed (merged) or taken over by a new detection (recycled) is a new object.
+    renewed = ~b.objects.active | (b.objects.num_detections < belief.objects.num_detections)
+    rejections = jnp.where(renewed[:, None], 0, rejections)
     b = b.replace(objects=drift_growth(b.objects, b.robot.mean, s.odom_cov - state.sim.odom_cov))
     # A traversal ended in this decision: the end the robot arrived at is traversed too.
     arrived = jnp.sum(s.climbs) > jnp.sum(state.sim.climbs)
@@ -714,12 +796,12 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     new = EpisodeState(sim=s, belief=b, maps=maps, node=node, target=target, at_goal_time=at_goal_time,
                        goal_reachable=goal_reachable, coverage_goal=jnp.where(node == 0, goal_xy, jnp.nan),
                        visited=state.visited.at[floor].set(visited),
-                       floor_at_start=floor_at_start, metrics=metrics, key=key)
+                       floor_at_start=floor_at_start, rejections=rejections, metrics=metrics, key=key)
     rec = Trace(time=s.time, pose=sim.true_pose(s), node=node, target=target, mode=plan.mode, goal=goal_xy, odom_pose=b.robot.mean,
                 inspected=jnp.sum(metrics.inspected & interest).astype(jnp.int32),
                 closest_sum=jnp.sum(jnp.where(interest, jnp.minimum(metrics.closest, CLOSEST_CAP), 0.0)),
                 path_length=metrics.path_length, false_inspections=metrics.false_inspections,
-                failed=metrics.failed)
+                failed=metrics.failed, covered=covered_frac.astype(jnp.float32))
     return new, rec
 
 
@@ -743,5 +825,5 @@ class _Extra(NamedTuple):
 
 __all__ = ["METHODS", "MethodFlags", "method_flags", "EpisodeConfig", "NODES", "build_graph", "Metrics",
            "EpisodeState", "Trace", "interest_mask", "init_episode", "run_episode", "decide", "mark_arrival",
-           "drift_growth",
+           "drift_growth", "reopen_rejected",
            "CLOSEST_CAP"]

@@ -303,8 +303,10 @@ def test_inspection_without_a_stand_off_heads_for_the_nearest_passable_cell():
     assert tuple(goal[0]) == (8, 8)  # row 8 is y in [0, 0.5); column 8 is x in [0, 0.5), nearest to x = 0.1
 
 
-def test_stair_climb_starts_only_with_the_strict_precision():
-    """Aligned with the believed bottom pose: climb with a precise belief, hold the pose with a looser one."""
+def test_stair_climb_starts_within_the_precision_band_and_backs_off_outside_it():
+    """Aligned with the believed bottom pose: climb with a belief within the hysteresis band of the
+    precision (the cameras no longer see the staircase from its bottom, so waiting there for the
+    strict precision would wait forever); with a looser one go back to the viewpoint."""
     params = beh.BehaviorParams()
     policy = jax.jit(beh.stair_climbing(params).policy)
     o = bel.init_objects(4)
@@ -320,4 +322,5 @@ def test_stair_climb_starts_only_with_the_strict_precision():
         return int(policy(ctx, jnp.int32(0), jax.random.PRNGKey(0)).mode)
 
     assert mode(0.5 * params.stair_pos_std) == beh.CLIMB
-    assert mode(0.5 * (1.0 + params.stair_std_hysteresis) * params.stair_pos_std) == beh.APPROACH
+    assert mode(0.5 * (1.0 + params.stair_std_hysteresis) * params.stair_pos_std) == beh.CLIMB
+    assert mode(1.2 * params.stair_std_hysteresis * params.stair_pos_std) == beh.NAVIGATE
