@@ -207,8 +207,14 @@ def inspection(label: int, params: BehaviorParams = BehaviorParams()) -> Behavio
 
     def policy(ctx: Context, target, key):
         del key
-        goal, yaw = _standoff(ctx, target, standoff, params)
-        return _plan(goal.shape, NAVIGATE, goal=goal, goal_yaw=yaw)
+        goal, _ = _standoff(ctx, target, standoff, params)
+        # Turn to the object from where the robot stands (what ``at_standoff`` tests), not to the
+        # stand-off's nominal yaw: from a goal cell off the nominal one the two differ by more than
+        # ``yaw_tol``, and the robot stood facing past the object until the episode ended (seen:
+        # 210 s in 2 of 20 episodes).
+        t = jnp.maximum(target, 0)
+        bearing = jnp.arctan2(ctx.objects.mean[t, 1] - ctx.robot_pose[1], ctx.objects.mean[t, 0] - ctx.robot_pose[0])
+        return _plan(goal.shape, NAVIGATE, goal=goal, goal_yaw=bearing)
 
     def done(ctx: Context, target):
         # Measured after holding the stand-off with the class confirmed (p > behavior_prob): while

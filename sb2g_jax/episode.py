@@ -111,6 +111,11 @@ class EpisodeConfig:
     uncovered_window: int = 2  # camera-uncovered free cells count as coverage targets where a
     uncovered_min_cells: int = 12  # (2 w + 1)^2 window holds at least this many of them
     visit_radius: float = 1.0  # m: coverage targets this close to any decision pose so far are dropped
+    # A coverage goal the robot made no progress to in a whole decision (odometry moved less than
+    # this and turned less than stuck_turn) is dropped too: a robot caught on a wall corner had
+    # pushed against it for 460 s.
+    stuck_move: float = 0.05  # m
+    stuck_turn: float = 0.1  # rad
     nav_iters: int = 48  # distance-field sweeps per decision
     lookahead_cells: int = 4
     frontier_reach_cells: int = 4
@@ -161,6 +166,9 @@ class EpisodeConfig:
                              f"got {self.merge_radius}")
         if not 0.5 <= self.merge_prob < 1:
             raise ValueError(f"EpisodeConfig.merge_prob must be in [0.5, 1), got {self.merge_prob}")
+        if not (self.stuck_move >= 0 and self.stuck_turn >= 0):
+            raise ValueError(f"EpisodeConfig.stuck_move and stuck_turn must be >= 0, got {self.stuck_move}, "
+                             f"{self.stuck_turn}")
         if not (isinstance(self.max_rejections, int) and self.max_rejections >= 1):
             raise ValueError(f"EpisodeConfig.max_rejections must be an int >= 1, got {self.max_rejections!r}")
         if self.association not in bel.ASSOCIATIONS:
@@ -403,6 +411,22 @@ def mark_arrival(objects: bel.ObjectBelief, pose: chex.Array, floor, radius: flo
         class_probs=put(objects.class_probs, cls), active=put(objects.active, True),
         num_detections=put(objects.num_detections, 1), source_id=put(objects.source_id, -1),
         floor=put(objects.floor, floor))
+
+
+def drop_blocked_goal(visited: chex.Array, goal: chex.Array, pose_before: chex.Array, pose_after: chex.Array,
+                      navigating, stuck_move, stuck_turn) -> chex.Array:
+    """Coverage targets the robot cannot get to: ``visited | goal`` when it made no progress.
+
+    ``navigating`` (``[]`` bool: coverage drove to ``goal`` during the decision) and the robot's
+    own odometry moved less than ``stuck_move`` m and turned less than ``stuck_turn`` rad from
+    ``pose_before`` to ``pose_after`` (``[4]`` each): the goal cells (``[H, W]`` bool) join
+    ``visited`` (``[H, W]`` bool), which coverage no longer targets. Turning in place is progress;
+    a robot caught on a wall corner neither moves nor turns.
+    """
+    moved = jnp.linalg.norm(pose_after[:2] - pose_before[:2])
+    turned = jnp.abs(wrap_angle(pose_after[3] - pose_before[3]))
+    blocked = navigating & (moved < stuck_move) & (turned < stuck_turn)
+    return visited | (goal & blocked)
 
 
 def reopen_rejected(objects: bel.ObjectBelief, before: bel.ObjectBelief, rejections: chex.Array, label,
@@ -793,6 +817,10 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
     goal_rc = jnp.stack([jnp.sum(plan.goal * rr), jnp.sum(plan.goal * cc)]) / jnp.maximum(n_goal, 1)
     goal_xy = grid.origin + (goal_rc[::-1] + 0.5) * grid.resolution
     goal_xy = jnp.where((plan.mode == beh.NAVIGATE) & (n_goal > 0), goal_xy, jnp.nan)
+    # No progress to the coverage goal in this decision: its cells join the visited ones (dropped).
+    visited = drop_blocked_goal(visited, plan.goal, pose, b.robot.mean,
+                                (node == 0) & (plan.mode == beh.NAVIGATE) & ~s.climbing & (f_arr == floor),
+                                cfg.stuck_move, cfg.stuck_turn)
     new = EpisodeState(sim=s, belief=b, maps=maps, node=node, target=target, at_goal_time=at_goal_time,
                        goal_reachable=goal_reachable, coverage_goal=jnp.where(node == 0, goal_xy, jnp.nan),
                        visited=state.visited.at[floor].set(visited),
@@ -825,5 +853,5 @@ class _Extra(NamedTuple):
 
 __all__ = ["METHODS", "MethodFlags", "method_flags", "EpisodeConfig", "NODES", "build_graph", "Metrics",
            "EpisodeState", "Trace", "interest_mask", "init_episode", "run_episode", "decide", "mark_arrival",
-           "drift_growth", "reopen_rejected",
+           "drift_growth", "reopen_rejected", "drop_blocked_goal",
            "CLOSEST_CAP"]

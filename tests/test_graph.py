@@ -324,3 +324,24 @@ def test_stair_climb_starts_within_the_precision_band_and_backs_off_outside_it()
     assert mode(0.5 * params.stair_pos_std) == beh.CLIMB
     assert mode(0.5 * (1.0 + params.stair_std_hysteresis) * params.stair_pos_std) == beh.CLIMB
     assert mode(1.2 * params.stair_std_hysteresis * params.stair_pos_std) == beh.NAVIGATE
+
+
+def test_inspection_turns_to_the_object_from_where_the_robot_stands():
+    """The plan's final yaw is the bearing to the object from the robot's position, which is what
+    at_standoff tests: in a cell next to the stand-off cell (accepted by at_standoff), the robot that
+    turned to the plan's yaw is at its stand-off; with the stand-off's nominal yaw it faced past the
+    object and stood there until the episode ended."""
+    params = beh.BehaviorParams()
+    policy = jax.jit(beh.inspection(0).policy)
+    o = _objects(0.95, std=0.1, mean=(2.0, 0.0, 1.0))
+    o = o.replace(yaw=o.yaw.at[0].set(jnp.pi))  # on a wall facing -x: stand-off cell centre (0.75, -0.25)
+    assert np.argwhere(np.asarray(policy(_ctx(o), jnp.int32(0), jax.random.PRNGKey(0)).goal)).tolist() == [[7, 9]]
+    robot = jnp.array([1.25, 0.25, 0.0, 0.0])  # the diagonal neighbour cell (row 8, column 10)
+    ctx = _ctx(o)._replace(robot_pose=robot)
+    plan = policy(ctx, jnp.int32(0), jax.random.PRNGKey(0))
+    bearing = float(np.arctan2(0.0 - 0.25, 2.0 - 1.25))
+    assert abs(float(plan.goal_yaw) - bearing) < 1e-5
+    assert abs(bearing) > params.yaw_tol  # the nominal yaw (0) does not face the object from here
+    at = lambda yaw: bool(beh.at_standoff(ctx._replace(robot_pose=robot.at[3].set(yaw)), jnp.int32(0),  # noqa: E731
+                                          params.standoff_fe, params))
+    assert at(float(plan.goal_yaw)) and not at(0.0)

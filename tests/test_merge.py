@@ -166,3 +166,19 @@ def test_rejection_is_per_class_and_bounded():
     o11 = o10.replace(class_probs=o10.class_probs.at[0].set(jnp.array([0.02, 0.02, 0.02, 0.94])))
     o12, _ = ep.reopen_rejected(o11, o11, jnp.zeros((N, 4), jnp.int32), jnp.int32(-1), th)
     assert int(o12.status[0]) == REJECTED
+
+
+def test_blocked_coverage_goal_is_dropped_only_without_progress():
+    from sb2g_jax import episode as ep
+
+    visited = jnp.zeros((6, 6), bool)
+    goal = jnp.zeros((6, 6), bool).at[4, 4:6].set(True)
+    before = jnp.array([1.0, 1.0, 0.0, 0.3])
+    drop = lambda after, nav=True: ep.drop_blocked_goal(visited, goal, before, jnp.asarray(after), jnp.asarray(nav),  # noqa: E731
+                                                       0.05, 0.1)
+    assert bool(jnp.all(drop([1.01, 1.0, 0.0, 0.32]) == goal))  # caught: the goal is dropped
+    assert not bool(jnp.any(drop([1.3, 1.0, 0.0, 0.3])))  # moved
+    assert not bool(jnp.any(drop([1.0, 1.0, 0.0, 0.9])))  # turned in place towards it
+    assert not bool(jnp.any(drop([1.0, 1.0, 0.0, 0.3], nav=False)))  # not driving to a coverage goal
+    # Visited cells stay visited.
+    assert bool(ep.drop_blocked_goal(visited.at[0, 0].set(True), goal, before, before, jnp.asarray(False), 0.05, 0.1)[0, 0])
