@@ -121,6 +121,13 @@ def approach_velocity(pose, point, goal_yaw, sim_config, params: "BehaviorParams
     return jnp.stack([vx, vy, wz])
 
 
+def _bearing(ctx: Context, target) -> chex.Array:
+    """``[]`` direction (rad) from the robot's position to the target's believed position."""
+    t = jnp.maximum(target, 0)
+    d = ctx.objects.mean[t, :2] - ctx.robot_pose[:2]
+    return jnp.arctan2(d[1], d[0])
+
+
 def _standoff(ctx: Context, target, standoff_m, params: BehaviorParams):
     data: DecisionData = ctx.extra
     t = jnp.maximum(target, 0)
@@ -134,23 +141,19 @@ def _standoff(ctx: Context, target, standoff_m, params: BehaviorParams):
     # a real extinguisher.)
     cell = _nearest_cell(data.grid, data.passable, o.mean[t, :2])
     empty = ~jnp.any(goal)
-    to_obj = jnp.arctan2(o.mean[t, 1] - ctx.robot_pose[1], o.mean[t, 0] - ctx.robot_pose[0])
-    return jnp.where(empty, cell, goal), jnp.where(empty, to_obj, yaw)
+    return jnp.where(empty, cell, goal), jnp.where(empty, _bearing(ctx, target), yaw)
 
 
 def at_standoff(ctx: Context, target, standoff_m, params: BehaviorParams) -> chex.Array:
     """Whether the robot stands in (or next to) its stand-off goal cell, facing the object's believed position."""
     data: DecisionData = ctx.extra
-    goal, yaw = _standoff(ctx, target, standoff_m, params)
+    goal, _ = _standoff(ctx, target, standoff_m, params)
     cell = world_to_cell(data.grid, ctx.robot_pose[:2])
     h, w = goal.shape
     r, c = jnp.clip(cell[0], 0, h - 1), jnp.clip(cell[1], 0, w - 1)
     near = jax.lax.reduce_window(goal.astype(jnp.int32), 0, jax.lax.max, (3, 3), (1, 1), "SAME")[r, c] > 0
     # Facing the object itself (its bearing from where the robot stands, not the goal cell's yaw).
-    t = jnp.maximum(target, 0)
-    bearing = jnp.arctan2(ctx.objects.mean[t, 1] - ctx.robot_pose[1], ctx.objects.mean[t, 0] - ctx.robot_pose[0])
-    del yaw
-    facing = jnp.abs(wrap_angle(ctx.robot_pose[3] - bearing)) <= params.yaw_tol
+    facing = jnp.abs(wrap_angle(ctx.robot_pose[3] - _bearing(ctx, target))) <= params.yaw_tol
     return near & facing & jnp.any(goal)
 
 
@@ -212,9 +215,7 @@ def inspection(label: int, params: BehaviorParams = BehaviorParams()) -> Behavio
         # stand-off's nominal yaw: from a goal cell off the nominal one the two differ by more than
         # ``yaw_tol``, and the robot stood facing past the object until the episode ended (seen:
         # 210 s in 2 of 20 episodes).
-        t = jnp.maximum(target, 0)
-        bearing = jnp.arctan2(ctx.objects.mean[t, 1] - ctx.robot_pose[1], ctx.objects.mean[t, 0] - ctx.robot_pose[0])
-        return _plan(goal.shape, NAVIGATE, goal=goal, goal_yaw=bearing)
+        return _plan(goal.shape, NAVIGATE, goal=goal, goal_yaw=_bearing(ctx, target))
 
     def done(ctx: Context, target):
         # Measured after holding the stand-off with the class confirmed (p > behavior_prob): while

@@ -182,6 +182,9 @@ class EpisodeConfig:
 NODES = ("coverage", "search_fe", "search_door", "search_stairs", "inspect_fe", "inspect_door", "climb_stairs")
 _SEARCH_NODE = {FIRE_EXTINGUISHER: "search_fe", DOOR: "search_door", STAIRS: "search_stairs"}
 _SEMANTIC_NODE = {FIRE_EXTINGUISHER: "inspect_fe", DOOR: "inspect_door", STAIRS: "climb_stairs"}
+# The class each node works on (-1: coverage), from the two tables above.
+_NODE_LABEL = np.array([next((label for label, n in (*_SEARCH_NODE.items(), *_SEMANTIC_NODE.items()) if n == name), -1)
+                        for name in NODES], np.int32)
 
 
 def _also(cond, pred):
@@ -601,7 +604,6 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
     cov_samples = int(np.ceil(cfg.coverage_range / (0.25 / 2))) + 1
     idx = {name: i for i, name in enumerate(NODES)}
     semantic_label = jnp.array([-1, -1, -1, -1, FIRE_EXTINGUISHER, DOOR, -1])
-    node_label = jnp.array([-1, FIRE_EXTINGUISHER, DOOR, STAIRS, FIRE_EXTINGUISHER, DOOR, STAIRS])
 
     key, k_plan, k_pol = jax.random.split(state.key, 3)
     pose = state.belief.robot.mean
@@ -691,7 +693,7 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
     # REJECTED is a verdict on one class at one time: a slot given up as a staircase had stayed
     # rejected once it was an extinguisher, and real extinguishers given up while they hid behind
     # unmapped walls stayed rejected once seen well (8 of 50 missed objects on 20 offices).
-    objects, rejections = reopen_rejected(objects, o, state.rejections, node_label[state.node], thresholds,
+    objects, rejections = reopen_rejected(objects, o, state.rejections, jnp.asarray(_NODE_LABEL)[state.node], thresholds,
                                           cfg.max_rejections)
 
     # Inspection outcomes (truth), then the coverage baseline's "inspected on the way".
@@ -796,7 +798,7 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
     s, b, maps, metrics = carry
     # One object seen twice (a detection outside its slot's gate opened another): keep one slot.
     fresh = b.objects.num_detections != state.belief.objects.num_detections
-    merged, into = bel.merge_duplicates(b.objects, fresh, jnp.asarray(cfg.merge_radius, jnp.float32), cfg.merge_prob)
+    merged, into = bel.merge_duplicates(b.objects, fresh, cfg.merge_radius, cfg.merge_prob)
     b = b.replace(objects=merged)
     target = jnp.where(target >= 0, into[jnp.maximum(target, 0)], target)
     # A slot freed (merged) or taken over by a new detection (recycled) is a new object.
