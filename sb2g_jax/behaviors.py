@@ -87,7 +87,9 @@ class DecisionData(NamedTuple):
     passable: chex.Array  # [H, W] bool
     frontier_goal: chex.Array  # [H, W] bool approach cells of the nearest frontier
     has_frontier: chex.Array  # [] bool
-    search_velocity: chex.Array  # [3] first primitive of the target's branch-and-bound plan
+    # The branch-and-bound plan on the target, made only where a search node's target is not yet
+    # certain (B^l's class and position conditions); elsewhere zeros / False / 0.
+    search_velocity: chex.Array  # [3] first primitive of the plan
     search_feasible: chex.Array  # [] bool
     search_gain: chex.Array  # [] expected entropy reduction of the plan over the horizon (nats)
     goal_reachable: chex.Array  # [] bool the active behaviour's goal was reachable at the last decision

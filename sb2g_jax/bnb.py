@@ -101,12 +101,15 @@ node_budget`` (checked before each batch; the beam's expansions count too).
 
 from __future__ import annotations
 
+import functools
+import math
 from typing import NamedTuple, Optional
 
 import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_batching import custom_vmap
 
 from sb2g_jax import entropy
 from sb2g_jax.config import PlannerConfig, SensorParams
@@ -515,7 +518,81 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
                    optimal, open_lb, st.nodes_expanded)
 
 
+def no_plan(robot_pose: chex.Array, config: PlannerConfig) -> SearchResult:
+    """The result of a planning call that was not made (``search_where`` where nothing is needed).
+
+    ``indices`` all ``NO_PRIMITIVE``, ``poses`` the start pose ``[4]`` repeated, ``value`` inf,
+    ``lower_bound`` -inf (nothing is known), ``nodes_expanded`` 0, ``optimal`` and ``feasible``
+    False.
+    """
+    h = config.horizon
+    return SearchResult(indices=jnp.full(h, NO_PRIMITIVE, jnp.int32),
+                        poses=jnp.broadcast_to(jnp.asarray(robot_pose, jnp.float32), (h, 4)),
+                        value=jnp.float32(jnp.inf), lower_bound=jnp.float32(-jnp.inf),
+                        nodes_expanded=jnp.int32(0), optimal=jnp.zeros((), bool), feasible=jnp.zeros((), bool))
+
+
+def search_where(need, mean, cov, class_probs, robot_pose, grid, params: SensorParams, config: PlannerConfig,
+                 key, *, fraction: float = 0.25) -> SearchResult:
+    """``search`` where ``need`` (``[]`` bool), else ``no_plan``; under ``vmap`` only the needing elements are planned.
+
+    Arguments as in ``search``. Unbatched it is a ``lax.cond``. Under ``jax.vmap`` (a batch of
+    ``B`` episodes, say, of which few search at any moment) a plain ``cond`` would become a select
+    that plans for every element; instead the elements whose ``need`` holds are gathered, in
+    order, into sub-batches of ``ceil(fraction * B)`` (``fraction`` in (0, 1], static), each
+    planned by one vmapped ``search``, as many sub-batches as needed (a ``while_loop``, none when
+    no element needs a plan), and the results scattered back. Each element's result is that of
+    its own ``search`` call, whatever the rest of the batch holds (up to XLA's float
+    reassociation across batch shapes); ``fraction`` only trades the size of a sub-batch against
+    their number.
+    """
+    if not 0 < fraction <= 1:
+        raise ValueError(f"search_where: fraction must be in (0, 1], got {fraction!r}")
+    fn = _search_where_fn(config, float(fraction), grid is None)
+    return fn(jnp.asarray(need, bool), mean, cov, class_probs, robot_pose, grid, params, key)
+
+
+@functools.lru_cache(maxsize=16)
+def _search_where_fn(config: PlannerConfig, fraction: float, no_grid: bool):
+    def plan(mean, cov, class_probs, robot_pose, grid, params, key):
+        return search(mean, cov, class_probs, robot_pose, None if no_grid else grid, params, config, key)
+
+    @custom_vmap
+    def masked(need, mean, cov, class_probs, robot_pose, grid, params, key):
+        return jax.lax.cond(need, lambda: plan(mean, cov, class_probs, robot_pose, grid, params, key),
+                            lambda: no_plan(robot_pose, config))
+
+    @masked.def_vmap
+    def rule(axis_size, in_batched, need, *args):
+        need_batched, *args_batched = in_batched
+        axes = [jax.tree.map(lambda b: 0 if b else None, ab) for ab in args_batched]
+        pose_axis = axes[3]  # robot_pose: a single array
+        none_planned = jax.vmap(lambda p: no_plan(p, config), in_axes=(pose_axis,), axis_size=axis_size)(args[3])
+        if not need_batched:  # one answer for the whole batch
+            out = jax.lax.cond(need, lambda: jax.vmap(plan, in_axes=tuple(axes), axis_size=axis_size)(*args),
+                               lambda: none_planned)
+            return out, jax.tree.map(lambda _: True, out)
+        cap = max(1, min(axis_size, math.ceil(fraction * axis_size)))
+        order = jnp.argsort(~need, stable=True).astype(jnp.int32)  # the needing elements first, in order
+        count = jnp.sum(need.astype(jnp.int32))
+
+        def body(carry):
+            start, acc = carry
+            pos = start + jnp.arange(cap, dtype=jnp.int32)
+            idx = order[jnp.minimum(pos, axis_size - 1)]
+            sub = [jax.tree.map(lambda x, b: x[idx] if b else x, a, ab) for a, ab in zip(args, args_batched)]
+            out = jax.vmap(plan, in_axes=tuple(axes))(*sub)
+            dest = jnp.where(pos < count, idx, axis_size)  # past the needing ones: dropped
+            acc = jax.tree.map(lambda a, o: a.at[dest].set(o, mode="drop"), acc, out)
+            return start + cap, acc
+
+        _, out = jax.lax.while_loop(lambda c: c[0] < count, body, (jnp.int32(0), none_planned))
+        return out, jax.tree.map(lambda _: True, out)
+
+    return masked
+
+
 __all__ = [
     "NO_PRIMITIVE", "SearchResult", "motion_primitives", "step_pose", "step_valid", "rollout", "all_sequences",
-    "node_lower_bound", "exhaustive_values", "exhaustive", "search",
+    "node_lower_bound", "exhaustive_values", "exhaustive", "search", "search_where", "no_plan",
 ]

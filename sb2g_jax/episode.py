@@ -138,6 +138,9 @@ class EpisodeConfig:
     merge_radius: tuple = (1.0, 1.0, 1.5, 0.0)
     merge_prob: float = 0.7  # both slots this certain of the class
     max_rejections: int = 2  # a slot is given up as one class at most this often (reopen_rejected)
+    # Under vmap the planner runs on sub-batches of this fraction of the batch, holding the
+    # episodes that search at that decision (bnb.search_where); speed only, not results.
+    search_fraction: float = 0.25
 
     @property
     def decision_steps(self) -> int:
@@ -171,6 +174,8 @@ class EpisodeConfig:
                              f"{self.stuck_turn}")
         if not (isinstance(self.max_rejections, int) and self.max_rejections >= 1):
             raise ValueError(f"EpisodeConfig.max_rejections must be an int >= 1, got {self.max_rejections!r}")
+        if not 0 < self.search_fraction <= 1:
+            raise ValueError(f"EpisodeConfig.search_fraction must be in (0, 1], got {self.search_fraction}")
         if self.association not in bel.ASSOCIATIONS:
             raise ValueError(f"EpisodeConfig.association must be one of {bel.ASSOCIATIONS}")
         return self
@@ -658,31 +663,15 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
     # The oracle knows the floor plan and its objects: there is nothing to discover.
     covered_frac = mapping.coverage_fraction(fmap)
     covered = (covered_frac >= cfg.covered_fraction) | ~has_frontier | flags.oracle
-    # Branch and bound on the current target (used only by the search behaviours).
-    t = jnp.maximum(state.target, 0)
     o = state.belief.objects
-    # Only methods with search edges use it. Under vmap with per-episode flags the cond becomes a
-    # select (both run); with the flags shared by the batch (``study.run_batch`` of one method) it
-    # is a real branch, and the other methods skip the planner's cost altogether.
-    res = jax.lax.cond(
-        flags.search,
-        lambda: bnb.search(o.mean[t], o.cov[t], o.class_probs[t], pose, grid, belief_params, cfg.planner, k_plan),
-        lambda: _no_search(cfg.planner))
-    k_prim, _ = jax.random.split(k_plan)
-    prims = bnb.motion_primitives(k_prim, cfg.planner)
-    search_velocity = prims[jnp.clip(res.indices[0], 0, prims.shape[0] - 1)]
-    prior_j = (cfg.planner.w_pose * entropy.gaussian_entropy(o.cov[t])
-               + cfg.planner.w_class * entropy.categorical_entropy(o.class_probs[t]))
-    search_gain = jnp.where(res.feasible, prior_j - res.value, 0.0)
-
     nav_strict = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells,
                                  unknown_is_free=True).at[cell[0], cell[1]].set(True)
     # Paths may start through the escape cells; goals (stand-offs) are chosen on the strict map,
     # where the robot's body fits.
     nav_passable = nav_strict | escape
     data = beh.DecisionData(grid=grid, passable=nav_strict, frontier_goal=f_goal, has_frontier=has_frontier,
-                            search_velocity=search_velocity, search_feasible=res.feasible,
-                            search_gain=search_gain, goal_reachable=state.goal_reachable,
+                            search_velocity=jnp.zeros(3), search_feasible=jnp.zeros((), bool),
+                            search_gain=jnp.zeros(()), goal_reachable=state.goal_reachable,
                             at_goal_time=state.at_goal_time, floor_at_start=state.floor_at_start,
                             climbing=state.sim.climbing)
     ctx = gr.Context(objects=o, robot_pose=pose, floor=floor, floor_covered=covered,
@@ -722,7 +711,25 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
     floor_at_start = jnp.where(changed, floor, state.floor_at_start)
     belief = state.belief.replace(objects=objects)
 
-    data = data._replace(at_goal_time=at_goal_time, floor_at_start=floor_at_start)
+    # Branch and bound on the target of a search node whose class and position are not yet certain
+    # (the only plans the search behaviours follow; a certain target is walked to its stand-off).
+    # Under vmap only the episodes that need a plan are planned (``bnb.search_where``): a select
+    # would run the planner for every episode of a batch at every decision.
+    t = jnp.maximum(target, 0)
+    label_new = jnp.asarray(_NODE_LABEL)[node]
+    searching = jnp.isin(node, jnp.array([idx[n] for n in _SEARCH_NODE.values()]))
+    certain = ((objects.class_probs[t, jnp.maximum(label_new, 0)] > thresholds.behavior_prob)
+               & (bel.max_std(objects.cov[t]) < thresholds.behavior_std))
+    need = flags.search & searching & (target >= 0) & ~certain
+    res = bnb.search_where(need, objects.mean[t], objects.cov[t], objects.class_probs[t], pose, grid, belief_params,
+                           cfg.planner, k_plan, fraction=cfg.search_fraction)
+    k_prim, _ = jax.random.split(k_plan)
+    prims = bnb.motion_primitives(k_prim, cfg.planner)
+    prior_j = (cfg.planner.w_pose * entropy.gaussian_entropy(objects.cov[t])
+               + cfg.planner.w_class * entropy.categorical_entropy(objects.class_probs[t]))
+    data = data._replace(at_goal_time=at_goal_time, floor_at_start=floor_at_start,
+                         search_velocity=jnp.where(res.feasible, prims[jnp.clip(res.indices[0], 0, prims.shape[0] - 1)], 0.0),
+                         search_feasible=res.feasible, search_gain=jnp.where(res.feasible, prior_j - res.value, 0.0))
     ctx = ctx._replace(objects=objects, extra=_Extra(data, flags))
     plan = gr.policy(graph, node, target, ctx, k_pol)
     field = nav.distance_field(nav_passable, plan.goal, max_iters=cfg.nav_iters)
@@ -833,14 +840,6 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
                 path_length=metrics.path_length, false_inspections=metrics.false_inspections,
                 failed=metrics.failed, covered=covered_frac.astype(jnp.float32))
     return new, rec
-
-
-def _no_search(planner: PlannerConfig) -> bnb.SearchResult:
-    """What ``decide`` uses in place of a plan for methods without active search (never read)."""
-    h = planner.horizon
-    return bnb.SearchResult(indices=jnp.full(h, bnb.NO_PRIMITIVE, jnp.int32), poses=jnp.zeros((h, 4)),
-                            value=jnp.float32(jnp.inf), lower_bound=jnp.float32(jnp.inf),
-                            nodes_expanded=jnp.int32(0), optimal=jnp.ones((), bool), feasible=jnp.zeros((), bool))
 
 
 class _Extra(NamedTuple):

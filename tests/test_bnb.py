@@ -306,3 +306,38 @@ def test_config_validation():
             PlannerConfig(**{field: bad}).validate()
     with pytest.raises(ValueError, match="frontier_capacity"):
         PlannerConfig(frontier_capacity=4, expansion_batch=8).validate()
+
+
+def test_search_where_plans_only_where_needed():
+    """``search_where`` under vmap: the needing elements get exactly their own ``search`` result
+    (gathered into sub-batches: 21 instances, fraction 0.25 -> 6 a sub-batch, 2 sub-batches for
+    the 9 needing ones), the others ``no_plan``; unbatched it is a cond; nobody needing plans nothing."""
+    n, horizon, num = 5, 3, 17
+    out = _run_group(n, horizon, num)
+    config = _config(n, horizon)
+    b = out["means"].shape[0]
+    need = jnp.asarray(np.random.RandomState(3).permutation(b) < 9)
+    masked = _jit(jax.vmap(lambda nd, m, c, p, r, g, k: bnb.search_where(nd, m, c, p, r, g, _PARAMS, config, k,
+                                                                          fraction=0.25)))
+    res = jax.tree_util.tree_map(np.asarray, masked(need, out["means"], out["covs"], out["probs"], out["poses"],
+                                                    out["grid"], out["keys"]))
+    ref_res, nd = out["res"], np.asarray(need)
+    np.testing.assert_array_equal(res.indices[nd], ref_res.indices[nd])
+    np.testing.assert_allclose(res.value[nd], ref_res.value[nd], rtol=_VALUE_RTOL)
+    np.testing.assert_array_equal(res.feasible[nd], ref_res.feasible[nd])
+    np.testing.assert_array_equal(res.nodes_expanded[nd], ref_res.nodes_expanded[nd])
+    assert np.all(res.indices[~nd] == bnb.NO_PRIMITIVE) and np.all(res.nodes_expanded[~nd] == 0)
+    assert np.all(np.isinf(res.value[~nd])) and not np.any(res.feasible[~nd])
+    np.testing.assert_array_equal(res.poses[~nd], np.broadcast_to(out["poses"][~nd][:, None], (int((~nd).sum()), horizon, 4)))
+    none = masked(jnp.zeros(b, bool), out["means"], out["covs"], out["probs"], out["poses"], out["grid"], out["keys"])
+    assert np.all(np.asarray(none.nodes_expanded) == 0)
+    # Unbatched: a cond.
+    i = int(np.argmax(nd))
+    one = _jit(lambda nd1: bnb.search_where(nd1, out["means"][i], out["covs"][i], out["probs"][i], out["poses"][i],
+                                            jax.tree_util.tree_map(lambda x: x[i], out["grid"]), _PARAMS, config,
+                                            out["keys"][i]))
+    np.testing.assert_array_equal(np.asarray(one(True).indices), ref_res.indices[i])
+    assert int(one(False).nodes_expanded) == 0
+    with pytest.raises(ValueError, match="fraction"):
+        bnb.search_where(True, out["means"][i], out["covs"][i], out["probs"][i], out["poses"][i], None, _PARAMS,
+                         config, out["keys"][i], fraction=0.0)
