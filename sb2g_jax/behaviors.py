@@ -76,6 +76,13 @@ class BehaviorParams:
     # again (seen: robots holding the bottom pose for up to 360 s). Outside the band the robot
     # goes back to the viewpoint, where its detections refine the belief.
     stair_std_hysteresis: float = 1.25
+    # m: a staircase starts and ends at a floor, so its believed height must be this close to the
+    # floor's (a door or extinguisher taken for a staircase hangs about 1 m higher: climbs at doors
+    # failed, and a failed climb ends the episode).
+    stair_height_tol: float = 0.5
+    # m: this close to the viewpoint the robot walks to it facing the staircase (APPROACH) instead of
+    # following a path, which turns it to its direction of travel and the staircase out of view.
+    stair_view_hold: float = 1.0
     approach_gain: float = 2.0  # 1/s, proportional gain of the APPROACH controller
     approach_speed: float = 0.4  # m/s cap of the APPROACH controller
 
@@ -96,6 +103,7 @@ class DecisionData(NamedTuple):
     at_goal_time: chex.Array  # [] s the robot has stood at its inspection goal
     floor_at_start: chex.Array  # [] int32 floor when the active behaviour started
     climbing: chex.Array  # [] bool
+    floor_z: chex.Array = 0.0  # [] m height of the robot's floor (floor index x floor height)
 
 
 def _plan(grid_shape, mode, goal=None, goal_yaw=jnp.nan, velocity=None, stair=-1, point=None) -> Plan:
@@ -146,14 +154,19 @@ def _standoff(ctx: Context, target, standoff_m, params: BehaviorParams):
     return jnp.where(empty, cell, goal), jnp.where(empty, _bearing(ctx, target), yaw)
 
 
+def _near_goal(grid: OccupancyGrid, goal: chex.Array, pose: chex.Array) -> chex.Array:
+    """``[]`` bool: the robot's cell is a cell of ``goal [H, W]`` or one of their 8 neighbours."""
+    cell = world_to_cell(grid, pose[:2])
+    h, w = goal.shape
+    r, c = jnp.clip(cell[0], 0, h - 1), jnp.clip(cell[1], 0, w - 1)
+    return jax.lax.reduce_window(goal.astype(jnp.int32), 0, jax.lax.max, (3, 3), (1, 1), "SAME")[r, c] > 0
+
+
 def at_standoff(ctx: Context, target, standoff_m, params: BehaviorParams) -> chex.Array:
     """Whether the robot stands in (or next to) its stand-off goal cell, facing the object's believed position."""
     data: DecisionData = ctx.extra
     goal, _ = _standoff(ctx, target, standoff_m, params)
-    cell = world_to_cell(data.grid, ctx.robot_pose[:2])
-    h, w = goal.shape
-    r, c = jnp.clip(cell[0], 0, h - 1), jnp.clip(cell[1], 0, w - 1)
-    near = jax.lax.reduce_window(goal.astype(jnp.int32), 0, jax.lax.max, (3, 3), (1, 1), "SAME")[r, c] > 0
+    near = _near_goal(data.grid, goal, ctx.robot_pose)
     # Facing the object itself (its bearing from where the robot stands, not the goal cell's yaw).
     facing = jnp.abs(wrap_angle(ctx.robot_pose[3] - _bearing(ctx, target))) <= params.yaw_tol
     return near & facing & jnp.any(goal)
@@ -212,12 +225,20 @@ def inspection(label: int, params: BehaviorParams = BehaviorParams()) -> Behavio
 
     def policy(ctx: Context, target, key):
         del key
+        data: DecisionData = ctx.extra
         goal, _ = _standoff(ctx, target, standoff, params)
         # Turn to the object from where the robot stands (what ``at_standoff`` tests), not to the
         # stand-off's nominal yaw: from a goal cell off the nominal one the two differ by more than
         # ``yaw_tol``, and the robot stood facing past the object until the episode ended (seen:
         # 210 s in 2 of 20 episodes).
-        return _plan(goal.shape, NAVIGATE, goal=goal, goal_yaw=_bearing(ctx, target))
+        yaw = _bearing(ctx, target)
+        nav_plan = _plan(goal.shape, NAVIGATE, goal=goal, goal_yaw=yaw)
+        # Next to the goal cells (where ``at_standoff`` already accepts it), hold the position and
+        # turn: path following turns to the goal yaw only once inside a goal cell, and a robot held
+        # off a goal cell by a wall pushed towards it facing away for 250 s.
+        hold = _plan(goal.shape, APPROACH, goal=goal, goal_yaw=yaw, point=ctx.robot_pose[:2])
+        near = _near_goal(data.grid, goal, ctx.robot_pose) & jnp.any(goal)
+        return jax.tree.map(lambda a, b: jnp.where(near, a, b), hold, nav_plan)
 
     def done(ctx: Context, target):
         # Measured after holding the stand-off with the class confirmed (p > behavior_prob): while
@@ -244,6 +265,15 @@ def _nearest_cell(grid: OccupancyGrid, passable: chex.Array, xy: chex.Array) -> 
     return jnp.where(jnp.isfinite(d2[best]), nearest, _stair_goal(grid, xy))
 
 
+def _mask_centre(grid: OccupancyGrid, mask: chex.Array) -> chex.Array:
+    """``[2]`` world xy of the centroid of the cell centres of ``mask [H, W]`` (the origin if empty)."""
+    h, w = mask.shape
+    rr, cc = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
+    n = jnp.maximum(jnp.sum(mask), 1)
+    rc = jnp.stack([jnp.sum(mask * rr), jnp.sum(mask * cc)]) / n
+    return grid.origin + (rc[::-1] + 0.5) * grid.resolution
+
+
 def _stair_goal(grid: OccupancyGrid, bottom: chex.Array) -> chex.Array:
     cell = world_to_cell(grid, bottom[:2])
     h, w = grid.data.shape
@@ -263,10 +293,11 @@ def stair_aligned(ctx: Context, target, params: BehaviorParams) -> chex.Array:
 def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
     """Look at the staircase, align with its believed bottom pose, switch gait and climb; done on the next floor.
 
-    Phases: navigate to the viewpoint ``stair_view`` before the bottom, facing up the stairs, and
-    stand there while the detections refine the belief (a climb from a pose error above the
-    simulator's tolerance is catastrophic); once the believed planar position and yaw are precise
-    (``stair_pos_std``, ``stair_yaw_std``; the height does not enter the alignment), drive the last
+    Phases: navigate to the viewpoint ``stair_view`` before the bottom (or the passable cell
+    nearest to it), facing up the stairs, and stand there while the detections refine the belief
+    (a climb from a pose error above the simulator's tolerance is catastrophic); once the
+    believed planar position and yaw are precise (``stair_pos_std``, ``stair_yaw_std``; the height
+    does not enter the alignment), drive the last
     metres closed-loop (APPROACH) to the exact bottom pose, and climb when aligned within
     ``stair_pos_tol`` / ``stair_yaw_tol``. The phase follows from where the robot stands, not from a
     clock: closer to the bottom than the viewpoint, the approach continues, and the climb starts
@@ -282,7 +313,11 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
         heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
         view_xy = o.mean[t, :2] - params.stair_view * heading
         view = _stair_goal(data.grid, jnp.concatenate([view_xy, o.mean[t, 2:]]))
-        view = jnp.where(jnp.any(view & data.passable), view, _stair_goal(data.grid, o.mean[t]))
+        # A viewpoint the robot's body does not fit (a top landing by the building's wall): the
+        # passable cell nearest to it. (The staircase's own cell, used before, is where its cameras
+        # cannot see it, and the robot stood on a top landing waiting for a precision that never came.)
+        view = jnp.where(jnp.any(view & data.passable), view, _nearest_cell(data.grid, data.passable, view_xy))
+        view_centre = _mask_centre(data.grid, view)
         to_bottom = jnp.linalg.norm(ctx.robot_pose[:2] - o.mean[t, :2])
         started = to_bottom <= params.stair_view - 0.25  # past the viewpoint: on the final approach
         pos_std, yaw_std = bel.max_std(o.cov[t, :2, :2]), jnp.sqrt(o.yaw_var[t])
@@ -292,6 +327,11 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
         near = to_bottom <= params.stair_view + 0.5
         aligned = stair_aligned(ctx, target, params)
         nav_plan = _plan(view.shape, NAVIGATE, goal=view, goal_yaw=yaw)
+        # Near the viewpoint (arriving, or backing off from the final approach) walk to it facing the
+        # staircase: the detections that refine the belief need it in view.
+        hold_plan = _plan(view.shape, APPROACH, goal=view, goal_yaw=yaw, point=view_centre)
+        to_view = jnp.linalg.norm(ctx.robot_pose[:2] - view_centre)
+        nav_plan = jax.tree.map(lambda a, b: jnp.where(to_view <= params.stair_view_hold, a, b), hold_plan, nav_plan)
         approach_plan = _plan(view.shape, APPROACH, goal_yaw=yaw, point=o.mean[t, :2])
         climb_plan = _plan(view.shape, CLIMB, stair=target)
         plan = jax.tree.map(lambda a, b: jnp.where(precise & near, a, b), approach_plan, nav_plan)

@@ -117,6 +117,10 @@ class EpisodeConfig:
     stuck_move: float = 0.05  # m
     stuck_turn: float = 0.1  # rad
     nav_iters: int = 48  # distance-field sweeps per decision
+    # rad: heading error above which path following stops to turn before it moves on. pi: never;
+    # the legged robot walks sideways and backwards while it turns (within the velocity limits),
+    # where stopping to turn had taken 16% of the coverage behaviour's time.
+    turn_in_place: float = float(np.pi)
     lookahead_cells: int = 4
     frontier_reach_cells: int = 4
     frontier_min_dist: float = 2.0  # m: frontier cells closer to the robot are ignored by coverage
@@ -174,6 +178,8 @@ class EpisodeConfig:
                              f"{self.stuck_turn}")
         if not (isinstance(self.max_rejections, int) and self.max_rejections >= 1):
             raise ValueError(f"EpisodeConfig.max_rejections must be an int >= 1, got {self.max_rejections!r}")
+        if not 0 <= self.turn_in_place <= np.pi:
+            raise ValueError(f"EpisodeConfig.turn_in_place must be in [0, pi] rad, got {self.turn_in_place}")
         if not 0 < self.search_fraction <= 1:
             raise ValueError(f"EpisodeConfig.search_fraction must be in (0, 1], got {self.search_fraction}")
         if self.association not in bel.ASSOCIATIONS:
@@ -224,6 +230,32 @@ def _confirmed_excluded(cond, label):
     return wrapped
 
 
+def _at_floor_level(ctx, tol) -> chex.Array:
+    """``[N]`` bool: slots that may be at the robot's floor height, where a staircase starts: believed
+    within ``tol`` m of it, widened by two standard deviations of the believed height (a staircase
+    seen once from afar is not given up for a poor height)."""
+    o = ctx.objects
+    return jnp.abs(o.mean[:, 2] - ctx.extra.floor_z) <= tol + 2.0 * jnp.sqrt(jnp.maximum(o.cov[:, 2, 2], 0.0))
+
+
+def _level_only(cond, tol):
+    """``cond`` on the slots at floor level only (stair edges: a 'staircase' 1 m up is a door or an
+    extinguisher taken for one, and a climb there fails)."""
+    def wrapped(ctx, target):
+        o = ctx.objects
+        return cond(ctx._replace(objects=o.replace(active=o.active & _at_floor_level(ctx, tol))), target)
+    return wrapped
+
+
+def _target_off_floor_level(tol):
+    """Stair search or climb -> coverage (``REJECTED``): the target's believed height is off the floor's."""
+    def cond(ctx, target):
+        t = jnp.maximum(target, 0)
+        fire = (target >= 0) & ~_at_floor_level(ctx, tol)[t] & ~ctx.extra.climbing
+        return gr.EdgeResult(fire=fire, target=jnp.int32(gr.NO_TARGET))
+    return cond
+
+
 def _stairs_confirmed(ctx, target):
     """A stair slot whose class and position are certain (B^STAIRS less the distance condition)."""
     del target
@@ -255,18 +287,21 @@ def build_graph(params: beh.BehaviorParams = beh.BehaviorParams()) -> gr.Graph:
                              _gated(gr.enters_search_set_for_inspection(label), "unconfirmed")))
     # Stairs last: climb once the floor is covered and the staircase is certain (the behaviour walks
     # there); the edges above come first, so every object of this floor is dealt with before leaving it.
-    edges.append(gr.Edge("coverage", "climb_stairs", _gated(_when_covered(_stairs_confirmed), "inspect")))
+    tol = params.stair_height_tol
+    edges.append(gr.Edge("coverage", "climb_stairs", _gated(_when_covered(_level_only(_stairs_confirmed, tol)), "inspect")))
     edges.append(gr.Edge("coverage", "climb_stairs",
                          _gated(gr.enters_search_set_for_inspection(STAIRS, require_floor_covered=True), "unconfirmed")))
     for label in (FIRE_EXTINGUISHER, DOOR):
         # A slot in B^search-l (confirmed or not): the search behaviour refines it or, once its class
         # and position are certain, walks to the stand-off until B^l holds.
         edges.append(gr.Edge("coverage", _SEARCH_NODE[label], _gated(gr.enters_search_set(label), "search")))
-    edges.append(gr.Edge("coverage", "search_stairs",
-                         _gated(_when_covered(_confirmed_excluded(gr.enters_search_set(STAIRS), STAIRS)), "search")))
+    edges.append(gr.Edge("coverage", "search_stairs", _gated(_when_covered(
+        _level_only(_confirmed_excluded(gr.enters_search_set(STAIRS), STAIRS), tol)), "search")))
     for label in (FIRE_EXTINGUISHER, DOOR, STAIRS):
         node = _SEARCH_NODE[label]
         edges.append(gr.Edge(node, "coverage", gr.target_lost))
+        if label == STAIRS:
+            edges.append(gr.Edge(node, "coverage", _target_off_floor_level(tol), effect=gr.mark_rejected))
         edges.append(gr.Edge(node, _SEMANTIC_NODE[label],
                              gr.target_in_behavior_set(label, require_floor_covered=label == STAIRS)))
         edges.append(gr.Edge(node, "coverage", gr.target_in_reject_set(label), effect=gr.mark_rejected))
@@ -274,6 +309,8 @@ def build_graph(params: beh.BehaviorParams = beh.BehaviorParams()) -> gr.Graph:
     for label in (FIRE_EXTINGUISHER, DOOR, STAIRS):
         node = _SEMANTIC_NODE[label]
         edges.append(gr.Edge(node, "coverage", gr.target_lost))
+        if label == STAIRS:
+            edges.append(gr.Edge(node, "coverage", _target_off_floor_level(tol), effect=gr.mark_rejected))
         # What the robot sees on the way may show the target is no such object (B^a): give it up.
         edges.append(gr.Edge(node, "coverage", gr.target_in_reject_set(label), effect=gr.mark_rejected))
         # No path to the stand-off (or the staircase's viewpoint): give the target up.
@@ -673,7 +710,7 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
                             search_velocity=jnp.zeros(3), search_feasible=jnp.zeros((), bool),
                             search_gain=jnp.zeros(()), goal_reachable=state.goal_reachable,
                             at_goal_time=state.at_goal_time, floor_at_start=state.floor_at_start,
-                            climbing=state.sim.climbing)
+                            climbing=state.sim.climbing, floor_z=floor * fh)
     ctx = gr.Context(objects=o, robot_pose=pose, floor=floor, floor_covered=covered,
                      behavior_done=jnp.zeros((), bool), thresholds=thresholds, extra=_Extra(data, flags))
     done_now = gr.done(graph, state.node, state.target, ctx)
@@ -749,7 +786,7 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
                             max_forward=cfg.sim.max_forward_speed, max_lateral=cfg.sim.max_lateral_speed,
                             max_yaw_rate=cfg.sim.max_yaw_rate,
                             goal_yaw=jnp.where(jnp.isnan(plan.goal_yaw), 0.0, plan.goal_yaw),
-                            dt=cfg.sim.control_dt)
+                            dt=cfg.sim.control_dt, turn_threshold=cfg.turn_in_place)
         approach = beh.approach_velocity(p, plan.point, plan.goal_yaw, cfg.sim, cfg.behavior)
         velocity = jnp.where(plan.mode == beh.NAVIGATE, follow,
                              jnp.where(plan.mode == beh.VELOCITY, plan.velocity,
@@ -759,7 +796,14 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
         true_before = sim.true_pose(s)
         s, sensor = sim.step(world, s, control, params=params, config=cfg.sim,
                              odom_noise_scale=jnp.where(flags.oracle, 0.0, 1.0), sense=sense_step)
-        b = b.replace(robot=bel.RobotBelief(mean=sensor.odom_pose, cov=sensor.odom_cov))
+        # Objects are believed in the odometry frame and are moved to the present by drift_growth at
+        # the end of every decision, so what a detection's robot-pose uncertainty adds (belief.update's
+        # R + J P J^T) is the odometry's drift since the decision started, not since the episode
+        # started: that one double-counts the drift, reaches square metres after a few hundred
+        # seconds, and then no staircase got known to the 0.1 m its climb needs (robots stood up
+        # to 150 s at a staircase's viewpoint).
+        drift = jnp.diag(jnp.maximum(jnp.diag(sensor.odom_cov - state.sim.odom_cov), 0.0))
+        b = b.replace(robot=bel.RobotBelief(mean=sensor.odom_pose, cov=drift))
         if sense_step:
             dets = sensor.detections
             dets = dets.replace(mask=dets.mask & ~(flags.oracle & (dets.object_id < 0)))

@@ -161,6 +161,13 @@ def test_episode_runs_under_jit_vmap_for_every_method():
         assert trace.node.shape == (2, cfg.num_decisions)
         assert np.isfinite(np.asarray(trace.pose)).all()
         assert (np.asarray(trace.path_length)[:, -1] >= 0).all()
+        if method == "sb2g":
+            # Detections fold in the odometry's drift of the current decision (objects live in the
+            # odometry frame), not its covariance accumulated since the start.
+            rc, oc = np.asarray(final.belief.robot.cov), np.asarray(final.sim.odom_cov)
+            diag = np.diagonal(rc, axis1=-2, axis2=-1)
+            np.testing.assert_array_equal(rc, np.vectorize(np.diag, signature="(n)->(n,n)")(diag))
+            assert (diag >= 0).all() and (diag[:, :2] < np.diagonal(oc, axis1=-2, axis2=-1)[:, :2]).all()
     assert run._cache_size() == 1
 
 
@@ -260,13 +267,21 @@ def test_stair_approach_continues_once_started_and_ignores_the_height():
                           extra=ep._Extra(_data(), ep.method_flags("sb2g")))
 
     view_x = 2.0 - params.stair_view
-    mode = lambda *a: int(policy(ctx(*a), jnp.int32(0), jax.random.PRNGKey(0)).mode)  # noqa: E731
+
+    def mode(*a):
+        plan = policy(ctx(*a), jnp.int32(0), jax.random.PRNGKey(0))
+        if int(plan.mode) == beh.APPROACH:  # to the bottom, or holding at the viewpoint facing the stairs
+            assert abs(float(plan.goal_yaw)) < 1e-6
+            return "bottom" if np.allclose(np.asarray(plan.point), [2.0, 0.0]) else "viewpoint"
+        return int(plan.mode)
+
     loose = 0.5 * (1.0 + params.stair_std_hysteresis) * params.stair_pos_std  # between the two thresholds
-    assert mode(view_x, 0.5 * params.stair_pos_std) == beh.APPROACH
-    assert mode(view_x, 0.5 * params.stair_pos_std, 1.0) == beh.APPROACH  # height uncertainty is irrelevant
-    assert mode(view_x, loose) == beh.NAVIGATE  # at the viewpoint: wait for the strict precision
-    assert mode(2.0 - 0.5 * params.stair_view, loose) == beh.APPROACH  # started: the approach goes on
-    assert mode(2.0 - 0.5 * params.stair_view, 1.2 * params.stair_std_hysteresis * params.stair_pos_std) == beh.NAVIGATE
+    assert mode(view_x, 0.5 * params.stair_pos_std) == "bottom"
+    assert mode(view_x, 0.5 * params.stair_pos_std, 1.0) == "bottom"  # height uncertainty is irrelevant
+    assert mode(view_x, loose) == "viewpoint"  # at the viewpoint: wait for the strict precision
+    assert mode(2.0 - 0.5 * params.stair_view, loose) == "bottom"  # started: the approach goes on
+    assert mode(2.0 - 0.5 * params.stair_view, 1.2 * params.stair_std_hysteresis * params.stair_pos_std) == "viewpoint"
+    assert mode(-3.0, loose) == beh.NAVIGATE  # far from the viewpoint: path following
 
 
 def test_walk_to_the_stairs_yields_to_a_slot_entering_the_search_set_until_the_climb_starts():
@@ -296,7 +311,7 @@ def test_inspection_without_a_stand_off_heads_for_the_nearest_passable_cell():
     o = o.replace(yaw=o.yaw.at[0].set(-jnp.pi / 2))  # facing off the map
     rows = jnp.arange(H)[:, None] * jnp.ones((1, W), bool)
     passable = rows >= 8  # only the upper half (y >= 0) is passable: no cell within 1.5 m of the target
-    ctx = _ctx(o, data=_data(passable=passable))
+    ctx = _ctx(o, data=_data(passable=passable))._replace(robot_pose=jnp.array([2.0, 3.0, 0.0, 0.0]))  # not next to it
     plan = policy(ctx, jnp.int32(0), jax.random.PRNGKey(0))
     goal = np.argwhere(np.asarray(plan.goal))
     assert int(plan.mode) == beh.NAVIGATE and goal.shape == (1, 2)
@@ -323,7 +338,7 @@ def test_stair_climb_starts_within_the_precision_band_and_backs_off_outside_it()
 
     assert mode(0.5 * params.stair_pos_std) == beh.CLIMB
     assert mode(0.5 * (1.0 + params.stair_std_hysteresis) * params.stair_pos_std) == beh.CLIMB
-    assert mode(1.2 * params.stair_std_hysteresis * params.stair_pos_std) == beh.NAVIGATE
+    assert mode(1.2 * params.stair_std_hysteresis * params.stair_pos_std) == beh.NAVIGATE  # back to the viewpoint (1.5 m)
 
 
 def test_inspection_turns_to_the_object_from_where_the_robot_stands():
@@ -345,3 +360,59 @@ def test_inspection_turns_to_the_object_from_where_the_robot_stands():
     at = lambda yaw: bool(beh.at_standoff(ctx._replace(robot_pose=robot.at[3].set(yaw)), jnp.int32(0),  # noqa: E731
                                           params.standoff_fe, params))
     assert at(float(plan.goal_yaw)) and not at(0.0)
+    # Next to the goal cells the robot holds its position and turns (path following would push on
+    # towards the goal cell facing its direction of travel, and turn only inside it).
+    assert int(plan.mode) == beh.APPROACH
+    np.testing.assert_allclose(np.asarray(plan.point), np.asarray(robot[:2]))
+    v = beh.approach_velocity(robot, plan.point, plan.goal_yaw, ep.EpisodeConfig().sim, params)
+    assert abs(float(v[0])) < 1e-6 and abs(float(v[1])) < 1e-6 and float(v[2]) < 0  # turns right, to the bearing
+    far = policy(ctx._replace(robot_pose=jnp.array([-1.0, 2.0, 0.0, 0.0])), jnp.int32(0), jax.random.PRNGKey(0))
+    assert int(far.mode) == beh.NAVIGATE and abs(float(far.goal_yaw) - float(np.arctan2(-2.0, 3.0))) < 1e-5
+
+
+def test_stair_viewpoint_the_robot_does_not_fit_falls_back_to_the_nearest_passable_cell():
+    """A viewpoint off the passable map (a top landing by a wall): the passable cell nearest to the
+    viewpoint, from where the staircase is in view, not the staircase's own cell."""
+    params = beh.BehaviorParams()
+    policy = jax.jit(beh.stair_climbing(params).policy)
+    o = bel.init_objects(4)
+    obj = o.replace(active=o.active.at[0].set(True), mean=o.mean.at[0].set(jnp.array([2.0, 0.1, 0.0])),
+                    cov=o.cov.at[0].set(0.5 * jnp.eye(3)), yaw=o.yaw.at[0].set(0.0), yaw_var=o.yaw_var.at[0].set(0.1),
+                    class_probs=o.class_probs.at[0].set(jnp.array([0.0, 0.0, 1.0, 0.0])))
+    # Viewpoint (0.5, 0.1): cell (8, 9). Cells (6..10, 8..10) are blocked; the nearest passable
+    # cell centre is (-0.25, 0.25), cell (8, 7).
+    passable = jnp.ones((H, W), bool).at[6:11, 8:11].set(False)
+    ctx = gr.Context(objects=obj, robot_pose=jnp.array([-3.0, 3.0, 0.0, 0.0]), floor=jnp.int32(0),
+                     floor_covered=jnp.asarray(True), behavior_done=jnp.asarray(False), thresholds=TH,
+                     extra=ep._Extra(_data(passable=passable), ep.method_flags("sb2g")))
+    plan = policy(ctx, jnp.int32(0), jax.random.PRNGKey(0))
+    assert int(plan.mode) == beh.NAVIGATE
+    assert np.argwhere(np.asarray(plan.goal)).tolist() == [[8, 7]]
+    open_plan = policy(ctx._replace(extra=ep._Extra(_data(), ep.method_flags("sb2g"))), jnp.int32(0), jax.random.PRNGKey(0))
+    assert np.argwhere(np.asarray(open_plan.goal)).tolist() == [[8, 9]]  # the viewpoint itself when it fits
+
+
+def test_a_staircase_believed_a_metre_above_the_floor_is_not_climbed():
+    """Stair edges only take slots at floor level (widened by two standard deviations of the
+    height): a certain 'staircase' at door height is not searched for or climbed, and a search or
+    climb target found off the floor level is given up (REJECTED), except during the climb."""
+    def stair(z, std=0.1):
+        o = bel.init_objects(4)
+        return o.replace(active=o.active.at[0].set(True), mean=o.mean.at[0].set(jnp.array([2.0, 0.0, z])),
+                         cov=o.cov.at[0].set(std ** 2 * jnp.eye(3)),
+                         class_probs=o.class_probs.at[0].set(jnp.array([0.0, 0.0, 0.99, 0.01])))
+    cov_node, climb, search = jnp.int32(IDX["coverage"]), jnp.int32(IDX["climb_stairs"]), jnp.int32(IDX["search_stairs"])
+    assert int(TRANSITION(cov_node, jnp.int32(-1), _ctx(stair(0.05), covered=True))[0]) == IDX["climb_stairs"]
+    assert int(TRANSITION(cov_node, jnp.int32(-1), _ctx(stair(1.0), covered=True))[0]) == IDX["coverage"]
+    # Uncertain height: 1.0 m up with a 0.5 m height deviation may still be at the floor: searched.
+    assert int(TRANSITION(cov_node, jnp.int32(-1), _ctx(stair(1.0, std=2.0), covered=True))[0]) == IDX["search_stairs"]
+    for node in (climb, search):
+        out = TRANSITION(node, jnp.int32(0), _ctx(stair(1.0), covered=True))
+        assert int(out[0]) == IDX["coverage"] and int(out[2].status[0]) == REJECTED
+        kept = TRANSITION(node, jnp.int32(0), _ctx(stair(0.05), covered=True))
+        assert int(kept[0]) == IDX["climb_stairs"] and int(kept[2].status[0]) != REJECTED  # (search: B^STAIRS)
+    climbing = TRANSITION(climb, jnp.int32(0), _ctx(stair(1.0), covered=True, data=_data(climbing=jnp.ones((), bool))))
+    assert int(climbing[0]) == IDX["climb_stairs"]
+    # On the floor above, the floor's height is what counts.
+    up = TRANSITION(cov_node, jnp.int32(-1), _ctx(stair(5.05), covered=True, data=_data(floor_z=jnp.float32(5.0))))
+    assert int(up[0]) == IDX["climb_stairs"]

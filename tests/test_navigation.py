@@ -436,3 +436,21 @@ def test_approach_velocity_converges_to_the_point_and_yaw():
         pose = pose.at[:2].add(dxy).at[3].add(v[2] * cfg.control_dt)
     assert float(jnp.linalg.norm(pose[:2] - point)) < 0.02
     assert abs(float(pose[3] - yaw_goal)) < 0.02
+
+
+def test_follow_walks_while_it_turns_with_turn_threshold_pi():
+    """A goal to the robot's side: the default turns in place first (no translation), with
+    ``turn_threshold = pi`` the legged robot walks towards it sideways while turning (within the
+    lateral limit)."""
+    from sb2g_jax.grid import empty_grid
+    grid = empty_grid(16, 16, resolution=0.25)
+    passable = jnp.ones((16, 16), bool)
+    goal = jnp.zeros((16, 16), bool).at[8, 14].set(True)  # +x of the robot
+    field = nav.distance_field(passable, goal, max_iters=32)
+    pose = jnp.array([1.1, 2.1, 0.0, jnp.pi / 2])  # facing +y: 90 degrees off the direction of travel
+    kw = dict(lookahead_cells=4, max_forward=1.0, max_lateral=0.5, max_yaw_rate=1.0, dt=0.1)
+    stop = nav.follow(field, passable, grid, pose, **kw)
+    walk = nav.follow(field, passable, grid, pose, turn_threshold=math.pi, **kw)
+    assert abs(float(stop[0])) < 1e-6 and abs(float(stop[1])) < 1e-6 and float(stop[2]) < 0
+    assert float(walk[1]) < -0.1 and abs(float(walk[1])) <= 0.5 + 1e-6  # sideways to the right = world +x
+    assert float(walk[2]) == pytest.approx(float(stop[2]))  # and turns as before
