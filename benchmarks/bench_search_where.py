@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import time
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +26,8 @@ import numpy as np
 from sb2g_jax import SensorParams, bnb
 from sb2g_jax import episode as ep
 from sb2g_jax.grid import OccupancyGrid
+
+from profile_parts import _best_time  # benchmarks/ is on sys.path when a script in it runs
 
 
 def _grid(h=80, w=152, res=0.25) -> OccupancyGrid:
@@ -50,18 +51,6 @@ def _beliefs(rng, b, grid: OccupancyGrid):
     return f32(mean), f32(cov), f32(probs), f32(robot)
 
 
-def _best(fn, args, repeats):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return out, first, best
-
-
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--batch", type=int, default=1000, help="episodes in the batch (default 1000)")
@@ -83,7 +72,7 @@ def main(argv=None) -> None:
     everyone = jax.jit(jax.vmap(lambda m, c, p, r, g, k: bnb.search(m, c, p, r, g, params, planner, k)))
     masked = jax.jit(jax.vmap(lambda n, m, c, p, r, g, k: bnb.search_where(n, m, c, p, r, g, params, planner, k,
                                                                            fraction=args.fraction)))
-    ref, first, base = _best(everyone, (mean, cov, probs, robot, grids, keys), args.repeats)
+    ref, first, base = _best_time(everyone, (mean, cov, probs, robot, grids, keys), args.repeats)
     device = jax.devices()[0].device_kind
     print(f"bench_search_where on {device}, {datetime.date.today()}: batch {b}, planner (n, T, K, budget) = "
           f"({planner.num_primitives}, {planner.horizon}, {planner.num_samples}, {planner.node_budget}), "
@@ -93,11 +82,11 @@ def main(argv=None) -> None:
     print(f"| all {b} (vmap(search): what a select costs) | {base * 1e3:.1f} | 1.00x | - | {first:.1f} |")
     for share in args.shares:
         need = jnp.asarray(rng.permutation(b) < round(share * b))
-        out, first_m, t = _best(masked, (need, mean, cov, probs, robot, grids, keys), args.repeats)
+        out, first_m, t = _best_time(masked, (need, mean, cov, probs, robot, grids, keys), args.repeats)
         nd = np.asarray(need)
         same = bool(np.array_equal(np.asarray(out.indices)[nd], np.asarray(ref.indices)[nd]))
         print(f"| {int(nd.sum())} ({share:.0%}) | {t * 1e3:.1f} | {base / t:.2f}x | {same} | {first_m:.1f} |")
-    none, _, t0 = _best(masked, (jnp.zeros(b, bool), mean, cov, probs, robot, grids, keys), args.repeats)
+    none, _, t0 = _best_time(masked, (jnp.zeros(b, bool), mean, cov, probs, robot, grids, keys), args.repeats)
     print(f"| 0 | {t0 * 1e3:.1f} | {base / t0:.1f}x | - | - |")
 
 

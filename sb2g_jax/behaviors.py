@@ -131,6 +131,12 @@ def approach_velocity(pose, point, goal_yaw, sim_config, params: "BehaviorParams
     return jnp.stack([vx, vy, wz])
 
 
+def target_certain(objects, t, label, thresholds) -> chex.Array:
+    """``[]`` bool: slot ``t``'s class ``label`` and position meet ``B^l`` (the distance condition aside)."""
+    return ((objects.class_probs[t, label] > thresholds.behavior_prob)
+            & (bel.max_std(objects.cov[t]) < thresholds.behavior_std))
+
+
 def _bearing(ctx: Context, target) -> chex.Array:
     """``[]`` direction (rad) from the robot's position to the target's believed position."""
     t = jnp.maximum(target, 0)
@@ -201,7 +207,7 @@ def active_search(label: int, params: BehaviorParams = BehaviorParams()) -> Beha
         t = jnp.maximum(target, 0)
         o = ctx.objects
         th = ctx.thresholds
-        certain = (o.class_probs[t, label] > th.behavior_prob) & (bel.max_std(o.cov[t]) < th.behavior_std)
+        certain = target_certain(o, t, label, th)
         if label == STAIRS:
             goal = _stair_goal(data.grid, o.mean[t])
             yaw = o.yaw[t]
@@ -265,7 +271,7 @@ def _nearest_cell(grid: OccupancyGrid, passable: chex.Array, xy: chex.Array) -> 
     return jnp.where(jnp.isfinite(d2[best]), nearest, _stair_goal(grid, xy))
 
 
-def _mask_centre(grid: OccupancyGrid, mask: chex.Array) -> chex.Array:
+def mask_centre(grid: OccupancyGrid, mask: chex.Array) -> chex.Array:
     """``[2]`` world xy of the centroid of the cell centres of ``mask [H, W]`` (the origin if empty)."""
     h, w = mask.shape
     rr, cc = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
@@ -317,7 +323,7 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
         # passable cell nearest to it. (The staircase's own cell, used before, is where its cameras
         # cannot see it, and the robot stood on a top landing waiting for a precision that never came.)
         view = jnp.where(jnp.any(view & data.passable), view, _nearest_cell(data.grid, data.passable, view_xy))
-        view_centre = _mask_centre(data.grid, view)
+        view_centre = mask_centre(data.grid, view)
         to_bottom = jnp.linalg.norm(ctx.robot_pose[:2] - o.mean[t, :2])
         started = to_bottom <= params.stair_view - 0.25  # past the viewpoint: on the final approach
         pos_std, yaw_std = bel.max_std(o.cov[t, :2, :2]), jnp.sqrt(o.yaw_var[t])
@@ -349,5 +355,6 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
 
 _NAMES = {FIRE_EXTINGUISHER: "fe", DOOR: "door", STAIRS: "stairs"}
 
-__all__ = ["IDLE", "NAVIGATE", "VELOCITY", "CLIMB", "APPROACH", "Plan", "approach_velocity", "BehaviorParams", "DecisionData", "coverage",
+__all__ = ["IDLE", "NAVIGATE", "VELOCITY", "CLIMB", "APPROACH", "Plan", "approach_velocity", "BehaviorParams", "DecisionData",
+           "target_certain", "mask_centre", "coverage",
            "active_search", "inspection", "stair_climbing", "at_standoff", "stair_aligned"]

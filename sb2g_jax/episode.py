@@ -755,8 +755,7 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
     t = jnp.maximum(target, 0)
     label_new = jnp.asarray(_NODE_LABEL)[node]
     searching = jnp.isin(node, jnp.array([idx[n] for n in _SEARCH_NODE.values()]))
-    certain = ((objects.class_probs[t, jnp.maximum(label_new, 0)] > thresholds.behavior_prob)
-               & (bel.max_std(objects.cov[t]) < thresholds.behavior_std))
+    certain = beh.target_certain(objects, t, jnp.maximum(label_new, 0), thresholds)
     need = flags.search & searching & (target >= 0) & ~certain
     res = bnb.search_where(need, objects.mean[t], objects.cov[t], objects.class_probs[t], pose, grid, belief_params,
                            cfg.planner, k_plan, fraction=cfg.search_fraction)
@@ -866,10 +865,7 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
     metrics = metrics._replace(inspected=metrics.inspected | (s.climbs > 0),
                                inspect_time=jnp.where(climbed, s.time, metrics.inspect_time),
                                inspect_path=jnp.where(climbed, metrics.path_length, metrics.inspect_path))
-    n_goal = jnp.sum(plan.goal)
-    goal_rc = jnp.stack([jnp.sum(plan.goal * rr), jnp.sum(plan.goal * cc)]) / jnp.maximum(n_goal, 1)
-    goal_xy = grid.origin + (goal_rc[::-1] + 0.5) * grid.resolution
-    goal_xy = jnp.where((plan.mode == beh.NAVIGATE) & (n_goal > 0), goal_xy, jnp.nan)
+    goal_xy = jnp.where((plan.mode == beh.NAVIGATE) & jnp.any(plan.goal), beh.mask_centre(grid, plan.goal), jnp.nan)
     # No progress to the coverage goal in this decision: its cells join the visited ones (dropped).
     visited = drop_blocked_goal(visited, plan.goal, pose, b.robot.mean,
                                 (node == 0) & (plan.mode == beh.NAVIGATE) & ~s.climbing & (f_arr == floor),
