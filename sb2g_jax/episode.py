@@ -116,6 +116,12 @@ class EpisodeConfig:
     # pushed against it for 460 s.
     stuck_move: float = 0.05  # m
     stuck_turn: float = 0.1  # rad
+    # A coverage goal the robot got no closer to (geodesically, by stuck_progress m beyond the best
+    # it reached) in stuck_decisions decisions in a row is dropped as well: against a wall missing
+    # from its map (the odometry had drifted 0.8 m) a robot rocked between two poses 0.45 m apart
+    # for 230 s, moving and turning in every decision.
+    stuck_progress: float = 0.25  # m
+    stuck_decisions: int = 5
     nav_iters: int = 48  # distance-field sweeps per decision
     # rad: heading error above which path following stops to turn before it moves on. pi: never;
     # the legged robot walks sideways and backwards while it turns (within the velocity limits),
@@ -176,6 +182,10 @@ class EpisodeConfig:
         if not (self.stuck_move >= 0 and self.stuck_turn >= 0):
             raise ValueError(f"EpisodeConfig.stuck_move and stuck_turn must be >= 0, got {self.stuck_move}, "
                              f"{self.stuck_turn}")
+        if not self.stuck_progress > 0:
+            raise ValueError(f"EpisodeConfig.stuck_progress must be > 0 m, got {self.stuck_progress}")
+        if not (isinstance(self.stuck_decisions, int) and self.stuck_decisions >= 1):
+            raise ValueError(f"EpisodeConfig.stuck_decisions must be an int >= 1, got {self.stuck_decisions!r}")
         if not (isinstance(self.max_rejections, int) and self.max_rejections >= 1):
             raise ValueError(f"EpisodeConfig.max_rejections must be an int >= 1, got {self.max_rejections!r}")
         if not 0 <= self.turn_in_place <= np.pi:
@@ -351,6 +361,8 @@ class EpisodeState(NamedTuple):
     at_goal_time: chex.Array  # [] s at the inspection stand-off
     goal_reachable: chex.Array  # [] bool the last decision's goal had a path from the robot
     coverage_goal: chex.Array  # [2] xy of the coverage behaviour's goal at the last decision (nan: none)
+    goal_best: chex.Array  # [] cells: nearest geodesic distance to that goal reached so far (goal_progress)
+    goal_stall: chex.Array  # [] int32 decisions in a row without getting nearer to it (goal_progress)
     visited: chex.Array  # [F, H, W] bool cells within visit_radius of where the robot has been
     floor_at_start: chex.Array  # [] int32
     rejections: chex.Array  # [N, L] int32 times each slot was given up as each class (reopen_rejected)
@@ -458,20 +470,58 @@ def mark_arrival(objects: bel.ObjectBelief, pose: chex.Array, floor, radius: flo
         floor=put(objects.floor, floor))
 
 
-def drop_blocked_goal(visited: chex.Array, goal: chex.Array, pose_before: chex.Array, pose_after: chex.Array,
-                      navigating, stuck_move, stuck_turn) -> chex.Array:
-    """Coverage targets the robot cannot get to: ``visited | goal`` when it made no progress.
+def drop_blocked_goal(visited: chex.Array, goal: chex.Array, blocked, reach_cells: int) -> chex.Array:
+    """Coverage targets the robot cannot get to: ``visited`` plus what ``goal`` was served by.
 
-    ``navigating`` (``[]`` bool: coverage drove to ``goal`` during the decision) and the robot's
-    own odometry moved less than ``stuck_move`` m and turned less than ``stuck_turn`` rad from
-    ``pose_before`` to ``pose_after`` (``[4]`` each): the goal cells (``[H, W]`` bool) join
-    ``visited`` (``[H, W]`` bool), which coverage no longer targets. Turning in place is progress;
-    a robot caught on a wall corner neither moves nor turns.
+    When ``blocked`` (``[]`` bool), the cells within ``reach_cells`` (static int, the coverage
+    goals' ``frontier_reach_cells``) of the goal cells (``[H, W]`` bool) join ``visited``
+    (``[H, W]`` bool), which coverage no longer targets: the goal cells are the *approach* cells of
+    frontier or camera-uncovered cells up to ``reach_cells`` away, and marking only the goal cells
+    left those targets in place, so the next decision chose the same goal again.
     """
+    return visited | (nav.dilate(goal, reach_cells) & blocked)
+
+
+def no_motion(pose_before: chex.Array, pose_after: chex.Array, stuck_move, stuck_turn) -> chex.Array:
+    """``[]`` bool: the robot's odometry (``[4]`` poses) moved less than ``stuck_move`` m and turned
+    less than ``stuck_turn`` rad. Turning in place is motion; a robot caught on a wall corner
+    neither moves nor turns."""
     moved = jnp.linalg.norm(pose_after[:2] - pose_before[:2])
     turned = jnp.abs(wrap_angle(pose_after[3] - pose_before[3]))
-    blocked = navigating & (moved < stuck_move) & (turned < stuck_turn)
-    return visited | (goal & blocked)
+    return (moved < stuck_move) & (turned < stuck_turn)
+
+
+def goal_progress(field: chex.Array, start_cell: chex.Array, end_cell: chex.Array, goal_xy: chex.Array,
+                  prev_goal_xy: chex.Array, best, stall, navigating, *, progress_cells, stall_decisions: int,
+                  same_goal_m=1.0):
+    """Whether coverage is getting anywhere with its goal: ``(best, stall, blocked)``.
+
+    ``field`` (``[H, W]`` cells) is the distance field to this decision's goal; ``start_cell`` and
+    ``end_cell`` (``[2]`` int, in bounds) are the robot's cells at the decision's start and end;
+    ``goal_xy`` / ``prev_goal_xy`` (``[2]`` m, nan: none) the goal's centroid now and at the
+    previous decision (the same goal while they are within ``same_goal_m``: the coverage
+    commitment keeps a goal within 1 m of the last one), and ``best`` (``[]`` cells) / ``stall``
+    (``[]`` int32) the state carried since that goal was set.
+
+    The robot makes progress when its end cell is ``progress_cells`` nearer the goal than the best
+    it had reached for this goal (the start cell for a new goal); ``stall`` counts decisions in a
+    row without progress and ``blocked`` is ``stall >= stall_decisions`` (then both reset). A robot
+    rocking between two poses (each decision moves and turns, none gets nearer) is caught as well
+    as one that stands still; one that gets ``progress_cells`` nearer at least every
+    ``stall_decisions`` decisions is not, however slowly it walks. Not navigating to a coverage
+    goal resets the count (``best`` inf, ``stall`` 0), and so does a block: the next decision
+    measures from its own start. An end cell off the field (inf) is no progress.
+    """
+    d_start = field[start_cell[0], start_cell[1]]
+    d_end = field[end_cell[0], end_cell[1]]
+    same = navigating & (jnp.linalg.norm(goal_xy - prev_goal_xy) <= same_goal_m)  # nan: False
+    best_prev = jnp.where(same & jnp.isfinite(best), best, d_start)
+    improved = jnp.isfinite(d_end) & (d_end <= best_prev - progress_cells)
+    stall = jnp.where(improved, 0, jnp.where(same, stall, 0) + 1)
+    best = jnp.where(improved, d_end, best_prev)
+    blocked = navigating & (stall >= stall_decisions)
+    reset = blocked | ~navigating
+    return (jnp.where(reset, jnp.inf, best), jnp.where(reset, 0, stall).astype(jnp.int32), blocked)
 
 
 def reopen_rejected(objects: bel.ObjectBelief, before: bel.ObjectBelief, rejections: chex.Array, label,
@@ -532,6 +582,7 @@ def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig) -> Episo
                       path_length=jnp.zeros(()), failed=jnp.zeros((), bool))
     return EpisodeState(sim=s, belief=b, maps=maps, node=jnp.int32(0), target=jnp.int32(gr.NO_TARGET),
                         at_goal_time=jnp.zeros(()), goal_reachable=jnp.ones((), bool), coverage_goal=jnp.full(2, jnp.nan),
+                        goal_best=jnp.full((), jnp.inf), goal_stall=jnp.zeros((), jnp.int32),
                         visited=jnp.zeros(world.occupancy.shape, bool), floor_at_start=jnp.int32(0),
                         rejections=jnp.zeros(b.objects.class_probs.shape, jnp.int32), metrics=metrics, key=k_ep)
 
@@ -866,12 +917,19 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
                                inspect_time=jnp.where(climbed, s.time, metrics.inspect_time),
                                inspect_path=jnp.where(climbed, metrics.path_length, metrics.inspect_path))
     goal_xy = jnp.where((plan.mode == beh.NAVIGATE) & jnp.any(plan.goal), beh.mask_centre(grid, plan.goal), jnp.nan)
-    # No progress to the coverage goal in this decision: its cells join the visited ones (dropped).
-    visited = drop_blocked_goal(visited, plan.goal, pose, b.robot.mean,
-                                (node == 0) & (plan.mode == beh.NAVIGATE) & ~s.climbing & (f_arr == floor),
-                                cfg.stuck_move, cfg.stuck_turn)
+    # No progress to the coverage goal: in this decision the robot neither moved nor turned (caught
+    # on a corner), or in stuck_decisions decisions it got no nearer (rocking against a wall its
+    # map lacks). The goal and the targets it served join the visited cells (dropped).
+    navigating = (node == 0) & (plan.mode == beh.NAVIGATE) & ~s.climbing & (f_arr == floor)
+    caught = navigating & no_motion(pose, b.robot.mean, cfg.stuck_move, cfg.stuck_turn)
+    end_cell = jnp.clip(world_to_cell(grid, b.robot.mean[:2]), 0, jnp.array(grid.data.shape) - 1)
+    goal_best, goal_stall, stalled = goal_progress(
+        field, cell, end_cell, goal_xy, state.coverage_goal, state.goal_best, state.goal_stall, navigating,
+        progress_cells=cfg.stuck_progress / grid.resolution, stall_decisions=cfg.stuck_decisions)
+    visited = drop_blocked_goal(visited, plan.goal, caught | stalled, cfg.frontier_reach_cells)
     new = EpisodeState(sim=s, belief=b, maps=maps, node=node, target=target, at_goal_time=at_goal_time,
                        goal_reachable=goal_reachable, coverage_goal=jnp.where(node == 0, goal_xy, jnp.nan),
+                       goal_best=goal_best, goal_stall=goal_stall,
                        visited=state.visited.at[floor].set(visited),
                        floor_at_start=floor_at_start, rejections=rejections, metrics=metrics, key=key)
     rec = Trace(time=s.time, pose=sim.true_pose(s), node=node, target=target, mode=plan.mode, goal=goal_xy, odom_pose=b.robot.mean,
@@ -894,5 +952,5 @@ class _Extra(NamedTuple):
 
 __all__ = ["METHODS", "MethodFlags", "method_flags", "EpisodeConfig", "NODES", "build_graph", "Metrics",
            "EpisodeState", "Trace", "interest_mask", "init_episode", "run_episode", "decide", "mark_arrival",
-           "drift_growth", "reopen_rejected", "drop_blocked_goal",
+           "drift_growth", "reopen_rejected", "drop_blocked_goal", "no_motion", "goal_progress",
            "CLOSEST_CAP"]

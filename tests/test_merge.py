@@ -168,17 +168,91 @@ def test_rejection_is_per_class_and_bounded():
     assert int(o12.status[0]) == REJECTED
 
 
-def test_blocked_coverage_goal_is_dropped_only_without_progress():
+def test_blocked_coverage_goal_drops_the_targets_it_served():
     from sb2g_jax import episode as ep
 
-    visited = jnp.zeros((6, 6), bool)
-    goal = jnp.zeros((6, 6), bool).at[4, 4:6].set(True)
-    before = jnp.array([1.0, 1.0, 0.0, 0.3])
-    drop = lambda after, nav=True: ep.drop_blocked_goal(visited, goal, before, jnp.asarray(after), jnp.asarray(nav),  # noqa: E731
-                                                       0.05, 0.1)
-    assert bool(jnp.all(drop([1.01, 1.0, 0.0, 0.32]) == goal))  # caught: the goal is dropped
-    assert not bool(jnp.any(drop([1.3, 1.0, 0.0, 0.3])))  # moved
-    assert not bool(jnp.any(drop([1.0, 1.0, 0.0, 0.9])))  # turned in place towards it
-    assert not bool(jnp.any(drop([1.0, 1.0, 0.0, 0.3], nav=False)))  # not driving to a coverage goal
+    visited = jnp.zeros((9, 9), bool)
+    goal = jnp.zeros((9, 9), bool).at[4, 4].set(True)
+    dropped = ep.drop_blocked_goal(visited, goal, jnp.asarray(True), 2)
+    # The goal and every cell within 2 (Chebyshev) of it: the frontier cells it was the approach of.
+    rr, cc = np.meshgrid(np.arange(9), np.arange(9), indexing="ij")
+    np.testing.assert_array_equal(np.asarray(dropped), (np.abs(rr - 4) <= 2) & (np.abs(cc - 4) <= 2))
+    assert not bool(jnp.any(ep.drop_blocked_goal(visited, goal, jnp.asarray(False), 2)))
     # Visited cells stay visited.
-    assert bool(ep.drop_blocked_goal(visited.at[0, 0].set(True), goal, before, before, jnp.asarray(False), 0.05, 0.1)[0, 0])
+    assert bool(ep.drop_blocked_goal(visited.at[0, 0].set(True), goal, jnp.asarray(False), 2)[0, 0])
+
+
+def test_no_motion_is_neither_moving_nor_turning():
+    from sb2g_jax import episode as ep
+
+    before = jnp.array([1.0, 1.0, 0.0, 0.3])
+    still = lambda after: bool(ep.no_motion(before, jnp.asarray(after), 0.05, 0.1))  # noqa: E731
+    assert still([1.01, 1.0, 0.0, 0.32])  # caught on a corner
+    assert not still([1.3, 1.0, 0.0, 0.3])  # moved
+    assert not still([1.0, 1.0, 0.0, 0.9])  # turned in place towards it
+    assert not still([1.0, 1.0, 0.0, 0.3 + 2 * np.pi - 0.5])  # turned the other way (wrapped)
+
+
+def _progress_run(distances, goals, navigating=None, progress=1.0, stall=3):
+    """Runs goal_progress over decisions whose robot cell lies ``distances[t]`` cells from the goal.
+
+    The field is one row whose value at column c is c: decision t starts at ``distances[t]`` and
+    ends at ``distances[t + 1]``. Returns the blocked flags."""
+    from sb2g_jax import episode as ep
+
+    field = jnp.arange(64, dtype=jnp.float32)[None, :]
+    best, count, out = jnp.inf, jnp.int32(0), []
+    prev = jnp.full(2, jnp.nan)
+    for t in range(len(distances) - 1):
+        nav = True if navigating is None else navigating[t]
+        g = jnp.asarray(goals[t], jnp.float32)
+        best, count, blocked = ep.goal_progress(field, jnp.array([0, distances[t]]), jnp.array([0, distances[t + 1]]),
+                                                g, prev, best, count, jnp.asarray(nav), progress_cells=progress,
+                                                stall_decisions=stall)
+        prev = jnp.where(nav, g, jnp.nan)
+        out.append(bool(blocked))
+    return out
+
+
+def test_goal_progress_catches_rocking_and_standing_but_not_creeping():
+    same = [(5.0, 0.0)] * 20
+    # Rocking between two cells 2 apart: every decision moves, none gets nearer than the first.
+    rock = _progress_run([10, 8, 10, 8, 10, 8, 10, 8], same)
+    assert rock == [False, False, False, True, False, False, False]
+    # Standing at the goal's approach without the goal going away.
+    assert _progress_run([0, 0, 0, 0, 0], same) == [False, False, True, False]
+    # Creeping on at half a cell per decision (progress needs 1 cell): never dropped.
+    assert not any(_progress_run([int(20 - t // 2) for t in range(16)], same))
+    # A new goal (the centroid moved more than 1 m) starts afresh.
+    goals = [(5.0, 0.0)] * 2 + [(9.0, 0.0)] + [(5.0, 0.0)] * 5
+    assert _progress_run([10, 10, 10, 10, 10, 10, 10, 10], goals) == [False, False, False, False, False, True, False]
+    # Not navigating to a coverage goal resets the count.
+    nav = [True, True, False, True, True, True]
+    assert _progress_run([10, 10, 10, 10, 10, 10, 10], same, navigating=nav) == [False, False, False, False, False, True]
+    # Ending off the field (a cell no path reaches: inf) is no progress, even from an inf start.
+    from sb2g_jax import episode as ep
+
+    field = jnp.full((1, 4), jnp.inf)
+    best, count, blocked = ep.goal_progress(field, jnp.array([0, 1]), jnp.array([0, 2]), jnp.zeros(2), jnp.zeros(2),
+                                            jnp.inf, jnp.int32(0), jnp.asarray(True), progress_cells=1.0,
+                                            stall_decisions=1)
+    assert bool(blocked)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.integers(0, 40), min_size=2, max_size=25), st.integers(1, 4))
+def test_goal_progress_blocks_only_after_stall_decisions_without_a_new_best(distances, stall):
+    """Brute force: blocked at t iff none of the last ``stall`` decisions (since the last block)
+    ended a cell nearer than the best reached since the goal was set or last blocked."""
+    blocked = _progress_run(distances, [(5.0, 0.0)] * len(distances), stall=stall)
+    best, count = float(distances[0]), 0
+    for t, b in enumerate(blocked):
+        end = distances[t + 1]
+        if end <= best - 1.0:
+            best, count = end, 0
+        else:
+            count += 1
+        want = count >= stall
+        assert b == want, (t, distances, stall)
+        if want:  # dropped: the next decision starts afresh from where it stands
+            best, count = float(end), 0
