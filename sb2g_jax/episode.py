@@ -318,6 +318,12 @@ def build_graph(params: beh.BehaviorParams = beh.BehaviorParams()) -> gr.Graph:
         edges.append(gr.Edge(node, "coverage", _goal_unreachable, effect=gr.mark_rejected))
     for label in (FIRE_EXTINGUISHER, DOOR, STAIRS):
         node = _SEMANTIC_NODE[label]
+        if label == STAIRS:
+            # A traversal that ended is done before anything else: on the new floor the staircase's
+            # far end lies a floor away and the off-level edge below would reject it, after which
+            # reopen_rejected gave it back on the robot's return and the robot climbed it again
+            # (6 of 20 episodes traversed the same staircase twice; one left an extinguisher).
+            edges.append(gr.Edge(node, "coverage", gr.behavior_done, effect=gr.mark_inspected))
         edges.append(gr.Edge(node, "coverage", gr.target_lost))
         if label == STAIRS:
             edges.append(gr.Edge(node, "coverage", _target_off_floor_level(tol), effect=gr.mark_rejected))

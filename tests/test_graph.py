@@ -416,3 +416,21 @@ def test_a_staircase_believed_a_metre_above_the_floor_is_not_climbed():
     # On the floor above, the floor's height is what counts.
     up = TRANSITION(cov_node, jnp.int32(-1), _ctx(stair(5.05), covered=True, data=_data(floor_z=jnp.float32(5.0))))
     assert int(up[0]) == IDX["climb_stairs"]
+
+
+def test_a_finished_climb_marks_the_staircase_inspected_on_the_floor_it_arrived_at():
+    """After a traversal the staircase slot climbed (its bottom, at the old floor's height) lies a
+    floor away from the robot: the climb is done and the slot INSPECTED, not given up as off the
+    floor level (REJECTED, which reopen_rejected would later undo and the robot climb it again)."""
+    o = bel.init_objects(4)
+    o = o.replace(active=o.active.at[0].set(True), mean=o.mean.at[0].set(jnp.array([2.0, 0.0, 0.05])),
+                  cov=o.cov.at[0].set(0.01 * jnp.eye(3)), class_probs=o.class_probs.at[0].set(jnp.array([0.0, 0.0, 0.99, 0.01])))
+    climb = jnp.int32(IDX["climb_stairs"])
+    above = _data(floor_z=jnp.float32(5.0), floor_at_start=jnp.int32(0))
+    ctx = _ctx(o, covered=True, done=True, data=above)._replace(floor=jnp.int32(1))
+    node, target, objects = TRANSITION(climb, jnp.int32(0), ctx)
+    assert int(node) == IDX["coverage"] and int(target) == -1
+    assert int(objects.status[0]) == INSPECTED
+    # Not yet done (still on the way, or climbing): the off-level rule holds as before.
+    node, _, objects = TRANSITION(climb, jnp.int32(0), ctx._replace(behavior_done=jnp.asarray(False)))
+    assert int(node) == IDX["coverage"] and int(objects.status[0]) == REJECTED
