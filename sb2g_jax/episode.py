@@ -477,7 +477,7 @@ def mark_arrival(objects: bel.ObjectBelief, pose: chex.Array, floor, radius: flo
 
 
 def drop_blocked_goal(visited: chex.Array, goal: chex.Array, blocked, reach_cells: int) -> chex.Array:
-    """Coverage targets the robot cannot get to: ``visited`` plus what ``goal`` was served by.
+    """Coverage targets the robot cannot get to: ``visited`` plus the targets ``goal`` served.
 
     When ``blocked`` (``[]`` bool), the cells within ``reach_cells`` (static int, the coverage
     goals' ``frontier_reach_cells``) of the goal cells (``[H, W]`` bool) join ``visited``
