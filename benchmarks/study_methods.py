@@ -5,17 +5,22 @@ episode each, all in one ``jit(vmap(run_episode))`` call (the four methods share
 episode: their graphs differ only by traced edge flags). Printed per method: mean and 95%
 interval (normal approximation, 1.96 standard errors) of objects inspected at the end, time to
 inspect all objects (mean over the episodes that did), path length, false inspections and
-failures; plus the wall time of the batch.
+failures; plus the wall time of the batch. Then the paper's finding as paired differences over
+the same worlds (``sb2g - coverage_inspect``, ``coverage_inspect - coverage``: mean and 95%
+interval of the per-world difference in objects inspected) and SB2G's time to inspect all as a
+ratio of the oracle's.
 
 Usage:
   python benchmarks/study_methods.py --worlds 20 --duration 700        # the issue's study (GPU)
   python benchmarks/study_methods.py --worlds 2 --duration 60          # a CPU smoke run
   python benchmarks/study_methods.py --worlds 20 --out runs/methods    # also save per-episode arrays
+  python benchmarks/study_methods.py --from runs/methods               # the tables of saved runs
 
 With ``--out DIR`` each method's episodes are saved to ``DIR/{method}.npz`` for per-object analysis:
 the per-decision trace (``trace_<field>``, ``[E, T, ...]``), the final per-slot metrics
 (``inspected``, ``inspect_time``: ``[E, N]``), the final object beliefs (``belief_<field>``) and the
-worlds' hidden objects (``world_<field>``).
+worlds' hidden objects (``world_<field>``). ``--from DIR`` prints the tables of such files (methods
+run in separate processes, on the same ``--worlds`` and ``--seed``) without running anything.
 """
 
 from __future__ import annotations
@@ -32,26 +37,74 @@ from sb2g_jax import episode as ep
 from sb2g_jax import world
 
 
-def summarize(final, trace, worlds) -> dict:
-    interest = np.asarray(ep.interest_mask(worlds))
-    inspected = np.asarray(final.metrics.inspected) & interest
+PAPER_ORDER = ("sb2g", "coverage_inspect", "coverage")  # the paper's finding: each beats the next
+
+
+def ci(x):
+    """Mean and 95% half-width (1.96 standard errors) of ``x [E]``."""
+    x = np.asarray(x, float)
+    return float(x.mean()), float(1.96 * x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+
+
+def summarize_arrays(inspected, inspect_time, interest, path_length, false_inspections, failed) -> dict:
+    """The table row of one method from per-episode arrays (``[E, O]`` and ``[E]``)."""
+    inspected = np.asarray(inspected) & np.asarray(interest)
     count = inspected.sum(-1)
-    total = interest.sum(-1)
-    times = np.where(interest, np.asarray(final.metrics.inspect_time), -np.inf).max(-1)
+    total = np.asarray(interest).sum(-1)
+    times = np.where(interest, np.asarray(inspect_time), -np.inf).max(-1)
     all_done = count == total
-    n = len(count)
-
-    def ci(x):
-        x = np.asarray(x, float)
-        return float(x.mean()), float(1.96 * x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
-
     return {
-        "inspected": ci(count), "objects": float(total.mean()),
+        "inspected": ci(count), "objects": float(total.mean()), "counts": count,
         "time_to_all": float(times[all_done].mean()) if all_done.any() else None, "all_done": int(all_done.sum()),
-        "path_length": ci(np.asarray(final.metrics.path_length)),
-        "false_inspections": ci(np.asarray(final.metrics.false_inspections)),
-        "failures": ci(np.asarray(final.metrics.failed).astype(float)), "episodes": n,
+        "path_length": ci(path_length), "false_inspections": ci(false_inspections),
+        "failures": ci(np.asarray(failed).astype(float)), "episodes": len(count),
     }
+
+
+def summarize(final, trace, worlds) -> dict:
+    m = final.metrics
+    return summarize_arrays(m.inspected, m.inspect_time, ep.interest_mask(worlds), m.path_length,
+                            m.false_inspections, m.failed)
+
+
+def summarize_saved(path: str) -> dict:
+    """The table row of a method saved by ``--out`` (the last trace step holds the final metrics)."""
+    d = np.load(path)
+    interest = d["world_obj_mask"] & (d["world_obj_class"] != ep.OTHER)
+    return summarize_arrays(d["inspected"], d["inspect_time"], interest, d["trace_path_length"][:, -1],
+                            d["trace_false_inspections"][:, -1], d["trace_failed"][:, -1])
+
+
+def paired_difference(a, b):
+    """Mean and 95% half-width (1.96 standard errors) of the per-world difference ``a - b`` (``[E]`` each)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if a.shape != b.shape:
+        raise ValueError(f"paired_difference: the two methods ran different numbers of worlds ({a.shape}, {b.shape})")
+    return ci(a - b)
+
+
+def print_tables(rows) -> None:
+    """The method table, then the paper's finding as paired differences and the ratio to the oracle."""
+    print("\n| method | inspected (of ~{:.0f}) | 95% CI | all inspected | time to all (s) | path (m) | false inspections | failures | wall (s) |".format(rows[0][1]["objects"]))
+    print("|---|---|---|---|---|---|---|---|---|")
+    for m, s, wall in rows:
+        tta = "-" if s["time_to_all"] is None else f"{s['time_to_all']:.0f}"
+        wall_s = "-" if wall is None else f"{wall:.1f}"
+        print(f"| {m} | {s['inspected'][0]:.2f} | ±{s['inspected'][1]:.2f} | {s['all_done']}/{s['episodes']} | {tta} "
+              f"| {s['path_length'][0]:.0f} | {s['false_inspections'][0]:.2f} | {s['failures'][0]:.2f} | {wall_s} |")
+    by = {m: s for m, s, _ in rows}
+    order = [m for m in PAPER_ORDER if m in by]
+    if len(order) > 1:
+        print("\n| paired over the same worlds | objects inspected: mean difference | 95% CI | worlds where the first inspected more / fewer |")
+        print("|---|---|---|---|")
+        for a, b in zip(order, order[1:]):
+            d, hw = paired_difference(by[a]["counts"], by[b]["counts"])
+            more = int(np.sum(by[a]["counts"] > by[b]["counts"]))
+            fewer = int(np.sum(by[a]["counts"] < by[b]["counts"]))
+            print(f"| {a} - {b} | {d:+.2f} | ±{hw:.2f} | {more} / {fewer} |")
+    if "sb2g" in by and "oracle" in by and by["sb2g"]["time_to_all"] and by["oracle"]["time_to_all"]:
+        print(f"\nsb2g's time to inspect all / the oracle's: {by['sb2g']['time_to_all'] / by['oracle']['time_to_all']:.2f} "
+              f"(means over the {by['sb2g']['all_done']} and {by['oracle']['all_done']} episodes that did)")
 
 
 def save_episodes(path: str, final, trace, worlds) -> None:
@@ -73,10 +126,24 @@ def main(argv=None):
     ap.add_argument("--methods", default=",".join(ep.METHODS))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="folder for per-episode arrays ({method}.npz); none by default")
+    ap.add_argument("--from", dest="saved", default=None,
+                    help="print the tables of a folder written by --out (its {method}.npz files) instead of running")
     args = ap.parse_args(argv)
     methods = args.methods.split(",")
     for m in methods:
         ep.method_flags(m)  # validates the name
+    if args.saved:
+        found = [m for m in methods if os.path.exists(os.path.join(args.saved, f"{m}.npz"))]
+        if not found:
+            raise SystemExit(f"--from {args.saved}: no {{method}}.npz file there for methods {methods}")
+        worlds_of = [np.load(os.path.join(args.saved, f"{m}.npz"))["world_obj_pos"] for m in found]
+        for m, w in zip(found[1:], worlds_of[1:]):
+            if w.shape != worlds_of[0].shape or not np.array_equal(w, worlds_of[0]):
+                raise SystemExit(f"--from {args.saved}: {m}.npz ran on other worlds than {found[0]}.npz; "
+                                 "the paired comparison needs the same --worlds and --seed")
+        print(f"study_methods: saved runs in {args.saved}, methods {found}")
+        print_tables([(m, summarize_saved(os.path.join(args.saved, f"{m}.npz")), None) for m in found])
+        return
     cfg = ep.EpisodeConfig(duration=args.duration).validate()
     worlds = world.stack_worlds([world.office(k) for k in jax.random.split(jax.random.PRNGKey(args.seed), args.worlds)])
     keys = jax.random.split(jax.random.PRNGKey(args.seed + 1), args.worlds)
@@ -96,12 +163,7 @@ def main(argv=None):
         print(f"  {m}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}: inspected {s['inspected'][0]:.2f} "
               f"± {s['inspected'][1]:.2f}, all inspected {s['all_done']}/{s['episodes']}, "
               f"false {s['false_inspections'][0]:.2f}, failures {s['failures'][0]:.2f}", flush=True)
-    print("\n| method | inspected (of ~{:.0f}) | 95% CI | all inspected | time to all (s) | path (m) | false inspections | failures | wall (s) |".format(rows[0][1]["objects"]))
-    print("|---|---|---|---|---|---|---|---|---|")
-    for m, s, wall in rows:
-        tta = "-" if s["time_to_all"] is None else f"{s['time_to_all']:.0f}"
-        print(f"| {m} | {s['inspected'][0]:.2f} | ±{s['inspected'][1]:.2f} | {s['all_done']}/{s['episodes']} | {tta} "
-              f"| {s['path_length'][0]:.0f} | {s['false_inspections'][0]:.2f} | {s['failures'][0]:.2f} | {wall:.1f} |")
+    print_tables(rows)
 
 
 if __name__ == "__main__":

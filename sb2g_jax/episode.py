@@ -20,7 +20,10 @@ traced ``MethodFlags`` record switches edges on or off, so the four methods comp
   certain and the floor is covered; nothing steers the robot towards a detection that is not yet
   confirmed.
 Coverage drives to the nearest coverage target: the informative frontier of the robot's
-occupancy map (``mapping.informative_frontier``) or free space its cameras have not yet covered.
+occupancy map (``mapping.informative_frontier``) or free space its cameras have not yet covered,
+leaving out targets within ``frontier_min_dist`` of the robot and, for good, those within
+``visit_radius`` of a pose it decided at (``coverage_exclusion``), and dropping a goal it makes no
+progress to (``no_motion``, ``goal_progress``, ``drop_blocked_goal``).
 
 * ``oracle``: knows the objects (its belief starts with every true object of interest, exact and
   certain), the floor plan and where it is (perfect odometry, so that what it knows stays in its
@@ -110,7 +113,12 @@ class EpisodeConfig:
     frontier_min_cells: int = 4  # frontier cells a 5x5 window needs to count (mapping.informative_frontier)
     uncovered_window: int = 2  # camera-uncovered free cells count as coverage targets where a
     uncovered_min_cells: int = 12  # (2 w + 1)^2 window holds at least this many of them
-    visit_radius: float = 1.0  # m: coverage targets this close to any decision pose so far are dropped
+    # m: coverage targets this close to any decision pose so far are dropped (coverage_exclusion).
+    # As far as frontier_min_dist: a target the robot stood this close to without its cameras
+    # covering it (behind a wall its drifted map lacks) is not covered by coming back. At 1 m,
+    # targets 1-2 m away were ignored only while the robot stood near them, and it walked back and
+    # forth between two such clusters (4 of 20 coverage_inspect episodes lost 110-350 s).
+    visit_radius: float = 2.0
     # A coverage goal the robot made no progress to in a whole decision (odometry moved less than
     # this and turned less than stuck_turn) is dropped too: a robot caught on a wall corner had
     # pushed against it for 460 s.
@@ -179,6 +187,9 @@ class EpisodeConfig:
                              f"got {self.merge_radius}")
         if not 0.5 <= self.merge_prob < 1:
             raise ValueError(f"EpisodeConfig.merge_prob must be in [0.5, 1), got {self.merge_prob}")
+        if not (self.visit_radius >= 0 and self.frontier_min_dist >= 0):
+            raise ValueError(f"EpisodeConfig.visit_radius and frontier_min_dist must be >= 0 m, got {self.visit_radius}, "
+                             f"{self.frontier_min_dist}")
         if not (self.stuck_move >= 0 and self.stuck_turn >= 0):
             raise ValueError(f"EpisodeConfig.stuck_move and stuck_turn must be >= 0, got {self.stuck_move}, "
                              f"{self.stuck_turn}")
@@ -476,6 +487,35 @@ def mark_arrival(objects: bel.ObjectBelief, pose: chex.Array, floor, radius: flo
         floor=put(objects.floor, floor))
 
 
+def coverage_exclusion(visited: chex.Array, cell: chex.Array, resolution, *, min_dist, visit_radius):
+    """Coverage targets the robot ignores at one decision, and the visited cells it keeps for good.
+
+    Frontier and camera-unseen cells within ``min_dist`` of the robot are gaps between LIDAR beams
+    or its own blind spot, not space worth driving to: ignored at this decision. Cells within
+    ``visit_radius`` of where it stands join ``visited``: targets where the robot has already been
+    are what its sensors cannot resolve (corners the camera rays miss, space behind a wall its map
+    lacks), and going back would only repeat the visit. With ``visit_radius < min_dist`` the cells
+    between the two radii are ignored only while the robot is near; a robot between two such
+    clusters can walk back and forth between them for as long as the episode lasts.
+
+    Args:
+      visited: ``[H, W] bool`` targets dropped at earlier decisions on this floor.
+      cell: ``[2]`` int (row, col) of the robot's cell; may lie off the grid.
+      resolution: ``[]`` metres per cell.
+      min_dist: metres (``EpisodeConfig.frontier_min_dist``).
+      visit_radius: metres (``EpisodeConfig.visit_radius``).
+
+    Returns:
+      ``(visited [H, W] bool, excluded [H, W] bool)``: the visited cells after this decision, and
+      those together with the cells within ``min_dist``.
+    """
+    h, w = visited.shape
+    rr, cc = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
+    dist2 = ((rr - cell[0]) ** 2 + (cc - cell[1]) ** 2) * jnp.asarray(resolution) ** 2
+    visited = visited | (dist2 <= visit_radius ** 2)
+    return visited, visited | (dist2 <= min_dist ** 2)
+
+
 def drop_blocked_goal(visited: chex.Array, goal: chex.Array, blocked, reach_cells: int) -> chex.Array:
     """Coverage targets the robot cannot get to: ``visited`` plus the targets ``goal`` served.
 
@@ -728,14 +768,9 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
     n_unc = jax.lax.reduce_window(uncovered.astype(jnp.int32), 0, jax.lax.add, (k, k), (1, 1), "SAME")
     explore = mapping.informative_frontier(grid, min_cells=cfg.frontier_min_cells)
     unseen = uncovered & (n_unc >= cfg.uncovered_min_cells)
-    # Frontier cells right around the robot are gaps between LIDAR beams or its own blind
-    # spot, not unexplored space worth driving to: coverage targets frontiers farther out.
-    dist2 = ((rr - cell0[0]) ** 2 + (cc - cell0[1]) ** 2) * grid.resolution ** 2
-    near_robot = dist2 <= cfg.frontier_min_dist ** 2
-    # Targets where the robot has already been are what its sensors cannot resolve (corners the
-    # camera rays miss, gaps the LIDAR grazes): going back would only repeat the visit.
-    visited = state.visited[floor] | (dist2 <= cfg.visit_radius ** 2)
-    excluded = near_robot | visited
+    # Targets right around the robot, or where it has been, are not worth driving to.
+    visited, excluded = coverage_exclusion(state.visited[floor], cell0, grid.resolution,
+                                           min_dist=cfg.frontier_min_dist, visit_radius=cfg.visit_radius)
     # Exploration first (the LIDAR maps rooms through their doorways from the corridor), then the
     # space the cameras have not seen; both goals come from one distance field from the robot.
     from_robot = nav.distance_field(passable, (rr == cell[0]) & (cc == cell[1]), max_iters=cfg.nav_iters)
@@ -958,5 +993,5 @@ class _Extra(NamedTuple):
 
 __all__ = ["METHODS", "MethodFlags", "method_flags", "EpisodeConfig", "NODES", "build_graph", "Metrics",
            "EpisodeState", "Trace", "interest_mask", "init_episode", "run_episode", "decide", "mark_arrival",
-           "drift_growth", "reopen_rejected", "drop_blocked_goal", "no_motion", "goal_progress",
+           "drift_growth", "reopen_rejected", "coverage_exclusion", "drop_blocked_goal", "no_motion", "goal_progress",
            "CLOSEST_CAP"]
