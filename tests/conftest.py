@@ -2,11 +2,22 @@
 
 import os
 import pathlib
+import shutil
+import tempfile
 import warnings
 
-import pytest
+# One persistent XLA compilation cache for the session, subprocesses included (they inherit the
+# variable): several tests compile the same episode program, in-process through other jit
+# wrappers or in a subprocess that resumes a study, and on a 2-core CPU each compile takes a minute
+# or more. Set before JAX is imported, which reads it then; a cache the user set is kept.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="sb2g_test_xla_cache_")
+else:
+    _CACHE = None
 
-import sb2g_jax
+import pytest  # noqa: E402
+
+import sb2g_jax  # noqa: E402
 
 _REPO = pathlib.Path(__file__).resolve().parents[1]
 MAPS_DIR = _REPO.parent / "shared" / "maps"
@@ -20,3 +31,8 @@ def pytest_configure(config):
         if os.environ.get("CI"):
             raise pytest.UsageError(message)
         warnings.warn(message)
+
+
+def pytest_unconfigure(config):
+    if _CACHE is not None:
+        shutil.rmtree(_CACHE, ignore_errors=True)
