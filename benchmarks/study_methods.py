@@ -29,6 +29,7 @@ import argparse
 import datetime
 import os
 import time
+import types
 
 import jax
 import numpy as np
@@ -67,11 +68,11 @@ def summarize(final, trace, worlds) -> dict:
                             m.false_inspections, m.failed)
 
 
-def summarize_saved(path: str) -> dict:
-    """The table row of a method saved by ``--out`` (the last trace step holds the final metrics)."""
-    d = np.load(path)
-    interest = d["world_obj_mask"] & (d["world_obj_class"] != ep.OTHER)
-    return summarize_arrays(d["inspected"], d["inspect_time"], interest, d["trace_path_length"][:, -1],
+def summarize_saved(d) -> dict:
+    """The table row of a method saved by ``--out`` (its loaded ``.npz``; the last trace step holds
+    the final metrics)."""
+    interest = ep.interest_mask(types.SimpleNamespace(obj_mask=d["world_obj_mask"], obj_class=d["world_obj_class"]))
+    return summarize_arrays(d["inspected"], d["inspect_time"], np.asarray(interest), d["trace_path_length"][:, -1],
                             d["trace_false_inspections"][:, -1], d["trace_failed"][:, -1])
 
 
@@ -136,13 +137,15 @@ def main(argv=None):
         found = [m for m in methods if os.path.exists(os.path.join(args.saved, f"{m}.npz"))]
         if not found:
             raise SystemExit(f"--from {args.saved}: no {{method}}.npz file there for methods {methods}")
-        worlds_of = [np.load(os.path.join(args.saved, f"{m}.npz"))["world_obj_pos"] for m in found]
-        for m, w in zip(found[1:], worlds_of[1:]):
-            if w.shape != worlds_of[0].shape or not np.array_equal(w, worlds_of[0]):
+        saved = {m: np.load(os.path.join(args.saved, f"{m}.npz")) for m in found}
+        first = saved[found[0]]["world_obj_pos"]
+        for m in found[1:]:
+            w = saved[m]["world_obj_pos"]
+            if w.shape != first.shape or not np.array_equal(w, first):
                 raise SystemExit(f"--from {args.saved}: {m}.npz ran on other worlds than {found[0]}.npz; "
                                  "the paired comparison needs the same --worlds and --seed")
         print(f"study_methods: saved runs in {args.saved}, methods {found}")
-        print_tables([(m, summarize_saved(os.path.join(args.saved, f"{m}.npz")), None) for m in found])
+        print_tables([(m, summarize_saved(saved[m]), None) for m in found])
         return
     cfg = ep.EpisodeConfig(duration=args.duration).validate()
     worlds = world.stack_worlds([world.office(k) for k in jax.random.split(jax.random.PRNGKey(args.seed), args.worlds)])

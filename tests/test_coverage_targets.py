@@ -8,9 +8,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from sb2g_jax import behaviors as beh
 from sb2g_jax import episode as ep
 from sb2g_jax import navigation as nav
-from sb2g_jax.grid import FREE, OCCUPIED, OccupancyGrid
+from sb2g_jax.grid import FREE, OCCUPIED, OccupancyGrid, world_to_cell
 
 RES = 0.25
 H, W = 14, 60
@@ -45,14 +46,10 @@ def run_coverage(visit_radius, decisions=80, min_dist=2.0):
 
     @jax.jit
     def decide(visited, pose):
-        cell = jnp.floor((pose[:2][::-1] - grid.origin[::-1]) / RES).astype(jnp.int32)
-        visited, excluded = ep.coverage_exclusion(visited, cell, grid.resolution, min_dist=min_dist,
-                                                  visit_radius=visit_radius)
+        visited, excluded = ep.coverage_exclusion(visited, world_to_cell(grid, pose[:2]), grid.resolution,
+                                                  min_dist=min_dist, visit_radius=visit_radius)
         goal, has = nav.frontier_goal(grid, pose, passable, targets & ~excluded, max_iters=120, reach_cells=REACH)
-        rr, cc = jnp.meshgrid(jnp.arange(H), jnp.arange(W), indexing="ij")
-        n = jnp.maximum(jnp.sum(goal), 1)
-        centre = jnp.stack([jnp.sum(goal * cc), jnp.sum(goal * rr)]) / n * RES + RES / 2
-        step = centre - pose[:2]
+        step = beh.mask_centre(grid, goal) - pose[:2]
         step = step * jnp.minimum(1.0, 1.0 / jnp.maximum(jnp.linalg.norm(step), 1e-9))
         return visited, pose.at[:2].add(jnp.where(has, step, 0.0)), goal, has
 
