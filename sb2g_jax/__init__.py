@@ -8,11 +8,12 @@ Modules: ``config`` (parameter pytrees), ``grid`` (occupancy grids, segment trav
 ``calibrate`` / ``collect`` (fitting the observation model to detection logs), ``graph`` (the
 SB2G graph: behaviours, belief-set edges), ``behaviors`` (coverage, search, inspection, stairs),
 ``episode`` (Algorithm 1 closed loop in the simulator, the four methods), ``study`` (batched,
-checkpointed, device-sharded Monte Carlo studies).
+checkpointed, device-sharded Monte Carlo studies), ``distributed`` (a study as several processes on
+``jax.distributed``).
 """
 
-from sb2g_jax import (active_search, behaviors, belief, bnb, calibrate, collect, config, entropy, episode, graph, grid,
-                      mapping, navigation, observation, sim, study, world)
+from sb2g_jax import (active_search, behaviors, belief, bnb, calibrate, collect, config, distributed, entropy, episode,
+                      graph, grid, mapping, navigation, observation, sim, study, world)
 from sb2g_jax.belief import Belief, Detections, ObjectBelief, RobotBelief
 from sb2g_jax.config import (
     CLASS_NAMES, DOOR, FIRE_EXTINGUISHER, INSPECTED, NUM_CLASSES, OTHER, REJECTED, STAIRS, TO_INSPECT,
@@ -23,7 +24,7 @@ from sb2g_jax.grid import OccupancyGrid
 __version__ = "0.1.0"
 
 __all__ = [
-    "active_search", "behaviors", "belief", "bnb", "calibrate", "episode", "graph", "collect", "config", "entropy", "grid", "mapping", "navigation",
+    "active_search", "behaviors", "belief", "bnb", "calibrate", "distributed", "episode", "graph", "collect", "config", "entropy", "grid", "mapping", "navigation",
     "observation", "sim", "study", "world",
     "PlannerConfig", "SearchResult",
     "Belief", "Detections", "ObjectBelief", "RobotBelief", "SensorParams", "TransitionThresholds",

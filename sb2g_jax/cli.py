@@ -21,6 +21,10 @@ class _UsageError(Exception):
     """A bad input detected after parsing: reported in one line, exit status 2."""
 
 
+class _JobError(Exception):
+    """A multi-process study that cannot go on (distributed.DistributedError): one line, exit status 3."""
+
+
 def _load_sensor(path):
     from sb2g_jax import SensorParams
     from sb2g_jax import calibrate as cal
@@ -198,24 +202,81 @@ def _study_spec(args: argparse.Namespace):
 
 
 def _cmd_study(args: argparse.Namespace) -> int:
-    from sb2g_jax import study
+    from sb2g_jax import distributed, study
 
-    spec = _study_spec(args)
-    out = pathlib.Path(args.out)
-    study.maybe_initialize_distributed()
+    cluster = _join(args)  # first: jax.distributed.initialize must precede every other JAX call
     try:
-        summary = study.run_study(spec, out)
+        spec = _study_spec(args)
+    except _UsageError as err:
+        if cluster is not None:  # the other processes stop at their next sync point
+            cluster.abort(str(err))
+        raise
+    out = pathlib.Path(args.out)
+    if cluster is not None:
+        print(_process_line(cluster, out), flush=True)
+    try:
+        summary = study.run_study(spec, out, cluster=cluster)
     except ValueError as err:  # e.g. a different study already in the output folder
         text = str(err)
         if "different study" in text:
             text = (f"{out} holds a different study (its spec.json differs from these flags); "
                     "use another --out or the same flags to resume")
         raise _UsageError(text) from err
+    except distributed.DistributedError as err:
+        raise _JobError(str(err)) from err
+    if cluster is not None and not cluster.is_writer:
+        print(f"{cluster.label}: done; process 0 wrote the results to {out}")
+        return 0
     for method, row in summary.items():
         print(f"  {method}: inspected {row['inspected_mean']:.2f} (+-{row['inspected_ci95'] or 0:.2f}) "
               f"over {row['episodes']} episodes")
     print(f"results in {out}/summary.json, episodes.csv, timeseries.npz, details.npz; figures: sb2g plot {out}")
     return 0
+
+
+_JOIN_FLAGS = {"coordinator": "--coordinator", "num_processes": "--num-processes", "process_id": "--process-id",
+               "init_timeout": "--init-timeout", "sync_timeout": "--sync-timeout",
+               "heartbeat_timeout": "--heartbeat-timeout"}
+
+
+def _join(args: argparse.Namespace):
+    """Joins the multi-process job that the flags, ``SB2G_*`` variables or a SLURM / Open MPI step
+    describe (``distributed.initialize``) and returns its ``Cluster``; ``None`` for one process."""
+    import dataclasses
+
+    from sb2g_jax import distributed as dist
+
+    try:
+        base = dist.DistributedConfig.from_env()
+    except ValueError as err:
+        raise _UsageError(str(err)) from err
+    given = {k: getattr(args, k) for k in _JOIN_FLAGS if getattr(args, k) is not None}
+    explicit = any(k in given for k in ("coordinator", "num_processes", "process_id"))
+    if not (explicit or args.distributed or base is not None or dist.cluster_env_detected()):
+        return None
+    config = dataclasses.replace(base or dist.DistributedConfig(), **given)
+    try:
+        config.validate()
+    except ValueError as err:
+        text = str(err)
+        for field, flag in _JOIN_FLAGS.items():
+            text = text.replace(field, flag)
+        raise _UsageError(text) from err
+    try:
+        return dist.initialize(config)
+    except (ValueError, RuntimeError) as err:  # no cluster environment to fill in what the flags leave out
+        raise _UsageError(f"cannot join a multi-process job: {err} (give --coordinator, --num-processes and "
+                          "--process-id, or run under srun / mpirun)") from err
+
+
+def _process_line(cluster, out) -> str:
+    import socket
+
+    import jax
+
+    role = f"writes {out}" if cluster.is_writer else f"process 0 writes {out}"
+    return (f"{cluster.label} on {socket.gethostname()}: {jax.local_device_count()} of {jax.device_count()} "
+            f"{jax.default_backend()} devices; {role}")
 
 
 def _cmd_maps(args: argparse.Namespace) -> int:
@@ -269,6 +330,23 @@ def build_parser() -> argparse.ArgumentParser:
                          "three methods in one vmapped call)")
     st.add_argument("--config", default=None, help="TOML file with any of the keys above (flags win)")
     st.add_argument("--out", required=True, help="output folder; rerunning the same command resumes")
+    mp_ = st.add_argument_group(
+        "several processes (jax.distributed)",
+        "Run the study as N cooperating processes, each started with the same flags plus its --process-id: "
+        "every batch is split over all processes' devices and process 0 writes --out. Under srun or mpirun "
+        "with several tasks this happens without these flags.")
+    mp_.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                     help="address of process 0, which serves the coordination service there")
+    mp_.add_argument("--num-processes", dest="num_processes", type=int, default=None, help="number of processes")
+    mp_.add_argument("--process-id", dest="process_id", type=int, default=None, help="this process, 0..N-1")
+    mp_.add_argument("--distributed", action="store_true",
+                     help="join a job whose settings JAX detects from the cluster (SLURM, Open MPI, Cloud TPU, ...)")
+    mp_.add_argument("--init-timeout", dest="init_timeout", type=float, default=None,
+                     help="seconds for all processes to join (default 300)")
+    mp_.add_argument("--sync-timeout", dest="sync_timeout", type=float, default=None,
+                     help="seconds a process waits for the others once per batch (default 600)")
+    mp_.add_argument("--heartbeat-timeout", dest="heartbeat_timeout", type=float, default=None,
+                     help="seconds without heartbeats before a process counts as dead and the job stops (default 100)")
     st.set_defaults(func=_cmd_study)
 
     pl = sub.add_parser("plot", help="write the figures of a finished study folder (PNG and SVG)",
@@ -343,6 +421,9 @@ def main(argv=None) -> int:
     except _UsageError as err:
         print(f"sb2g {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except _JobError as err:
+        print(f"sb2g {args.command}: error: {err}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

@@ -225,12 +225,18 @@ def _ray_mjcf(num_boxes: int) -> str:
 </mujoco>"""
 
 
+def _device():
+    # MJX's default device is jax.devices()[0], which in a multi-process job is process 0's: the
+    # constants of another process's programs must live on its own devices (the same one otherwise).
+    return jax.local_devices()[0]
+
+
 def _put(xml: str, num_boxes: int) -> _Template:
     mjm = mujoco.MjModel.from_xml_string(xml)
     # Templates are cached across traces, so their arrays must be concrete even when the first
     # call happens inside jit.
     with jax.ensure_compile_time_eval():
-        model = mjx.put_model(mjm)
+        model = mjx.put_model(mjm, device=_device())
     return _Template(model=model, num_boxes=num_boxes)
 
 
@@ -286,7 +292,7 @@ def world_model(world, config: SimConfig = SimConfig()) -> mjx.Model:
 
 def _ray_data(m: mjx.Model) -> mjx.Data:
     """Data for ray casts against the static boxes (positions are the model's, orientations identity)."""
-    d = mjx.make_data(m)
+    d = mjx.make_data(m, device=_device())
     n = m.geom_pos.shape[0]
     return d.replace(geom_xpos=m.geom_pos, geom_xmat=jnp.broadcast_to(jnp.eye(3, dtype=m.geom_pos.dtype), (n, 3, 3)))
 
@@ -329,7 +335,7 @@ def reset(world, key: chex.PRNGKey, *, config: SimConfig = SimConfig()) -> SimSt
     z = floor * world.floor_height + config.robot_radius
     m = contact_model(world, start, config)
     qpos = jnp.stack([start[0], start[1], z, start[3]]).astype(m.qpos0.dtype)
-    d = mjx.make_data(m).replace(qpos=qpos)
+    d = mjx.make_data(m, device=_device()).replace(qpos=qpos)
     d = mjx.kinematics(m, d)
     pose = jnp.stack([start[0], start[1], z, start[3]])
     num_obj = world.obj_pos.shape[-2]

@@ -51,9 +51,9 @@ stays small on disk.
 
 Sharding: the episode axis of each batch is split over a 1-D ``Mesh`` of all local devices
 (``NamedSharding(P('episodes'))``); ``batch_size`` must be a multiple of the local device count.
-``maybe_initialize_distributed()`` calls ``jax.distributed.initialize`` when ``SB2G_COORDINATOR``,
-``SB2G_NUM_PROCESSES`` and ``SB2G_PROCESS_ID`` are set; ``run_study`` itself still shards over local
-devices only (each process would run the whole study: splitting work across processes is not done yet).
+Several processes (``run_study(..., cluster=distributed.initialize(...))``, or any job that called
+``jax.distributed.initialize``) split each batch over all their devices instead, and process 0 alone
+writes ``out_dir``: ``sb2g_jax.distributed`` says how, and how failures stop the job.
 
 Resume: on start, if ``out_dir/spec.json`` exists and equals the requested spec, the study continues
 from the latest complete checkpoint (orbax writes a step to a temporary directory and renames it,
@@ -173,13 +173,15 @@ class StudySpec:
 
 
 def maybe_initialize_distributed() -> bool:
-    """Calls ``jax.distributed.initialize`` from ``SB2G_COORDINATOR`` / ``SB2G_NUM_PROCESSES`` /
-    ``SB2G_PROCESS_ID`` when all three are set; returns whether it did."""
-    env = {k: os.environ.get(k) for k in ("SB2G_COORDINATOR", "SB2G_NUM_PROCESSES", "SB2G_PROCESS_ID")}
-    if not all(env.values()):
+    """Joins a multi-process job (``distributed.initialize``) from ``SB2G_COORDINATOR`` /
+    ``SB2G_NUM_PROCESSES`` / ``SB2G_PROCESS_ID`` when all three are set; returns whether it did.
+    ``run_study`` then splits its batches over every process (``distributed.current``)."""
+    from sb2g_jax import distributed
+
+    config = distributed.DistributedConfig.from_env()
+    if config is None:
         return False
-    jax.distributed.initialize(coordinator_address=env["SB2G_COORDINATOR"],
-                               num_processes=int(env["SB2G_NUM_PROCESSES"]), process_id=int(env["SB2G_PROCESS_ID"]))
+    distributed.initialize(config)
     return True
 
 
@@ -259,7 +261,7 @@ def _programs(config: ep.EpisodeConfig, length: int):
 
 
 def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, chunk: int = CHUNK_DECISIONS,
-              on_chunk: Callable[[int, int], None] | None = None):
+              on_chunk: Callable[[int, int], None] | None = None, cluster=None):
     """Runs a batch of episodes in chunks of decisions; returns ``(final Metrics, trace)`` as numpy.
 
     Equal to ``jax.vmap(run_episode)(worlds, keys, flags)`` (the same ``init_episode`` and ``decide``
@@ -275,6 +277,9 @@ def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, 
         work only some methods need, such as the search planner, is then skipped by the others).
       chunk: decisions per compiled call (the chunk length is ``chunking(num_decisions, chunk)[0]``).
       on_chunk: called as ``on_chunk(decisions_done, num_decisions)`` after each chunk.
+      cluster: a ``distributed.Cluster`` when the inputs are global arrays of several processes: the
+        results are then this process's rows (``Cluster.local``), and before a program's first run the
+        processes compile it and meet (``Cluster.ready``).
 
     Returns:
       ``Metrics`` of the final states (numpy, leading axis ``B``) and a dict of the per-decision
@@ -287,17 +292,21 @@ def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, 
     # compiled chunk program serves them all (a jit is specialised on its inputs' shardings).
     place = functools.partial(jax.device_put, device=keys.sharding) if isinstance(keys, jax.Array) else (
         lambda tree: tree)
+    get = jax.device_get if cluster is None else functools.partial(jax.tree.map, cluster.local)
+    ready = (lambda program, *args: None) if cluster is None else cluster.ready
+    ready(init, worlds, keys, flags)
     states = place(init(worlds, keys, flags))
     parts = []
     for c in range(count):
         valid = min(length, total - c * length)
+        ready(step, worlds, states, flags, jnp.int32(valid))
         states, rec = step(worlds, states, flags, jnp.int32(valid))
         states = place(states)
-        parts.append({k: np.asarray(v)[:, :valid] for k, v in jax.device_get(rec).items()})
+        parts.append({k: np.asarray(v)[:, :valid] for k, v in get(rec).items()})
         if on_chunk is not None:
             on_chunk(c * length + valid, total)
     trace = {k: np.concatenate([p[k] for p in parts], axis=1) for k in TRACE_FIELDS}
-    return jax.device_get(states.metrics), trace
+    return get(states.metrics), trace
 
 
 def _reduce(metrics, trace: dict, interest: np.ndarray, obj_class: np.ndarray) -> dict:
@@ -485,7 +494,7 @@ def load_results(out_dir) -> dict:
 
 def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | None = print,
               config: ep.EpisodeConfig | None = None, live: Callable[..., None] | None = None,
-              chunk: int = CHUNK_DECISIONS) -> dict:
+              chunk: int = CHUNK_DECISIONS, cluster=None) -> dict:
     """Runs (or resumes) a study and writes its outputs to ``out_dir``; returns the summary dict.
 
     Args:
@@ -498,14 +507,35 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
         (bar, episodes, simulated seconds, wall time, ETA); default a ``ProgressLine`` on stderr,
         or nothing when ``progress`` is ``None``.
       chunk: decisions per compiled call (``run_batch``); results do not depend on it.
+      cluster: a ``distributed.Cluster`` (``distributed.initialize``) to run the study as one of several
+        processes, each calling ``run_study`` with the same arguments; default ``distributed.current()``
+        (``None`` in a single process). Process 0 writes ``out_dir`` and reports progress; every
+        process returns the summary.
     """
     spec.validate()
+    if cluster is None and jax.process_count() > 1:
+        from sb2g_jax import distributed
+
+        cluster = distributed.current()
+    if cluster is None:
+        return _run_study(spec, out_dir, progress=progress, config=config, live=live, chunk=chunk)
+    with cluster.abort_on_error():  # so that the others stop at their next sync point, not at a timeout
+        return _run_study(spec, out_dir, progress=progress if cluster.is_writer else None, config=config,
+                          live=live if cluster.is_writer else None, chunk=chunk, cluster=cluster)
+
+
+def _run_study(spec: StudySpec, out_dir, *, progress, config, live, chunk, cluster=None) -> dict:
     config = dataclasses.replace(config or ep.EpisodeConfig(), duration=float(spec.duration)).validate()
     chunking(config.num_decisions, chunk)  # validates chunk
     out = pathlib.Path(out_dir)
     record = _spec_record(spec, config)
+    writer = cluster is None or cluster.is_writer
+    if cluster is not None:
+        cluster.check_study({**record, "chunk": chunk}, spec.batch_size)
     spec_path = out / "spec.json"
-    if spec_path.exists():
+    if not writer:
+        pass  # only process 0 touches out_dir (sb2g_jax.distributed)
+    elif spec_path.exists():
         old = json.loads(spec_path.read_text())
         if not _same_record(old, record):
             raise ValueError(f"{out} holds a different study (spec.json differs from the requested spec): "
@@ -518,10 +548,10 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
         live = ProgressLine() if progress is not None else (lambda text, done=False: None)
 
     options = ocp.CheckpointManagerOptions(max_to_keep=2, step_prefix="step", enable_async_checkpointing=False,
-                                           create=True)
-    mngr = ocp.CheckpointManager((out / "checkpoints").resolve(), options=options)
+                                           create=True, **({} if cluster is None else cluster.orbax_options()))
+    mngr = ocp.CheckpointManager((out / "checkpoints").resolve(), options=options) if writer else None
     start, results = 0, None
-    latest = mngr.latest_step()
+    latest = mngr.latest_step() if writer else None
     if latest is not None:
         restored = mngr.restore(latest, args=ocp.args.StandardRestore())
         start = int(restored["next_batch"])
@@ -531,31 +561,45 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
             raise ValueError(f"{out}: its checkpoints were written by an older sb2g_jax (no {missing}); "
                              "use another out_dir")
         say(f"resuming {out} at batch {start} (checkpoint step {latest})")
+    if cluster is not None:
+        start = int(cluster.broadcast("resume point", str(start) if writer else None))
 
     batches = spec.batches()
     total, bs = len(batches), spec.batch_size
+    padded_batches = [items + [items[0]] * (bs - len(items)) for items in batches]  # pad by repetition
     if start < total:
-        worlds = study_worlds(spec)
-        if results is None:
+        if cluster is None:
+            worlds, local = study_worlds(spec), None
+        else:  # this process's episodes only; ``local`` maps an episode to its index in ``worlds``
+            worlds, local = cluster.study_worlds(spec, padded_batches)
+        if results is None and writer:
             results = _empty_results(spec, config.num_decisions, int(worlds.obj_mask.shape[1]))
         interest = np.asarray(jax.vmap(ep.interest_mask)(worlds))
         obj_class = np.asarray(worlds.obj_class)
         keys = episode_keys(spec)
-        sharding = batch_sharding()
+        sharding = batch_sharding() if cluster is None else None
         length, count = chunking(config.num_decisions, chunk)
         t0, chunk_walls = time.perf_counter(), []
         for step in range(start, total):
             items = batches[step]
-            padded = items + [items[0]] * (bs - len(items))  # pad by repetition
+            padded = padded_batches[step]
             idx = np.array([i for _, i in padded])
-            w_b = jax.device_put(jax.tree.map(lambda a: a[idx], worlds), sharding)
-            k_b = jax.device_put(keys[idx], sharding)
+            if cluster is None:
+                w_b = jax.device_put(jax.tree.map(lambda a: a[idx], worlds), sharding)
+                k_b = jax.device_put(keys[idx], sharding)
+            else:  # this process's rows, as global arrays
+                mine = padded[cluster.rows(bs)]
+                k_b = cluster.put(np.asarray(keys)[np.array([i for _, i in mine])], bs)
+                idx = np.array([local[i] for _, i in mine])  # into this process's worlds (and interest, obj_class)
+                w_b = cluster.put(jax.tree.map(lambda a: np.asarray(a)[idx], worlds), bs)
             if len({m for m, _ in padded}) == 1:
                 # One method: its flags are shared by the batch, so per-method work (the search
                 # planner) is a real branch instead of a per-episode select.
                 f_b = ep.method_flags(padded[0][0])
-            else:
+            elif cluster is None:
                 f_b = jax.device_put(stack_flags([m for m, _ in padded]), sharding)
+            else:
+                f_b = cluster.put(jax.tree.map(np.asarray, stack_flags([m for m, _ in mine])), bs)
             label = _batch_label(items)
             if step == start:
                 live(f"batch {step + 1}/{total} {label}: compiling (a minute or more on a CPU), then "
@@ -575,23 +619,32 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
                      f"simulated s x {len(items)} episodes, wall {_clock(now - t0)}, ETA {_clock(eta)}",
                      done=done == num)
 
-            metrics, trace = run_batch(config, w_b, k_b, f_b, chunk=chunk, on_chunk=report)
+            metrics, trace = run_batch(config, w_b, k_b, f_b, chunk=chunk, on_chunk=report, cluster=cluster)
             r = _reduce(metrics, trace, interest[idx], obj_class[idx])
-            for j, (m, i) in enumerate(items):
+            if cluster is not None:  # process 0 gets the whole batch, the others None
+                r, trace = cluster.gather_batch(f"results of batch {step + 1}/{total}", r, trace, mine)
+            for j, (m, i) in enumerate(items if writer else ()):
                 for key, v in r.items():
                     results[m][key][i] = v[j]
                 if i < TRACED_EPISODES:
                     results[m]["trace_pose"][i] = trace["pose"][j]
                     results[m]["trace_node"][i] = trace["node"][j]
-            mngr.save(step + 1, args=ocp.args.StandardSave({"next_batch": np.asarray(step + 1, np.int64),
-                                                            "results": results}))
-            mngr.wait_until_finished()
+            if writer:
+                mngr.save(step + 1, args=ocp.args.StandardSave({"next_batch": np.asarray(step + 1, np.int64),
+                                                                "results": results}))
+                mngr.wait_until_finished()
+            if cluster is not None:  # nobody runs ahead of the checkpoint
+                cluster.barrier(f"checkpoint of batch {step + 1}/{total}")
             wall = time.perf_counter() - t0
             eta = wall / (step + 1 - start) * (total - step - 1)
             say(f"{label} (batch {step + 1}/{total}): {len(items) * spec.duration:.0f} simulated s "
                 f"in this batch, wall {wall:.1f} s, ETA {eta:.0f} s")
+    if not writer:  # process 0's summary, once its outputs are written
+        return json.loads(cluster.broadcast("summary", None))
     mngr.close()
     summary = _write_outputs(out, spec, results)
+    if cluster is not None:
+        cluster.broadcast("summary", json.dumps(summary))
     say(f"study done: {out / 'summary.json'}")
     return summary
 

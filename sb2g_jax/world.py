@@ -1304,19 +1304,32 @@ def pad_world(world: World, *, height: int, width: int, max_objects: int, max_wa
         wall_boxes=jnp.asarray(boxes), wall_mask=jnp.asarray(bmask))
 
 
-def stack_worlds(worlds: Sequence[World]) -> World:
-    """Pads worlds to a common size (``pad_world``) and stacks them into one batched ``World`` (leading axis B)."""
+def stack_sizes(worlds: Sequence[World]) -> dict:
+    """The common size ``stack_worlds`` pads ``worlds`` to: the size keywords of ``pad_world`` (ints).
+
+    Each is a maximum over the worlds, so the sizes of a union of lists are the element-wise maxima of
+    the lists' sizes (a multi-process study merges its processes' sizes that way).
+    """
+    worlds = list(worlds)
+    if not worlds:
+        raise ValueError("stack_sizes: no worlds given")
+    # Padding adds up to two boxes per floor (one for a new floor).
+    nb = max(int(np.asarray(w.wall_mask).sum(-1).max()) + 2 for w in worlds)
+    return {"num_floors": max(w.num_floors for w in worlds), "height": max(w.shape[0] for w in worlds),
+            "width": max(w.shape[1] for w in worlds), "max_objects": max(w.max_objects for w in worlds),
+            "max_wall_boxes": max(nb, max(w.max_wall_boxes for w in worlds))}
+
+
+def stack_worlds(worlds: Sequence[World], *, sizes: dict | None = None) -> World:
+    """Pads worlds to a common size (``pad_world``) and stacks them into one batched ``World`` (leading axis B).
+
+    ``sizes`` (``pad_world``'s size keywords) defaults to ``stack_sizes(worlds)``; larger sizes are allowed.
+    """
     worlds = list(worlds)
     if not worlds:
         raise ValueError("stack_worlds: no worlds given")
-    nf = max(w.num_floors for w in worlds)
-    h = max(w.shape[0] for w in worlds)
-    wd = max(w.shape[1] for w in worlds)
-    o = max(w.max_objects for w in worlds)
-    # Padding adds up to two boxes per floor (one for a new floor).
-    nb = max(int(np.asarray(w.wall_mask).sum(-1).max()) + 2 for w in worlds)
-    nb = max(nb, max(w.max_wall_boxes for w in worlds))
-    padded = [pad_world(w, height=h, width=wd, max_objects=o, max_wall_boxes=nb, num_floors=nf) for w in worlds]
+    sizes = stack_sizes(worlds) if sizes is None else sizes
+    padded = [pad_world(w, **sizes) for w in worlds]
     return jax.tree.map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), *padded)
 
 
@@ -1401,7 +1414,7 @@ def world_summary(world: World) -> str:
 
 
 __all__ = [
-    "World", "office", "from_ros_map", "load_ros_map", "parse_map_yaml", "pad_world", "stack_worlds",
+    "World", "office", "from_ros_map", "load_ros_map", "parse_map_yaml", "pad_world", "stack_sizes", "stack_worlds",
     "reachability", "wall_boxes_cells", "rasterize_boxes", "world_summary", "builtin_worlds", "builtin_world",
     "maps_dir", "ROBOT_CLEARANCE", "REACH_M", "MAX_OBJECTS", "OFFICE_MAX_WALL_BOXES",
 ]

@@ -13,7 +13,7 @@ def test_all_names_import():
 def test_module_all_names_exist():
     for mod_name in ("config", "grid", "observation", "belief", "world", "sim", "mapping", "entropy", "bnb",
                      "active_search", "navigation", "calibrate", "collect", "graph", "behaviors",
-                     "episode", "study"):
+                     "episode", "study", "distributed"):
         mod = importlib.import_module(f"sb2g_jax.{mod_name}")
         for name in mod.__all__:
             assert hasattr(mod, name), f"{mod_name}.{name}"
