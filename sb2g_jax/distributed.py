@@ -14,9 +14,10 @@ How the work is split (``Cluster``):
 * Each process builds only the worlds of its own rows, over all batches, padded to sizes that the
   processes agree on (the element-wise maximum of theirs, ``world.stack_sizes``), which are the sizes
   of the single-process study; keys and flags come from the spec. Its inputs become global arrays
-  (``jax.make_array_from_process_local_data``) and the compiled programs run SPMD over them: the
-  episodes are independent, but XLA may still place collectives (the search planner reduces over
-  the batch whether any episode needs it).
+  (``jax.make_array_from_process_local_data``) and the compiled programs run SPMD over them. The
+  episodes are independent, but the programs hold collectives all the same: ``bnb.search_where``
+  sorts and gathers the batch's searching episodes at every decision, which crosses devices and
+  processes once the batch is split.
 * Once per batch each process sends its rows' results (the per-episode reductions of
   ``study._reduce``, and the paths of the traced episodes) to process 0 through the runtime's
   coordination service (``Cluster.gather``), process 0 writes the checkpoint, and all meet at a
@@ -51,6 +52,9 @@ Failures are bounded in time and, where Python sees them, one line that names th
   process 0 and the first differing field;
 * each sync point (gather, barrier, broadcast) waits at most ``sync_timeout``, then raises naming
   the processes that did not arrive (a watchdog stops a call that outlives its timeout);
+* an exception in one process (e.g. process 0 finding another study in ``out_dir``) is posted to
+  the others (``Cluster.abort``), which raise at their next sync point, within a second if they
+  wait there;
 * a process that dies: JAX's runtime sees its heartbeats stop within ``heartbeat_timeout`` and
   terminates every other process itself ("The following tasks are unhealthy (stopped sending
   heartbeats): I", or, when process 0 died, "Failed to send RPC to coordination service"), with a
@@ -197,26 +201,38 @@ def versions() -> dict:
 
 
 def _flatten(tree, prefix=""):
+    # Insertion order: a fingerprint lists what to report first (the spec before the EpisodeConfig).
     if isinstance(tree, dict):
         out = {}
-        for k in sorted(tree):
-            out.update(_flatten(tree[k], f"{prefix}.{k}" if prefix else str(k)))
+        for k, v in tree.items():
+            out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
         return out
     return {prefix: tree}
 
 
+def _excerpt(value, ref, width: int = 40) -> str:
+    """``repr(value)``, cut to the part around its first difference from ``ref`` when long."""
+    a, b = repr(value), repr(ref)
+    if len(a) <= 2 * width:
+        return a
+    i = next((k for k, (x, y) in enumerate(zip(a, b)) if x != y), min(len(a), len(b)))
+    lo = max(0, i - width // 2)
+    return ("..." if lo else "") + a[lo: lo + width] + ("..." if lo + width < len(a) else "")
+
+
 def disagreement(fingerprints: list) -> str | None:
-    """The first difference between the processes' fingerprints (JSON-able dicts, index = process id),
-    as text naming the processes that differ from process 0; ``None`` when all are equal."""
+    """The first difference between the processes' fingerprints (JSON-able dicts, index = process id,
+    fields in the order to report them), as one line naming the processes that differ from process
+    0; ``None`` when all are equal."""
     flat = [_flatten(f) for f in fingerprints]
-    keys = sorted(set().union(*flat))
+    keys = list(dict.fromkeys(k for f in flat for k in f))
     for key in keys:
         ref = flat[0].get(key)
         odd = [p for p, f in enumerate(flat) if f.get(key) != ref]
         if odd:
-            shown = "; ".join(f"process {p} has {flat[p].get(key)!r}" for p in odd[:3])
+            shown = "; ".join(f"process {p} has {_excerpt(flat[p].get(key), ref)}" for p in odd[:3])
             more = f" (and {len(odd) - 3} more)" if len(odd) > 3 else ""
-            return f"{key} differs: process 0 has {ref!r}, {shown}{more}"
+            return f"{key} differs: process 0 has {_excerpt(ref, flat[odd[0]].get(key))}, {shown}{more}"
     return None
 
 
@@ -400,7 +416,7 @@ class Cluster:
 
         mine = {"study": record, "versions": versions(),
                 "devices": {"platform": jax.default_backend(), "local": jax.local_device_count()}}
-        found = disagreement([json.loads(t) for t in self.allgather("agreement", json.dumps(mine, sort_keys=True))])
+        found = disagreement([json.loads(t) for t in self.allgather("agreement", json.dumps(mine))])
         if found:
             self._fail(f"the processes disagree ({found}); start every process with the same command, "
                        "packages and devices")

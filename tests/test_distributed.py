@@ -1,19 +1,23 @@
 """Multi-process studies (issue 23): 2 processes x 2 forced CPU devices on 127.0.0.1, against one process.
 
-Tolerance: none. The study (one method, 16 offices, 2 s each, batches of 8) runs as one process with
-4 forced CPU devices and as 2 processes with 2 devices each: both split every batch into the same
-4 row blocks of 2 episodes, one per device, and run the same per-device programs on them, so
-summary.json, episodes.csv and timeseries.npz must be equal byte for byte / bit for bit.
+Tolerance: none. The study (one method, 16 offices of 2 s, batches of 8, so 2 episodes per device)
+runs as a 2-process job and as one process with one device and batches of 2: every device of both
+runs steps 2 episodes per batch with the same per-device computation (the job's batch is split
+into 4 blocks of 2), so summary.json, episodes.csv and timeseries.npz must be equal byte for byte.
+(One process with 4 forced devices and batches of 8 gives the same bytes as well, checked by hand
+on 2026-12-18, see benchmarks/RESULTS.md; it costs one more compile, so it is not a test.) The
+batch size is no part of the results (study.py), and batches of 2 on one device are the program
+that test_cli, test_plots and test_study compile in this pytest process.
 
-Cost (2-core CPU): the programs compile once for the 4-device process and once for the 2-process
-job, at the same time (module fixture ``runs``); the later launches load them from the session's
-persistent compilation cache. Two test-only measures make that possible, both applied by
-``_PRELUDE`` in the launched processes and neither touching sb2g_jax: on CPU, jax 0.10 gives the
-processes different cache keys for one program (its topology fingerprint is per process) and only
-process 0 writes the cache, so process 1 would compile afresh at every launch; the prelude keys the
-cache by the global device list instead, and lets process 0 send its binary to process 1
-(``jax_share_binary_between_hosts``, which needs equal keys). The cheap failure cases (a different
-spec, a missing process) run during that compile. Every subprocess has a hard timeout.
+Cost (2-core CPU): the job's programs compile once, in process 0 of the first job (module fixture
+``runs``), while the cheap failure cases (a different spec, a missing process) and the reference
+run; the later launches load them from the session's persistent compilation cache. Two test-only
+measures make that possible, applied by ``_PRELUDE`` in the launched processes (sb2g_jax is not
+involved): on CPU, jax 0.10 gives the processes different cache keys for one program (its topology
+fingerprint is per process) and only process 0 writes the cache, so process 1 would compile afresh
+at every launch; the prelude keys the cache by the global device list instead, and lets process 0
+send its binary to process 1 (``jax_share_binary_between_hosts``, which needs equal keys). Every
+subprocess has a hard timeout.
 """
 
 import json
@@ -23,6 +27,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -30,6 +35,7 @@ import pytest
 
 from sb2g_jax import cli
 from sb2g_jax import distributed as dist
+from sb2g_jax import study as st
 
 _REPO = pathlib.Path(__file__).resolve().parents[1]
 # 2 episodes per device of 4; 2 batches, so that a run can be killed between them.
@@ -54,7 +60,8 @@ cache_key._hash_accelerator_config = _global_devices
 _CLI = _PRELUDE + "from sb2g_jax import cli\nsys.exit(cli.main(sys.argv[1:]))\n"
 
 # The Python API, as the kill test runs it: process 0 pauses after batch 1 (a window in which the
-# test kills a process mid-study); a restarted run resumes at batch 2 and never pauses.
+# test kills it mid-study, process 1 waiting for it in batch 2); a restarted run resumes at batch 2
+# and never pauses.
 _API = _PRELUDE + """
 import time
 from sb2g_jax import distributed as dist, study as st
@@ -88,7 +95,8 @@ def _env(devices: int) -> dict:
 
 
 class _Run:
-    """A launched process: its command, start time, and (after ``wait``) exit status and output."""
+    """A launched process: its command, and (after ``wait``) its exit status, output and run time
+    (measured when it exits, by a reaper thread, whenever the test looks)."""
 
     def __init__(self, code: str, args: list, devices: int):
         self.args = args
@@ -96,16 +104,21 @@ class _Run:
         self.proc = subprocess.Popen([sys.executable, "-c", code, *args], env=_env(devices), text=True,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         self.rc = self.out = self.err = self.seconds = None
+        self._reaper = threading.Thread(target=self._reap, daemon=True)
+        self._reaper.start()
+
+    def _reap(self):
+        self.out, self.err = self.proc.communicate()
+        self.seconds = time.monotonic() - self.t0
 
     def wait(self, timeout: float) -> "_Run":
-        if self.rc is None:
-            try:
-                self.out, self.err = self.proc.communicate(timeout=max(1.0, timeout - (time.monotonic() - self.t0)))
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.out, self.err = self.proc.communicate()
-                pytest.fail(f"no exit within {timeout} s: {self.args}\n{self.out}\n{self.err}")
-            self.rc, self.seconds = self.proc.returncode, time.monotonic() - self.t0
+        """Waits until ``timeout`` s after the launch at most; kills the process and fails the test then."""
+        self._reaper.join(max(0.0, timeout - (time.monotonic() - self.t0)))
+        if self._reaper.is_alive():
+            self.proc.kill()
+            self._reaper.join(30)
+            pytest.fail(f"no exit within {timeout} s: {self}")
+        self.rc = self.proc.returncode
         return self
 
     def __str__(self):
@@ -120,22 +133,31 @@ def _cli_pair(out, *, extra=(), extra1=()):
     return [_Run(_CLI, [*common, "--process-id", "0"], 2), _Run(_CLI, [*common, "--process-id", "1", *extra1], 2)]
 
 
+# The same study as STUDY, in this process on its one device: batches of 2 (module docstring).
+SINGLE = st.StudySpec(methods=("coverage",), worlds=("office",), episodes=16, duration=2.0, seed=0, batch_size=2)
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """The runs launched at once: the reference (one process, 4 devices), the 2-process job, a pair
-    whose process 1 has another spec, and a process whose partner never starts."""
+    """The runs, launched at once: the 2-process job, a pair whose process 1 has another spec, and a
+    process whose partner never starts; meanwhile the single-process reference, in this process."""
     root = tmp_path_factory.mktemp("distributed")
     launched = {
-        "single": [_Run(_CLI, ["study", *STUDY, "--out", str(root / "single")], 4)],
         "pair": _cli_pair(root / "pair"),
         "mismatch": _cli_pair(root / "mismatch", extra=["--sync-timeout", "60"], extra1=["--duration", "3"]),
         "alone": [_Run(_CLI, ["study", *STUDY, "--out", str(root / "alone"), "--coordinator",
                               f"127.0.0.1:{_free_port()}", "--num-processes", "2", "--process-id", "1",
                               "--init-timeout", "5"], 2)],
     }
-    for name in ("mismatch", "alone", "single", "pair"):
-        for r in launched[name]:
-            r.wait(FAIL_WITHIN_S if name in ("mismatch", "alone") else COMPILE_TIMEOUT_S)
+    try:
+        st.run_study(SINGLE, root / "single", progress=None)
+        for name in ("mismatch", "alone", "pair"):
+            for r in launched[name]:
+                r.wait(FAIL_WITHIN_S if name != "pair" else COMPILE_TIMEOUT_S)
+    finally:  # nothing outlives a failed fixture
+        for r in (r for group in launched.values() for r in group):
+            if r.proc.poll() is None:
+                r.proc.kill()
     return root, launched
 
 
@@ -160,19 +182,25 @@ def _error_lines(run):
     return [line for line in run.err.splitlines() if "error:" in line]
 
 
+def _lines(text):
+    """Output lines, less what the libraries print on import or connect (mujoco's warp notice, Gloo)."""
+    return [line for line in text.strip().splitlines() if not line.startswith(("Failed to import", "[Gloo]"))]
+
+
 def test_two_processes_match_one(runs):
     root, launched = runs
-    single, (p0, p1) = launched["single"][0], launched["pair"]
-    for r in (single, p0, p1):
+    p0, p1 = launched["pair"]
+    for r in (p0, p1):
         assert r.rc == 0, str(r)
     _assert_same_outputs(root / "single", root / "pair")
     summary = json.loads((root / "pair" / "summary.json").read_text())
     assert summary["coverage"]["episodes"] == 16
     # What each process prints (README): its place in the job; process 0 the study's lines, process 1
     # only that it is done.
-    assert p0.out.splitlines()[0].startswith("process 0 of 2 on ") and "writes" in p0.out.splitlines()[0]
+    lines0 = _lines(p0.out)
+    assert lines0[0].startswith("process 0 of 2 on ") and "writes" in lines0[0], lines0
     assert "coverage episodes 8-15 (batch 2/2)" in p0.out and "coverage: inspected" in p0.out
-    lines1 = p1.out.strip().splitlines()
+    lines1 = _lines(p1.out)
     assert lines1[0].startswith("process 1 of 2 on ") and "process 0 writes" in lines1[0]
     assert lines1[-1] == f"process 1 of 2: done; process 0 wrote the results to {root / 'pair'}", lines1
     assert len(lines1) == 2, lines1
@@ -199,6 +227,8 @@ def test_missing_process_fails_in_bounded_time_with_one_line(runs):
 
 
 def test_kill_one_process_then_restart_both(runs, tmp_path):
+    """Process 0 (the writer, and the coordination service) is killed after checkpoint 1; process 1
+    stops on its own; both restarted with the same command finish the study: the same files."""
     root, _ = runs
     out = tmp_path / "killed"
     port = _free_port()
@@ -207,31 +237,31 @@ def test_kill_one_process_then_restart_both(runs, tmp_path):
         deadline = time.monotonic() + RUN_TIMEOUT_S
         while not (out / "checkpoints" / "step_1").is_dir():
             for r in job:
-                assert r.proc.poll() is None, str(r.wait(1))
+                assert r.proc.poll() is None, str(r.wait(time.monotonic() - r.t0 + 30))
             assert time.monotonic() < deadline, "no checkpoint in time"
             time.sleep(0.2)
-        job[1].proc.send_signal(signal.SIGKILL)
-        t_kill = time.monotonic()
-        job[1].wait(60)
-        # JAX stops the survivor once the heartbeats stop (its own message, not ours: see distributed.py).
-        job[0].wait(time.monotonic() - job[0].t0 + HEARTBEAT_S + 60)
+        job[0].proc.send_signal(signal.SIGKILL)
+        t_kill = time.monotonic() - job[1].t0
+        job[0].wait(t_kill + 60)
+        # JAX stops the survivor itself once the coordination service is gone (distributed.py).
+        job[1].wait(t_kill + HEARTBEAT_S + 60)
     finally:
         for r in job:
             if r.proc.poll() is None:
                 r.proc.kill()
-    assert job[1].rc == -signal.SIGKILL
-    assert job[0].rc != 0 and time.monotonic() - t_kill < HEARTBEAT_S + 60, str(job[0])
-    assert "unhealthy" in job[0].err, str(job[0])
+    assert job[0].rc == -signal.SIGKILL
+    assert job[1].rc != 0 and job[1].seconds - t_kill < HEARTBEAT_S + 60, str(job[1])
+    assert "coordination service" in job[1].err, str(job[1])
     assert not (out / "summary.json").exists() and not (out / "checkpoints" / "step_2").exists()
 
     again = [_Run(_API, [str(p), str(port), str(out)], 2) for p in (0, 1)]
     for r in again:
         r.wait(RUN_TIMEOUT_S)
         assert r.rc == 0, str(r)
-    lines = again[0].out.splitlines()
+    lines = _lines(again[0].out)
     assert lines[0].startswith(f"resuming {out} at batch 1"), lines
     assert sum("(batch " in line for line in lines) == 1, lines  # only batch 2 ran again
-    assert again[1].out.strip() == "process 1 of 2: finished", str(again[1])
+    assert _lines(again[1].out) == ["process 1 of 2: finished"], str(again[1])
     _assert_same_outputs(out, root / "pair")
 
 

@@ -462,6 +462,22 @@ def test_synthetic_map_doorway_found_and_shortfall_warned(tmp_path):
 # ---------------------------------------------------------------------------------------------- batching
 
 
+def test_stack_sizes_merge_like_one_stack(office_world, tmp_path):
+    """A multi-process study pads each process's worlds to the element-wise maximum of the processes'
+    ``stack_sizes``: each world then equals its row of the stack of all worlds."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        small = W.from_ros_map(_two_room_map(tmp_path), jax.random.key(0), num_extinguishers=2)
+    a, b = W.stack_sizes([small]), W.stack_sizes([office_world])
+    assert a != b
+    merged = {k: max(a[k], b[k]) for k in a}
+    assert merged == W.stack_sizes([small, office_world])
+    whole = W.stack_worlds([small, office_world])
+    for i, part in enumerate((W.stack_worlds([small], sizes=merged), W.stack_worlds([office_world], sizes=merged))):
+        for x, y in zip(jax.tree.leaves(part), jax.tree.leaves(whole)):
+            np.testing.assert_array_equal(np.asarray(x)[0], np.asarray(y)[i])
+
+
 def test_pad_stack_and_vmap(office_world, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
