@@ -423,7 +423,7 @@ def main(argv=None) -> int:
         return 2
     except _JobError as err:
         print(f"sb2g {args.command}: error: {err}", file=sys.stderr)
-        return 3
+        return 3  # = distributed.EXIT_STATUS (not imported here: --help stays free of JAX)
 
 
 if __name__ == "__main__":

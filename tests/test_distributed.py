@@ -10,8 +10,9 @@ batch size is no part of the results (study.py), and batches of 2 on one device 
 that test_cli, test_plots and test_study compile in this pytest process.
 
 Cost (2-core CPU): the job's programs compile once, in process 0 of the first job (module fixture
-``runs``), while the cheap failure cases (a different spec, a missing process) and the reference
-run; the later launches load them from the session's persistent compilation cache. Two test-only
+``runs``; the reference's program is the one test_study compiles in this process anyway, and the
+cheap failure cases, a different spec and a missing process, run meanwhile); the later launches
+load them from the session's persistent compilation cache. Two test-only
 measures make that possible, applied by ``_PRELUDE`` in the launched processes (sb2g_jax is not
 involved): on CPU, jax 0.10 gives the processes different cache keys for one program (its topology
 fingerprint is per process) and only process 0 writes the cache, so process 1 would compile afresh
@@ -139,11 +140,12 @@ SINGLE = st.StudySpec(methods=("coverage",), worlds=("office",), episodes=16, du
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """The runs, launched at once: the 2-process job, a pair whose process 1 has another spec, and a
-    process whose partner never starts; meanwhile the single-process reference, in this process."""
+    """The runs: a pair whose process 1 has another spec and a process whose partner never starts
+    (both light: they stop before compiling), the single-process reference in this process, then the
+    2-process job. The job starts after the reference so that two compiles never hold memory at once
+    (a compile takes GBs; this machine has 23 GB for 4 engineers' tests)."""
     root = tmp_path_factory.mktemp("distributed")
     launched = {
-        "pair": _cli_pair(root / "pair"),
         "mismatch": _cli_pair(root / "mismatch", extra=["--sync-timeout", "60"], extra1=["--duration", "3"]),
         "alone": [_Run(_CLI, ["study", *STUDY, "--out", str(root / "alone"), "--coordinator",
                               f"127.0.0.1:{_free_port()}", "--num-processes", "2", "--process-id", "1",
@@ -151,6 +153,7 @@ def runs(tmp_path_factory):
     }
     try:
         st.run_study(SINGLE, root / "single", progress=None)
+        launched["pair"] = _cli_pair(root / "pair")
         for name in ("mismatch", "alone", "pair"):
             for r in launched[name]:
                 r.wait(FAIL_WITHIN_S if name != "pair" else COMPILE_TIMEOUT_S)
