@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import NamedTuple
 
 import chex
@@ -109,6 +110,10 @@ class EpisodeConfig:
     behavior: beh.BehaviorParams = beh.BehaviorParams()
     clearance: float = 0.3  # m: planned paths keep cell centres this far from mapped walls (see decide)
     clearance_cells: int = 1  # static dilation half-width (cells); exact for clearance <= 1.5 cells
+    # m: the finest world resolution this config serves; sets the sampling density of the LIDAR and
+    # camera-coverage rays (every cell a ray crosses is sampled). config_for sets it (and
+    # clearance_cells) from a world.
+    cell_size: float = 0.25
     escape_cells: int = 2  # free cells this close to the robot stay passable (it may stand in a margin)
     frontier_min_cells: int = 4  # frontier cells a 5x5 window needs to count (mapping.informative_frontier)
     uncovered_window: int = 2  # camera-uncovered free cells count as coverage targets where a
@@ -172,6 +177,8 @@ class EpisodeConfig:
         """Raises ``ValueError`` naming the field when a setting is inconsistent."""
         self.sim.validate()
         self.planner.validate()
+        if not (self.cell_size > 0 and math.isfinite(self.cell_size)):
+            raise ValueError(f"EpisodeConfig.cell_size must be > 0 m, got {self.cell_size}")
         if not self.duration > 0:
             raise ValueError(f"EpisodeConfig.duration must be > 0 seconds, got {self.duration}")
         ratio = self.planner.dt / self.sim.control_dt
@@ -206,6 +213,24 @@ class EpisodeConfig:
         if self.association not in bel.ASSOCIATIONS:
             raise ValueError(f"EpisodeConfig.association must be one of {bel.ASSOCIATIONS}")
         return self
+
+
+def config_for(config: EpisodeConfig, world) -> EpisodeConfig:
+    """``config`` with its resolution-dependent static sizes made exact for ``world`` (a concrete
+    ``World`` or a stacked batch: its finest resolution): ``clearance_cells`` at least
+    ``navigation.clearance_cells(clearance, resolution)`` (else planned paths keep less than
+    ``clearance`` from walls: at 0.1 m cells one cell of dilation kept 0.15 m) and ``cell_size`` the
+    resolution (ray sampling). A config already fine enough is returned unchanged, so the default
+    office (0.25 m) keeps its compiled program."""
+    res = float(np.min(np.asarray(world.resolution)))
+    if not (math.isfinite(res) and res > 0):
+        raise ValueError(f"config_for: the world's resolution must be > 0 m, got {res}")
+    cells = max(config.clearance_cells, nav.clearance_cells(config.clearance, res))
+    cell_size = min(config.cell_size, res)
+    if cells == config.clearance_cells and cell_size == config.cell_size:
+        return config
+    return dataclasses.replace(config, clearance_cells=cells, cell_size=cell_size,
+                               frontier_reach_cells=max(config.frontier_reach_cells, cells + 1))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -739,8 +764,8 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
     fh = world.floor_height
     interest = interest_mask(world)
     cams = belief_params
-    lidar_samples = int(np.ceil(cfg.sim.lidar_range / (0.25 / 2))) + 1  # fine enough for >= 0.25 m cells
-    cov_samples = int(np.ceil(cfg.coverage_range / (0.25 / 2))) + 1
+    lidar_samples = int(np.ceil(cfg.sim.lidar_range / (cfg.cell_size / 2))) + 1  # every cell a ray crosses
+    cov_samples = int(np.ceil(cfg.coverage_range / (cfg.cell_size / 2))) + 1
     idx = {name: i for i, name in enumerate(NODES)}
     semantic_label = jnp.array([-1, -1, -1, -1, FIRE_EXTINGUISHER, DOOR, -1])
 
@@ -991,7 +1016,7 @@ class _Extra(NamedTuple):
         return getattr(self.data, name)
 
 
-__all__ = ["METHODS", "MethodFlags", "method_flags", "EpisodeConfig", "NODES", "build_graph", "Metrics",
+__all__ = ["METHODS", "MethodFlags", "method_flags", "EpisodeConfig", "config_for", "NODES", "build_graph", "Metrics",
            "EpisodeState", "Trace", "interest_mask", "init_episode", "run_episode", "decide", "mark_arrival",
            "drift_growth", "reopen_rejected", "coverage_exclusion", "drop_blocked_goal", "no_motion", "goal_progress",
            "CLOSEST_CAP"]

@@ -84,6 +84,7 @@ OFFICE_MAX_WALL_BOXES = 96
 ROS_MIN_RESOLUTION = 0.1
 ROS_CROP_MARGIN = 0.5
 ROS_DOOR_WIDTH_RANGE = (0.8, 1.6)
+ROS_FALLBACK_DOOR_WIDTH = (0.8, 2.5)  # m: fallback door sites (room entrances, corridors)
 ROS_STAIR_LENGTH = 3.0
 ROS_STAIR_WIDTH = 1.2
 
@@ -934,7 +935,10 @@ def _classify(pix: np.ndarray, negate: bool, occ_th: float, free_th: float, mode
 
 def load_ros_map(yaml_path):
     """Reads a ROS map_server map: returns ``(tri [H, W] int8 -1/0/1 with row 0 at the smallest y, resolution,
-    origin (x, y), meta)``. No cropping or resampling. Errors name the file and the problem."""
+    origin (x, y), meta)`` in the world frame. A nonzero origin yaw is rotated into the world frame
+    (:func:`rotate_to_world`: exact for multiples of pi/2, else resampled at half the resolution,
+    which is the ``resolution`` returned; ``meta["resolution"]`` keeps the file's). No cropping.
+    Errors name the file and the problem."""
     yaml_path = pathlib.Path(yaml_path)
     meta = parse_map_yaml(yaml_path)
     for k in ("image", "resolution", "origin"):
@@ -950,8 +954,6 @@ def load_ros_map(yaml_path):
     if not isinstance(origin, list) or len(origin) not in (2, 3) or \
             not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in origin):
         raise ValueError(f"{yaml_path}: 'origin' must be a list [x, y, yaw] of numbers, got {origin!r}")
-    if len(origin) == 3 and abs(origin[2]) > 1e-9:
-        raise ValueError(f"{yaml_path}: origin yaw {origin[2]} is not supported (only axis-aligned maps, yaw 0)")
     negate = meta.get("negate", 0)
     if negate not in (0, 1, True, False):
         raise ValueError(f"{yaml_path}: 'negate' must be 0 or 1, got {negate!r}")
@@ -972,7 +974,55 @@ def load_ros_map(yaml_path):
         img_path = yaml_path.parent / img_path
     pix = _read_image(img_path)
     tri = _classify(pix, bool(negate), float(occ_th), float(free_th), mode.lower())
-    return np.flipud(tri).copy(), float(res), np.array(origin[:2], dtype=np.float64), meta
+    yaw = float(origin[2]) if len(origin) == 3 else 0.0
+    tri, res_out, xy = rotate_to_world(np.flipud(tri), float(res), np.array(origin[:2], dtype=np.float64), yaw)
+    return tri, res_out, xy, meta
+
+
+def rotate_to_world(tri: np.ndarray, res: float, origin_xy, yaw: float):
+    """A map whose lower-left pixel has the pose ``(origin_xy, yaw)`` (ROS map_server's ``origin``)
+    as an axis-aligned grid of the world frame: ``(tri' [H', W'], resolution', origin')``.
+
+    ``tri [H, W]`` has row 0 at the smallest map-frame y. Pixel ``(r, c)`` covers the map-frame square
+    ``[c, c + 1) x [r, r + 1)`` times ``res``, placed in the world by ``origin + R(yaw) p``. The output
+    covers the rotated image's bounding box; each of its cells takes the pixel under its centre
+    (nearest neighbour), outside the image unknown. For yaws within 1e-6 rad of a multiple of pi/2
+    the resolution is kept and every output cell is exactly one pixel (a lossless rotation). Other
+    yaws are resampled at half the resolution, so that a wall one pixel thick stays connected
+    (every point of a rotated pixel lies within half a pixel of an output centre it covers); the
+    world's coarser cells then take any occupied pixel, as for any map.
+    """
+    origin_xy = np.asarray(origin_xy, np.float64)
+    if not math.isfinite(yaw):
+        raise ValueError(f"origin yaw must be finite, got {yaw}")
+    quarter = yaw / (math.pi / 2)
+    k = int(round(quarter))
+    if abs(quarter - k) * (math.pi / 2) <= 1e-6:
+        k %= 4
+        if k == 0:
+            return tri.copy(), res, origin_xy
+        # Counter-clockwise quarter turns of the (y, x)-indexed array: np.rot90 on the flipped
+        # (row 0 at the top) image is counter-clockwise in the plane.
+        out = np.flipud(np.rot90(np.flipud(tri), k)).copy()
+        h, w = tri.shape
+        corner = {1: (-h, 0), 2: (-w, -h), 3: (0, -w)}[k]  # the rotated image's lower-left corner, in pixels
+        return out, res, origin_xy + res * np.array(corner, np.float64)
+    out_res = res / 2.0
+    h, w = tri.shape
+    c, s = math.cos(yaw), math.sin(yaw)
+    corners = np.array([[0, 0], [w, 0], [0, h], [w, h]], np.float64) * res
+    world = corners @ np.array([[c, s], [-s, c]])  # rows: R(yaw) p
+    lo, hi = world.min(0), world.max(0)
+    n_c, n_r = (int(math.ceil((hi[i] - lo[i]) / out_res - 1e-9)) for i in (0, 1))
+    xs = lo[0] + (np.arange(n_c) + 0.5) * out_res
+    ys = lo[1] + (np.arange(n_r) + 0.5) * out_res
+    gx, gy = np.meshgrid(xs, ys)  # [n_r, n_c], offsets from the origin
+    lx, ly = c * gx + s * gy, -s * gx + c * gy  # R(yaw)^T (X - origin)
+    col, row = np.floor(lx / res).astype(np.int64), np.floor(ly / res).astype(np.int64)
+    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    out = np.full((n_r, n_c), _UNKNOWN, np.int8)
+    out[inside] = tri[row[inside], col[inside]]
+    return out, out_res, origin_xy + lo
 
 
 def _crop_resample(tri, map_res, origin, res, margin_m):
@@ -1029,43 +1079,65 @@ def _run_extent(mask: np.ndarray):
     return start, end
 
 
-def _find_doorways(free: np.ndarray, near: np.ndarray, wall: np.ndarray, res: float, width_range):
-    """Doorway centres on one floor.
+def _load_plans(paths, resolution, crop_margin):
+    """The floor plans of ``paths`` (one per floor) on one common grid: ``(plans [F, H, W] int8 -1/0/1,
+    res, origin)``. Each map is cropped to its known cells plus ``crop_margin`` and resampled
+    (``_crop_resample``), then pasted at its own origin, rounded to the common grid's nearest cell
+    (maps of one building share their frame; a shift of under half a cell is the price of one grid);
+    the rest of the grid is unknown."""
+    loaded = [load_ros_map(p) for p in paths]
+    file_res = [float(meta["resolution"]) for _, _, _, meta in loaded]
+    res = max(max(file_res), ROS_MIN_RESOLUTION) if resolution is None else float(resolution)
+    for p, (_, map_res, _, _), fr in zip(paths, loaded, file_res):
+        if not (math.isfinite(res) and res >= min(map_res, fr) * (1 - 1e-9)):
+            raise ValueError(f"{p}: resolution {resolution} must be >= the map's {fr} m")
+    crops = []
+    for p, (tri, map_res, origin, _) in zip(paths, loaded):
+        try:
+            crops.append(_crop_resample(tri, map_res, origin, res, crop_margin))
+        except ValueError as e:
+            raise ValueError(f"{p}: {e}") from None
+    origin = np.min([o for _, o in crops], axis=0)
+    offsets = [np.round((o - origin) / res).astype(int) for _, o in crops]
+    h = max(int(off[1]) + c.shape[0] for (c, _), off in zip(crops, offsets))
+    w = max(int(off[0]) + c.shape[1] for (c, _), off in zip(crops, offsets))
+    plans = np.full((len(crops), h, w), _UNKNOWN, np.int8)
+    for f, ((c, _), off) in enumerate(zip(crops, offsets)):
+        plans[f, off[1]:off[1] + c.shape[0], off[0]:off[0] + c.shape[1]] = c
+    return plans, res, origin
 
-    A doorway is a free gap of ``width_range`` (m) along a row (or column) whose two ends are wall cells
-    (``wall``, e.g. a map's occupied pixels) from which non-free cells continue at least 0.3 m along the
-    gap's line on each side (two wall segments, not a post), and which opens, within a
-    wall thickness of 0.6 m, into free space at least 0.8 m wider on both sides. Candidates are the gap's
-    centre cells in ``near``; one doorway is kept per cluster of candidates. Returns a list of
-    (x, y in continuous cell units, yaw of one normal, width m).
-    """
+
+def _gap_candidates(free, near, wall, res, width_range, *, jamb_m, depth_m, wider_m):
+    """Doorway-like gaps on one floor (see ``_find_doorways``); ``wider_m = None`` drops the "opens into
+    wider space" test."""
     out = []
     w_lo, w_hi = int(math.ceil(width_range[0] / res - 1e-9)), int(math.floor(width_range[1] / res + 1e-9))
-    depth = max(1, int(math.ceil(0.6 / res)))
-    wider = max(2, int(math.ceil(0.8 / res)))
-    jamb = max(1, int(math.ceil(0.3 / res)))
+    depth = max(1, int(math.ceil(depth_m / res)))
+    jamb = max(1, int(math.ceil(jamb_m / res)))
     for transpose in (False, True):
         fr, nr, wl = (free.T, near.T, wall.T) if transpose else (free, near, wall)
         h, w = fr.shape
         start, end = _run_extent(fr)
         length = np.where(start >= 0, end - start, 0)
         wstart, wend = _run_extent(~fr)  # jambs continue through non-free cells ...
-        wl_ok = wl  # ... but the jamb cells next to the gap must be real walls
         center = (start >= 0) & (np.arange(w)[None, :] == start + (length - 1) // 2)
         cand = center & (length >= w_lo) & (length <= w_hi) & nr
         rs, cs = np.nonzero(cand)
         a, b = start[rs, cs], end[rs, cs]
         al, br = np.maximum(a - 1, 0), np.minimum(b, w - 1)
-        left_ok = (a - 1 >= 0) & wl_ok[rs, al] & (a - wstart[rs, al] >= jamb)
-        right_ok = (b < w) & wl_ok[rs, br] & (wend[rs, br] - b >= jamb)
+        # ... but the jamb cells next to the gap must be real walls
+        left_ok = (a - 1 >= 0) & wl[rs, al] & (a - wstart[rs, al] >= jamb)
+        right_ok = (b < w) & wl[rs, br] & (wend[rs, br] - b >= jamb)
         cand[rs, cs] = left_ok & right_ok
-        for sgn in (1, -1):
-            ok_any = np.zeros_like(cand)
-            path = np.ones_like(cand)
-            for d in range(1, depth + 1):
-                path &= _shift(fr, sgn * d, 0, False)
-                ok_any |= path & (_shift(length, sgn * d, 0, 0) >= length + wider)
-            cand &= ok_any
+        if wider_m is not None:
+            wider = max(2, int(math.ceil(wider_m / res)))
+            for sgn in (1, -1):
+                ok_any = np.zeros_like(cand)
+                path = np.ones_like(cand)
+                for d in range(1, depth + 1):
+                    path &= _shift(fr, sgn * d, 0, False)
+                    ok_any |= path & (_shift(length, sgn * d, 0, 0) >= length + wider)
+                cand &= ok_any
         if not cand.any():
             continue
         # Cluster candidates of one gap (consecutive rows, possibly off by a cell) and keep the middle one.
@@ -1085,154 +1157,223 @@ def _find_doorways(free: np.ndarray, near: np.ndarray, wall: np.ndarray, res: fl
     return out
 
 
-def from_ros_map(yaml_path, key, *, resolution: float | None = None, num_floors: int = 1,
+def _find_doorways(free: np.ndarray, near: np.ndarray, wall: np.ndarray, res: float, width_range):
+    """Doorway centres on one floor.
+
+    A doorway is a free gap of ``width_range`` (m) along a row (or column) whose two ends are wall cells
+    (``wall``, e.g. a map's occupied pixels) from which non-free cells continue at least 0.3 m along the
+    gap's line on each side (two wall segments, not a post), and which opens, within a
+    wall thickness of 0.6 m, into free space at least 0.8 m wider on both sides. Candidates are the gap's
+    centre cells in ``near``; one doorway is kept per cluster of candidates. Returns a list of
+    (x, y in continuous cell units, yaw of one normal, width m).
+    """
+    return _gap_candidates(free, near, wall, res, width_range, jamb_m=0.3, depth_m=0.6, wider_m=0.8)
+
+
+def _fallback_doorways(free: np.ndarray, near: np.ndarray, res: float, width_range, found, spacing: float):
+    """Where a SLAM map shows too few clean doorways: narrow places a door plausibly spans.
+
+    A free gap of ``width_range`` (m) between non-free cells (any: laser streaks and unknown specks
+    count as wall) that continue at least one cell along the gap's line: a room entrance whose jambs
+    are ragged, or a door across a corridor (fire doors). Gaps within ``spacing`` m of a doorway in
+    ``found`` (cell units) or of one another are dropped, so fallbacks spread over the floor.
+    """
+    cands = _gap_candidates(free, near, ~free, res, width_range, jamb_m=res, depth_m=res, wider_m=None)
+    keep = []
+    for c in sorted(cands, key=lambda d: d[3]):  # narrowest first: most door-like
+        if all(math.hypot(c[0] - d[0], c[1] - d[1]) * res >= spacing for d in list(found) + keep):
+            keep.append(c)
+    return keep
+
+
+def from_ros_map(yaml_path, key, *, resolution: float | None = None, num_floors: int | None = None,
                  num_extinguishers: int = 5, num_doors: int = 3, num_distractors: int = 4,
                  num_stairs: int | None = None, max_objects: int = MAX_OBJECTS, max_wall_boxes: int | None = None,
                  floor_height: float = 5.0, door_open_prob: float = 0.0, clearance: float = ROBOT_CLEARANCE,
                  crop_margin: float = ROS_CROP_MARGIN) -> World:
-    """A ``World`` from a ROS map_server map (YAML + PGM/PNG), objects placed by key; the key is consumed.
+    """A ``World`` from ROS map_server maps (YAML + PGM/PNG), objects placed by key; the key is consumed.
+
+    ``yaml_path`` is one map (its floors are ``num_floors`` copies of the plan, default 1) or a sequence
+    of maps, one plan per floor from the ground up (``num_floors`` defaults to their number and must
+    equal it). Maps of one building share their frame: each is placed at its own origin on a common
+    grid (the first map's resolution rule; the union of their crops).
 
     Reading follows map_server: pixel ``p`` has occupancy probability ``(255 - p) / 255`` (``p / 255`` with
     ``negate``), occupied if above ``occupied_thresh``, free if below ``free_thresh``, else unknown
     (``mode: trinary``, the default; ``scale`` reads the same, its intermediate greys are unknown here;
     ``raw`` reads the pixel as percent occupancy, above 100 unknown). Image row 0 is the largest y. A
-    nonzero origin yaw is an error (only axis-aligned maps). Then the map is cropped to its known cells
-    plus ``crop_margin`` m (outside the image counts as unknown, so the world is closed even when a map's
-    free space reaches the image edge) and resampled to ``resolution`` (default ``max(map resolution,
-    0.1 m)``: coarse cells keep sizes and wall-box counts sane); unknown becomes occupied in the truth.
+    nonzero origin yaw rotates the map into the world frame (:func:`rotate_to_world`). Then each map is
+    cropped to its known cells plus ``crop_margin`` m (outside the image counts as unknown, so the world is
+    closed even when a map's free space reaches the image edge) and resampled to ``resolution`` (default
+    ``max(map resolution, 0.1 m)``: coarse cells keep sizes and wall-box counts sane); unknown becomes
+    occupied in the truth.
 
     The start pose is drawn among the roomiest traversable cells (clearance >= 0.5 m where possible) of the
-    largest traversable component; objects are placed only where they are reachable from it. Free islands
-    not connected to the start through free cells are filled (they are enclosed by occupied cells, so no
-    sight line or motion from the start enters them; filling them only saves wall boxes). Extinguishers and
-    distractors hang only on cells occupied in the source map (a wall), never on unknown space. Doors go in
-    detected doorways (free gaps of 0.8 to 1.6 m between walls that open into wider space on both sides);
-    a map with fewer doorways (or wall spots) than requested gets as many as found and a ``UserWarning``
-    (the placed objects are in ``obj_mask``). With ``num_floors > 1`` the floors are copies of the plan and
-    ``num_stairs`` (default 0 for one floor, else ``max(2, num_floors - 1)``) straight staircases of 3 m
-    go in free space, their rectangles free on both floors.
+    largest traversable component of floor 0. ``num_stairs`` (default 0 for one floor, else
+    ``max(2, num_floors - 1)``) straight staircases of 3 m join floor ``f`` to ``f + 1``, each where its
+    rectangle is free with room on both floors, in the part of floor ``f`` reachable from the start; the
+    first one onto a floor lands in that floor's largest traversable component where it can. Objects are
+    placed only where they are reachable from the start (through staircases). Free islands not connected
+    to a floor's reachable part through free cells are filled (they are enclosed by occupied cells, so no
+    sight line or motion enters them; filling them only saves wall boxes). Extinguishers and distractors
+    hang only on cells occupied in the source map (a wall), never on unknown space. Doors go in detected
+    doorways (free gaps of 0.8 to 1.6 m between walls that open into wider space on both sides), and where
+    a floor has too few, in fallback gaps (``_fallback_doorways``: ragged room entrances, doors across
+    corridors up to 2.5 m wide). A map with too little room for what is asked gets as many objects as fit
+    and one ``UserWarning`` listing what was placed (the placed objects are in ``obj_mask``).
 
     Args:
-      yaml_path: the map's YAML file (its ``image`` is relative to it).
+      yaml_path: the map's YAML file (its ``image`` is relative to it), or a sequence of them (one per floor).
       key: JAX PRNG key (or int seed).
-      resolution: cell size of the world (m), >= the map's.
+      resolution: cell size of the world (m), >= the maps'.
       max_wall_boxes: boxes per floor; ``None`` rounds the need up to a multiple of 64.
       clearance: robot radius for connectivity (m).
 
     Raises:
-      FileNotFoundError / ValueError naming the file: missing or malformed YAML or image.
+      FileNotFoundError / ValueError naming the file: missing or malformed YAML or image; a plan count that
+      disagrees with ``num_floors``; no room for the staircases that connect the floors.
     """
-    yaml_path = pathlib.Path(yaml_path)
+    paths = [pathlib.Path(yaml_path)] if isinstance(yaml_path, (str, pathlib.Path)) else \
+        [pathlib.Path(p) for p in yaml_path]
+    if not paths:
+        raise ValueError("from_ros_map: no map given")
+    if num_floors is None:
+        num_floors = len(paths)
+    if len(paths) > 1 and num_floors != len(paths):
+        raise ValueError(f"from_ros_map: {len(paths)} floor plans given but num_floors={num_floors}")
     if num_stairs is None:
         num_stairs = 0 if num_floors == 1 else max(2, num_floors - 1)
     _check_counts(num_floors, num_extinguishers, num_doors, num_stairs, num_distractors, max_objects, floor_height)
-    tri, map_res, origin, _ = load_ros_map(yaml_path)
-    res = max(map_res, ROS_MIN_RESOLUTION) if resolution is None else float(resolution)
-    if not (math.isfinite(res) and res >= map_res * (1 - 1e-9)):
-        raise ValueError(f"{yaml_path}: resolution {resolution} must be >= the map's {map_res} m")
-    try:
-        plan, origin = _crop_resample(tri, map_res, origin, res, crop_margin)
-    except ValueError as e:
-        raise ValueError(f"{yaml_path}: {e}") from None
-    truth = (plan != _FREE).astype(np.int8)
+    plans, res, origin = _load_plans(paths, resolution, crop_margin)
+    if len(paths) == 1:
+        plans = np.repeat(plans, num_floors, axis=0)
+    name = "+".join(str(p) for p in paths)
     rng = _rng(key)
     fh = float(floor_height)
-    free = truth == _FREE
-    trav = _erode(free, clearance, res)
-    labels = _components(trav)
-    if not trav.any():
-        raise ValueError(f"{yaml_path}: no free space with {clearance} m clearance at resolution {res}")
-    lab_vals, counts = np.unique(labels[trav], return_counts=True)
-    biggest = labels == lab_vals[np.argmax(counts)]
-    roomy = biggest & _erode(free, max(0.5, clearance), res)
-    pool = roomy if roomy.any() else biggest
+    free = plans == _FREE
+    trav = np.stack([_erode(free[f], clearance, res) for f in range(num_floors)])
+    labels = np.stack([_components(trav[f]) for f in range(num_floors)])
+    if not trav[0].any():
+        raise ValueError(f"{name}: no free space with {clearance} m clearance at resolution {res}")
+
+    def biggest(f):
+        vals, counts = np.unique(labels[f][trav[f]], return_counts=True)
+        return labels[f] == vals[np.argmax(counts)] if vals.size else np.zeros_like(trav[f])
+
+    reach = np.zeros_like(trav)
+    reach[0] = biggest(0)
+    roomy = reach[0] & _erode(free[0], max(0.5, clearance), res)
+    pool = roomy if roomy.any() else reach[0]
     rs, cs = np.nonzero(pool)
     k = int(rng.integers(rs.size))
     start = (origin[0] + (cs[k] + 0.5) * res, origin[1] + (rs[k] + 0.5) * res, 0.0,
              float(rng.uniform(-math.pi, math.pi)))
-    # Free islands the start cannot reach through free cells are enclosed by occupied cells (unknown counts
-    # as occupied), so neither sight nor motion from the start can enter them: filling them changes nothing
-    # observable and removes most of a SLAM map's wall boxes.
-    free_labels = _components(free)
-    free_start = free_labels[rs[k], cs[k]]
-    truth = np.where(free & (free_labels != free_start), np.int8(_OCC), truth).astype(np.int8)
-    free = truth == _FREE
-    occ = np.repeat(truth[None], num_floors, axis=0)
-    reach_plan = biggest
-    near_plan = _dilate_within(biggest, free, int(math.ceil(REACH_M / res)))
     objs = _Objects()
-    exclude = np.zeros(truth.shape, bool)
+    exclude = np.zeros(plans.shape, bool)
     keep = int(math.ceil(DOORWAY_KEEPOUT / res))
-    name = str(yaml_path)
 
-    def block(rc0, rc1, pad):
-        exclude[max(0, rc0[0] - pad):rc1[0] + pad + 1, max(0, rc0[1] - pad):rc1[1] + pad + 1] = True
+    def block(f, rc0, rc1, pad):
+        exclude[f, max(0, rc0[0] - pad):rc1[0] + pad + 1, max(0, rc0[1] - pad):rc1[1] + pad + 1] = True
 
-    # Stairs: a straight run of ROS_STAIR_LENGTH along an axis, its ROS_STAIR_WIDTH-wide rectangle free.
-    if num_stairs:
-        wide = _erode(free, ROS_STAIR_WIDTH / 2, res) & reach_plan
-        n = int(math.ceil(ROS_STAIR_LENGTH / res))
+    # Stairs: a straight run of ROS_STAIR_LENGTH along an axis, its ROS_STAIR_WIDTH-wide rectangle free on
+    # both floors; floor f + 1 becomes reachable from where the first staircase onto it lands.
+    n = int(math.ceil(ROS_STAIR_LENGTH / res))
+    wide = np.stack([_erode(free[f], ROS_STAIR_WIDTH / 2, res) for f in range(num_floors)])
+    stair_floors = _stair_floors(num_stairs, num_floors)
+    placed = 0
+    for i, f in enumerate(stair_floors):
+        both = wide[f] & wide[f + 1]
         cands = []
         for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0)):
-            ok = wide.copy()
-            for s in range(1, n + 1):
-                ok &= _shift(wide, dr * s, dc * s, False)
+            ok = both & reach[f]
+            for s_ in range(1, n + 1):
+                ok &= _shift(both, dr * s_, dc * s_, False)
             rr, cc = np.nonzero(ok)
             cands += [(r, c, dr, dc) for r, c in zip(rr, cc)]
-        order = rng.permutation(len(cands))
-        stair_floors = _stair_floors(num_stairs, num_floors)
-        placed = []
-        for i in order:
-            if len(placed) == num_stairs:
-                break
-            r, c, dr, dc = cands[i]
-            rt, ct = r + dr * n, c + dc * n
-            lo = (min(r, rt), min(c, ct))
-            hi = (max(r, rt), max(c, ct))
-            if exclude[r, c] or exclude[rt, ct] or exclude[(r + rt) // 2, (c + ct) // 2]:
+        rt_of = lambda cnd: (cnd[0] + cnd[2] * n, cnd[1] + cnd[3] * n)  # noqa: E731
+        if reach[f + 1].any():
+            cands = [cnd for cnd in cands if reach[f + 1][rt_of(cnd)]]
+        else:
+            top_big = biggest(f + 1)
+            on_big = [cnd for cnd in cands if top_big[rt_of(cnd)]]
+            cands = on_big or cands
+        done = False
+        for j in rng.permutation(len(cands)):
+            r, c, dr, dc = cands[j]
+            rt, ct = rt_of(cands[j])
+            mid = ((r + rt) // 2, (c + ct) // 2)
+            if any(exclude[g][cell] for g in (f, f + 1) for cell in ((r, c), (rt, ct), mid)):
                 continue
-            placed.append((r, c, dr, dc))
-            f = stair_floors[len(placed) - 1]
             x, y = origin[0] + (c + 0.5) * res, origin[1] + (r + 0.5) * res
             yaw = math.atan2(dr, dc)
             top = (origin[0] + (ct + 0.5) * res, origin[1] + (rt + 0.5) * res, (f + 1) * fh, yaw)
             objs.add(STAIRS, f, (x, y, f * fh), yaw, top=top, length=n * res, width=ROS_STAIR_WIDTH)
-            block(lo, hi, int(math.ceil((ROS_STAIR_WIDTH / 2 + WALL_OBJECT_SPACING) / res)))
-        if len(placed) < num_stairs:
-            raise ValueError(f"{name}: room for only {len(placed)} of {num_stairs} staircases; "
+            pad = int(math.ceil((ROS_STAIR_WIDTH / 2 + WALL_OBJECT_SPACING) / res))
+            lo, hi = (min(r, rt), min(c, ct)), (max(r, rt), max(c, ct))
+            block(f, lo, hi, pad)
+            block(f + 1, lo, hi, pad)
+            if not reach[f + 1].any():
+                reach[f + 1] = labels[f + 1] == labels[f + 1][rt, ct]
+            placed += 1
+            done = True
+            break
+        if not done:
+            raise ValueError(f"{name}: room for only {placed} of {num_stairs} staircases; "
                              "floors would not all be connected")
-    # Doors in detected doorways.
-    doorways = _find_doorways(free, near_plan & ~exclude, plan == _OCC, res, ROS_DOOR_WIDTH_RANGE)
-    for xc, yc, _, _ in doorways:
-        r, c = int(yc), int(xc)
-        block((r, c), (r, c), keep)
-    door_order = list(rng.permutation(len(doorways)))
-    door_floors = _spread(rng, num_doors, range(num_floors))
-    per_floor_used: dict[int, int] = {}
+    # Free islands the reachable part cannot reach through free cells are enclosed by occupied cells
+    # (unknown counts as occupied), so neither sight nor motion can enter them: filling them changes
+    # nothing observable and removes most of a SLAM map's wall boxes.
+    truth = (plans != _FREE).astype(np.int8)
+    for f in range(num_floors):
+        fl = _components(free[f])
+        kept = np.unique(fl[reach[f] & (fl >= 0)])
+        truth[f] = np.where(free[f] & ~np.isin(fl, kept), np.int8(_OCC), truth[f])
+    free = truth == _FREE
+    steps = int(math.ceil(REACH_M / res))
+    near = np.stack([_dilate_within(reach[f], free[f], steps) for f in range(num_floors)])
+    # Doors in detected doorways, then in fallback gaps.
+    door_sites = []
+    for f in range(num_floors):
+        sites = _find_doorways(free[f], near[f] & ~exclude[f], plans[f] == _OCC, res, ROS_DOOR_WIDTH_RANGE)
+        sites = [sites[j] for j in rng.permutation(len(sites))]
+        for xc, yc, _, _ in sites:  # wall objects keep out of every doorway, not only the doors'
+            block(f, (int(yc), int(xc)), (int(yc), int(xc)), keep)
+        fallback = _fallback_doorways(free[f], near[f] & ~exclude[f], res, ROS_FALLBACK_DOOR_WIDTH, sites,
+                                      WALL_OBJECT_SPACING)
+        door_sites.append(sites + [fallback[j] for j in rng.permutation(len(fallback))])
     placed_doors = 0
-    for f in door_floors:
-        j = per_floor_used.get(f, 0)
-        if j >= len(door_order):
-            continue
-        per_floor_used[f] = j + 1
-        xc, yc, yaw, width = doorways[door_order[j]]
-        if rng.random() < 0.5:
-            yaw = yaw - math.pi if yaw > 0 else yaw + math.pi
-        objs.add(DOOR, f, (origin[0] + xc * res, origin[1] + yc * res, f * fh + DOOR_HEIGHT), yaw,
-                 width=width, open=bool(rng.random() < door_open_prob))
-        placed_doors += 1
+    used = [0] * num_floors
+    door_keepout = np.zeros(plans.shape, bool)
+    for f in _spread(rng, num_doors, range(num_floors)):
+        while used[f] < len(door_sites[f]):
+            xc, yc, yaw, width = door_sites[f][used[f]]
+            used[f] += 1
+            r, c = int(yc), int(xc)
+            if door_keepout[f, r, c]:  # within the keep-out of a door placed before
+                continue
+            if rng.random() < 0.5:
+                yaw = yaw - math.pi if yaw > 0 else yaw + math.pi
+            objs.add(DOOR, f, (origin[0] + xc * res, origin[1] + yc * res, f * fh + DOOR_HEIGHT), yaw,
+                     width=width, open=bool(rng.random() < door_open_prob))
+            block(f, (r, c), (r, c), keep)
+            door_keepout[f, max(0, r - keep):r + keep + 1, max(0, c - keep):c + keep + 1] = True
+            placed_doors += 1
+            break
+    short = []
     if placed_doors < num_doors:
-        warnings.warn(f"{name}: found {len(doorways)} doorways, placed {placed_doors} of {num_doors} doors",
-                      UserWarning, stacklevel=2)
+        short.append(f"{placed_doors} of {num_doors} doors")
     for cls, count in ((FIRE_EXTINGUISHER, num_extinguishers), (OTHER, num_distractors)):
         got = 0
         for f in _spread(rng, count, range(num_floors)):
-            got += _place_on_walls(rng, objs, cls, f, 1, truth, near_plan, exclude, res, origin, fh,
-                                   wall_f=plan == _OCC)
+            got += _place_on_walls(rng, objs, cls, f, 1, truth[f], near[f], exclude[f], res, origin, fh,
+                                   wall_f=plans[f] == _OCC)
         if got < count:
-            warnings.warn(f"{name}: room on walls for only {got} of {count} {CLASS_NAMES[cls]} objects",
-                          UserWarning, stacklevel=2)
-    world = _pack(objs, occ, res, origin, fh, start, max_objects, max_wall_boxes, name)
+            short.append(f"{got} of {count} {CLASS_NAMES[cls]} objects")
+    if short:
+        warnings.warn(f"{name}: room for only " + ", ".join(short) + f" (placed {len(objs.items)} objects: "
+                      + ", ".join(f"{sum(it['cls'] == c for it in objs.items)} {CLASS_NAMES[c]}"
+                                  for c in range(len(CLASS_NAMES))) + ")", UserWarning, stacklevel=2)
+    world = _pack(objs, truth, res, origin, fh, start, max_objects, max_wall_boxes, name)
     if not _verify(world):
         raise RuntimeError(f"{name}: placed an unreachable object (bug; please report)")
     return world
@@ -1364,6 +1505,26 @@ def builtin_world(name: str, key, *, directory=None, **kwargs) -> World:
     return from_ros_map(yaml, key, **kwargs)
 
 
+# Reachable floor area of the default office, m^2 per floor (mean of office keys 0..19: 562 and 560
+# on its two floors), in which the paper's 700 s episode is set.
+OFFICE_REACHABLE_M2 = 561.0
+
+
+def study_duration(world: World, *, base: float = 700.0, clearance: float = ROBOT_CLEARANCE) -> float:
+    """The episode length for a building of this size: ``base`` seconds (the paper's 700 s for its
+    38 m x 20 m office) times the world's reachable floor area per real floor over the default
+    office's (``OFFICE_REACHABLE_M2``), never less than ``base``, rounded up to whole seconds.
+
+    So that "inspected at the end" means the same on every map: the paper's episode buys a robot
+    about 0.8 m^2 of reachable floor per second; a warehouse twice the office's size gets twice the
+    time, a small house the paper's 700 s. (Reachable: ``reachability`` with ``clearance``.)
+    """
+    reach, _ = reachability(world, clearance=clearance)
+    real = np.asarray(world.floor_mask, bool)
+    area = float(np.asarray(reach)[real].sum(axis=(-2, -1)).mean()) * float(world.resolution) ** 2
+    return float(math.ceil(base * max(1.0, area / OFFICE_REACHABLE_M2)))
+
+
 def world_summary(world: World) -> str:
     """A human-readable description: size, floors, wall boxes, start, and every object with its hidden attributes."""
     occ = np.asarray(world.occupancy)
@@ -1401,7 +1562,8 @@ def world_summary(world: World) -> str:
 
 
 __all__ = [
-    "World", "office", "from_ros_map", "load_ros_map", "parse_map_yaml", "pad_world", "stack_worlds",
+    "World", "office", "from_ros_map", "load_ros_map", "rotate_to_world", "study_duration", "OFFICE_REACHABLE_M2",
+    "parse_map_yaml", "pad_world", "stack_worlds",
     "reachability", "wall_boxes_cells", "rasterize_boxes", "world_summary", "builtin_worlds", "builtin_world",
     "maps_dir", "ROBOT_CLEARANCE", "REACH_M", "MAX_OBJECTS", "OFFICE_MAX_WALL_BOXES",
 ]

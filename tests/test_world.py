@@ -380,6 +380,60 @@ def test_raw_mode(tmp_path):
     np.testing.assert_array_equal(tri, [[0, 1, -1, -1]])
 
 
+def _rotation_reference(tri, res, origin, yaw, out, out_res, out_origin):
+    """Every output cell centre mapped back into the map frame reads the pixel under it (float64 loops)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    h, w = tri.shape
+    for r in range(out.shape[0]):
+        for q in range(out.shape[1]):
+            x = out_origin[0] + (q + 0.5) * out_res - origin[0]
+            y = out_origin[1] + (r + 0.5) * out_res - origin[1]
+            lx, ly = c * x + s * y, -s * x + c * y
+            col, row = math.floor(lx / res), math.floor(ly / res)
+            want = tri[row, col] if 0 <= row < h and 0 <= col < w else -1
+            assert out[r, q] == want, (r, q)
+
+
+@pytest.mark.parametrize("yaw", [math.pi / 2, math.pi, 3.14, -math.pi / 2, 3 * math.pi / 2, 0.4, -2.0])
+def test_origin_yaw_rotates_the_map_into_the_world_frame(yaw):
+    rng = np.random.default_rng(3)
+    tri = rng.choice(np.array([-1, 0, 1], np.int8), size=(5, 7))
+    res, origin = 0.5, np.array([1.25, -2.0])
+    out, out_res, out_origin = W.rotate_to_world(tri, res, origin, yaw)
+    quarter = abs(yaw / (math.pi / 2) - round(yaw / (math.pi / 2))) < 1e-6  # 3.14 is not: resampled
+    if quarter:
+        # A lossless quarter turn: same resolution, each pixel once, shape transposed on odd turns.
+        assert out_res == res and sorted(out.ravel().tolist()) == sorted(tri.ravel().tolist())
+        assert out.shape == (tri.shape if round(yaw / (math.pi / 2)) % 2 == 0 else tri.shape[::-1])
+        # The world position of pixel (r, c)'s centre lands in the output cell holding its value.
+        for r in range(tri.shape[0]):
+            for col in range(tri.shape[1]):
+                p = origin + np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]) @ (
+                    (np.array([col, r]) + 0.5) * res)
+                q, rr = np.floor((p - out_origin) / out_res).astype(int)
+                assert out[rr, q] == tri[r, col]
+    else:
+        assert out_res == res / 2
+    _rotation_reference(tri, res, origin, yaw, out, out_res, out_origin)
+
+
+def test_origin_yaw_map_loads_as_a_world(tmp_path):
+    p = _two_room_map(tmp_path)
+    body = p.read_text().replace("origin: [0.0, 0.0, 0.0]", "origin: [0.0, 0.0, 1.5707963267948966]")
+    q = tmp_path / "two_rot.yaml"
+    q.write_text(body)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        flat = W.from_ros_map(p, jax.random.key(0), num_extinguishers=2, num_distractors=2)
+        rot = W.from_ros_map(q, jax.random.key(0), num_extinguishers=2, num_distractors=2)
+    # A quarter turn: the world is the same plan, transposed (14 m x 7 m becomes 7 m x 14 m).
+    assert np.asarray(flat.occupancy).shape[1:] == np.asarray(rot.occupancy).shape[2:0:-1]
+    assert int(np.asarray(rot.occupancy).sum()) == int(np.asarray(flat.occupancy).sum())
+    _, ok = W.reachability(rot)
+    assert ok[np.asarray(rot.obj_mask)].all()
+    _check_wall_objects(rot)
+
+
 def test_yaml_parser(tmp_path):
     p = tmp_path / "a.yaml"
     p.write_text("image: 'my map.pgm'  # c\nresolution: 0.050000\norigin: [-12.5, -12.5, 0.]\n"
@@ -393,7 +447,7 @@ def test_yaml_parser(tmp_path):
     ("resolution: 0.05\norigin: [0, 0, 0]\n", ValueError, "missing required key 'image'"),
     ("image: m.pgm\nresolution: -0.05\norigin: [0, 0, 0]\n", ValueError, "resolution"),
     ("image: m.pgm\nresolution: 0.05\norigin: [0, 0]x\n", ValueError, "origin"),
-    ("image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0.5]\n", ValueError, "yaw"),
+    ("image: m.pgm\nresolution: 0.05\norigin: [0, 0, .nan]\n", ValueError, "origin"),
     ("image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0]\nmode: fancy\n", ValueError, "mode"),
     ("image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0]\nnegate: 2\n", ValueError, "negate"),
     ("image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0]\nfree_thresh: 0.9\n", ValueError, "free_thresh"),
@@ -444,7 +498,7 @@ def _two_room_map(tmp_path):
 
 def test_synthetic_map_doorway_found_and_shortfall_warned(tmp_path):
     p = _two_room_map(tmp_path)
-    with pytest.warns(UserWarning, match="placed 1 of 3 doors"):
+    with pytest.warns(UserWarning, match="room for only 1 of 3 doors"):
         w = W.from_ros_map(p, jax.random.key(0), num_extinguishers=2, num_distractors=2)
     assert _counts(w) == {FIRE_EXTINGUISHER: 2, DOOR: 1, STAIRS: 0, OTHER: 2}
     i = int(np.nonzero(np.asarray(w.obj_class) == DOOR)[0][0])
