@@ -157,7 +157,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
-_STUDY_KEYS = ("methods", "episodes", "duration", "world", "seed", "batch_size", "mix_methods")
+_STUDY_KEYS = ("methods", "episodes", "duration", "world", "seed", "batch_size", "mix_methods", "floors")
 
 
 def _study_spec(args: argparse.Namespace):
@@ -191,7 +191,7 @@ def _study_spec(args: argparse.Namespace):
         spec = study.StudySpec(methods=methods, worlds=worlds, episodes=episodes,
                                duration=float(values.get("duration", 700.0)), seed=int(values.get("seed", 0)),
                                batch_size=int(values.get("batch_size", min(episodes, 20))),
-                               mix_methods=values.get("mix_methods", False))
+                               mix_methods=values.get("mix_methods", False), floors=values.get("floors"))
         return spec.validate()
     except (ValueError, TypeError) as err:
         raise _UsageError(str(err)) from err
@@ -260,7 +260,12 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--methods", default=None, help="comma list of sb2g,coverage,coverage_inspect,oracle (default all)")
     st.add_argument("--episodes", type=int, default=None, help="episodes per method (default 20)")
     st.add_argument("--duration", type=float, default=None, help="seconds per episode (default 700)")
-    st.add_argument("--world", default=None, help="'office' or ROS map YAML paths, comma separated (default office)")
+    st.add_argument("--world", default=None,
+                    help="'office' or ROS map YAML paths, comma separated (default office); a.yaml+b.yaml is one "
+                         "world with one plan per floor")
+    st.add_argument("--floors", type=int, default=None,
+                    help="floors of every world: a map's plan is copied on each, joined by staircases "
+                         "(default: the office's 2, a map's 1)")
     st.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     st.add_argument("--batch-size", dest="batch_size", type=int, default=None,
                     help="episodes per vmapped batch (default min(episodes, 20))")

@@ -106,6 +106,7 @@ class StudySpec:
     seed: int = 0
     batch_size: int = 20  # episodes per vmapped batch
     mix_methods: bool = False  # a batch may hold episodes of several methods (one vmapped call for all)
+    floors: int | None = None  # floors of every world (None: the office's 2, a map's 1; world.build_world)
 
     def __post_init__(self):
         object.__setattr__(self, "methods", tuple(self.methods))
@@ -123,8 +124,15 @@ class StudySpec:
         if not self.worlds:
             raise ValueError("StudySpec.worlds must name at least one world")
         for w in self.worlds:
-            if w != OFFICE and not (w.endswith((".yaml", ".yml")) and pathlib.Path(w).is_file()):
-                raise ValueError(f"StudySpec.worlds: {w!r} is neither 'office' nor an existing map yaml")
+            plans = w.split("+")
+            if w != OFFICE and not all(p.endswith((".yaml", ".yml")) and pathlib.Path(p).is_file() for p in plans):
+                raise ValueError(f"StudySpec.worlds: {w!r} is neither 'office' nor an existing map yaml "
+                                 "(or several joined by '+', one per floor)")
+            if len(plans) > 1 and self.floors is not None and self.floors != len(plans):
+                raise ValueError(f"StudySpec.floors ({self.floors}) differs from the {len(plans)} floor plans of {w!r}")
+        if self.floors is not None and (isinstance(self.floors, bool) or not isinstance(self.floors, int)
+                                        or self.floors < 1):
+            raise ValueError(f"StudySpec.floors must be an int >= 1 or None, got {self.floors!r}")
         if not isinstance(self.episodes, int) or self.episodes < 1:
             raise ValueError(f"StudySpec.episodes must be an int >= 1, got {self.episodes!r}")
         if not (isinstance(self.duration, (int, float)) and self.duration > 0):
@@ -186,7 +194,7 @@ def maybe_initialize_distributed() -> bool:
 def _episode_world(spec: StudySpec, i: int):
     name = spec.worlds[i % len(spec.worlds)]
     k = jax.random.fold_in(jax.random.PRNGKey(spec.seed), i)
-    return wd.office(k) if name == OFFICE else wd.from_ros_map(name, k)
+    return wd.build_world(name, k, floors=spec.floors)
 
 
 def study_worlds(spec: StudySpec, episodes=None):
@@ -536,6 +544,8 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
     total, bs = len(batches), spec.batch_size
     if start < total:
         worlds = study_worlds(spec)
+        # Cell-based settings exact at the worlds' resolution (a no-op on the 0.25 m office).
+        config = ep.config_for(config, worlds)
         if results is None:
             results = _empty_results(spec, config.num_decisions, int(worlds.obj_mask.shape[1]))
         interest = np.asarray(jax.vmap(ep.interest_mask)(worlds))

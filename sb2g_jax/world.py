@@ -1107,9 +1107,10 @@ def _load_plans(paths, resolution, crop_margin):
     return plans, res, origin
 
 
-def _gap_candidates(free, near, wall, res, width_range, *, jamb_m, depth_m, wider_m):
+def _gap_candidates(free, near, wall, res, width_range, *, jamb_m, depth_m, wider_m, cluster=True):
     """Doorway-like gaps on one floor (see ``_find_doorways``); ``wider_m = None`` drops the "opens into
-    wider space" test."""
+    wider space" test; ``cluster=False`` keeps every candidate cell (a corridor is then a row of them)
+    instead of the middle one of each cluster."""
     out = []
     w_lo, w_hi = int(math.ceil(width_range[0] / res - 1e-9)), int(math.floor(width_range[1] / res + 1e-9))
     depth = max(1, int(math.ceil(depth_m / res)))
@@ -1139,6 +1140,13 @@ def _gap_candidates(free, near, wall, res, width_range, *, jamb_m, depth_m, wide
                     ok_any |= path & (_shift(length, sgn * d, 0, 0) >= length + wider)
                 cand &= ok_any
         if not cand.any():
+            continue
+        if not cluster:
+            rs, cs = np.nonzero(cand)
+            for rr, cc in zip(rs, cs):
+                along, across = start[rr, cc] + length[rr, cc] / 2.0, rr + 0.5
+                out.append((across, along, 0.0, length[rr, cc] * res) if transpose
+                           else (along, across, math.pi / 2, length[rr, cc] * res))
             continue
         # Cluster candidates of one gap (consecutive rows, possibly off by a cell) and keep the middle one.
         labels = _components(cand | _shift(cand, 0, 1, False) | _shift(cand, 0, -1, False))
@@ -1178,9 +1186,10 @@ def _fallback_doorways(free: np.ndarray, near: np.ndarray, res: float, width_ran
     are ragged, or a door across a corridor (fire doors). Gaps within ``spacing`` m of a doorway in
     ``found`` (cell units) or of one another are dropped, so fallbacks spread over the floor.
     """
-    cands = _gap_candidates(free, near, ~free, res, width_range, jamb_m=res, depth_m=res, wider_m=None)
+    cands = _gap_candidates(free, near, ~free, res, width_range, jamb_m=res, depth_m=res, wider_m=None,
+                            cluster=False)
     keep = []
-    for c in sorted(cands, key=lambda d: d[3]):  # narrowest first: most door-like
+    for c in sorted(cands, key=lambda d: (d[3], d[1], d[0])):  # narrowest first: most door-like
         if all(math.hypot(c[0] - d[0], c[1] - d[1]) * res >= spacing for d in list(found) + keep):
             keep.append(c)
     return keep
@@ -1505,6 +1514,33 @@ def builtin_world(name: str, key, *, directory=None, **kwargs) -> World:
     return from_ros_map(yaml, key, **kwargs)
 
 
+def build_world(name: str, key, *, floors: int | None = None, directory=None) -> World:
+    """A world by name, as the study and the command line accept it: ``"office"`` (the procedural
+    office, ``floors`` default 2), a ROS map YAML path (its plan copied on ``floors`` floors, default
+    1), several YAML paths joined by ``+`` (one plan per floor from the ground up: ``a.yaml+b.yaml``;
+    ``floors``, if given, must equal their number), or a built-in map folder name
+    (``builtin_worlds``). The key places the objects.
+
+    Raises ``ValueError`` naming the world when it is none of these or ``floors`` is not an int >= 1.
+    """
+    if floors is not None and (isinstance(floors, bool) or not isinstance(floors, int) or floors < 1):
+        raise ValueError(f"floors must be an int >= 1, got {floors!r}")
+    kw = {} if floors is None else {"num_floors": floors}
+    if name == "office":
+        return office(key, **kw)
+    parts = [pathlib.Path(p.strip()) for p in str(name).split("+")]
+    if all(p.suffix.lower() in (".yaml", ".yml") for p in parts):
+        for p in parts:
+            if not p.is_file():
+                raise FileNotFoundError(f"world {name!r}: no such map file: {p}")
+        if len(parts) > 1:
+            if floors is not None and floors != len(parts):
+                raise ValueError(f"world {name!r}: {len(parts)} floor plans but floors={floors}")
+            return from_ros_map(parts, key)
+        return from_ros_map(parts[0], key, **kw)
+    return builtin_world(str(name), key, directory=directory, **kw)
+
+
 # Reachable floor area of the default office, m^2 per floor (mean of office keys 0..19: 562 and 560
 # on its two floors), in which the paper's 700 s episode is set.
 OFFICE_REACHABLE_M2 = 561.0
@@ -1562,7 +1598,7 @@ def world_summary(world: World) -> str:
 
 
 __all__ = [
-    "World", "office", "from_ros_map", "load_ros_map", "rotate_to_world", "study_duration", "OFFICE_REACHABLE_M2",
+    "World", "office", "from_ros_map", "load_ros_map", "rotate_to_world", "study_duration", "build_world", "OFFICE_REACHABLE_M2",
     "parse_map_yaml", "pad_world", "stack_worlds",
     "reachability", "wall_boxes_cells", "rasterize_boxes", "world_summary", "builtin_worlds", "builtin_world",
     "maps_dir", "ROBOT_CLEARANCE", "REACH_M", "MAX_OBJECTS", "OFFICE_MAX_WALL_BOXES",

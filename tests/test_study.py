@@ -273,3 +273,20 @@ def test_old_spec_json_without_new_fields_resumes():
     record = {"spec": {k: v for k, v in SPEC.to_dict().items() if k != "mix_methods"}, "episode_config": "x"}
     assert st._same_record(record, {"spec": SPEC.to_dict(), "episode_config": "x"})
     assert not st._same_record({"spec": {"bogus": 1}}, {"spec": SPEC.to_dict(), "episode_config": "x"})
+
+
+def test_floors_of_map_worlds():
+    from conftest import MAPS_DIR
+
+    small = str(MAPS_DIR / "aws_small_house" / "map.yaml")
+    two = st.StudySpec(worlds=(small,), floors=2, episodes=1, batch_size=1).validate()
+    w = st.study_worlds(two)
+    assert w.occupancy.shape[:2] == (1, 2)
+    assert int((np.asarray(w.obj_class[0])[np.asarray(w.obj_mask[0])] == 2).sum()) == 2  # two staircases
+    stacked = st.StudySpec(worlds=(f"{small}+{small}",), episodes=1, batch_size=1).validate()
+    np.testing.assert_array_equal(np.asarray(st.study_worlds(stacked).occupancy), np.asarray(w.occupancy))
+    assert st.study_worlds(st.StudySpec(worlds=(small,), episodes=1, batch_size=1)).occupancy.shape[1] == 1
+    with pytest.raises(ValueError, match="floors"):
+        st.StudySpec(worlds=(f"{small}+{small}",), floors=3).validate()
+    with pytest.raises(ValueError, match="floors"):
+        st.StudySpec(floors=0).validate()

@@ -36,12 +36,13 @@ def map_worlds():
     if not MAPS_DIR.is_dir():
         pytest.skip(f"shared maps folder {MAPS_DIR} not found")
     out, times = {}, {}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # a map may have fewer doorways than requested
+    with warnings.catch_warnings(record=True) as caught:  # the paper's two floors and full object set
+        warnings.simplefilter("always")
         for name in MAP_NAMES:
             t = time.perf_counter()
-            out[name] = W.builtin_world(name, jax.random.key(1), directory=MAPS_DIR)
+            out[name] = W.builtin_world(name, jax.random.key(1), directory=MAPS_DIR, num_floors=2)
             times[name] = time.perf_counter() - t
+    assert not [str(c.message) for c in caught if issubclass(c.category, UserWarning)]
     return out, times
 
 
@@ -280,8 +281,8 @@ def test_every_shared_map_loads(map_worlds):
     for name, w in worlds.items():
         assert times[name] < _LOAD_BUDGET_S, (name, times[name])
         counts = _counts(w)
-        assert counts[FIRE_EXTINGUISHER] == 5 and counts[OTHER] == 4, name
-        assert 1 <= counts[DOOR] <= 3 and counts[STAIRS] == 0, name
+        assert counts == {FIRE_EXTINGUISHER: 5, DOOR: 3, STAIRS: 2, OTHER: 4}, name
+        assert w.num_floors == 2 and set(np.asarray(w.obj_floor)[np.asarray(w.obj_mask)]) == {0, 1}, name
         _, ok = W.reachability(w)
         assert ok[np.asarray(w.obj_mask)].all(), name
         _check_wall_objects(w)
@@ -547,3 +548,85 @@ def test_pad_stack_and_vmap(office_world, tmp_path):
     np.testing.assert_array_equal(np.asarray(first), [int((np.asarray(x.occupancy[0]) == 0).sum()) for x in worlds])
     with pytest.raises(ValueError, match="shrink"):
         W.pad_world(office_world, height=10, width=10, max_objects=16, max_wall_boxes=200)
+
+
+# ---------------------------------------------------------------------------------------------- floors, doors, size
+
+
+def _one_room_map(tmp_path, name, x0=0.0):
+    """A 10 m x 6 m room (0.1 m walls) at 0.05 m/px with its lower-left corner at x0; unknown outside."""
+    px = 0.05
+    img = np.full((int(8 / px), int(12 / px)), 205, np.uint8)
+    img[int(1 / px):int(7 / px), int(1 / px):int(11 / px)] = 0
+    img[int(1.1 / px):int(6.9 / px), int(1.1 / px):int(10.9 / px)] = 254
+    _write_p5(tmp_path / f"{name}.pgm", img)
+    p = tmp_path / f"{name}.yaml"
+    p.write_text(f"image: {name}.pgm\nresolution: 0.05\norigin: [{x0}, 0.0, 0.0]\nnegate: 0\n"
+                 "occupied_thresh: 0.65\nfree_thresh: 0.196\n")
+    return p
+
+
+def test_one_plan_per_floor(tmp_path):
+    """Two plans: the two-room floor below, a single big room above (shifted by 0.5 m in its file)."""
+    lower, upper = _two_room_map(tmp_path), _one_room_map(tmp_path, "up", x0=0.5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        w = W.from_ros_map([lower, upper], jax.random.key(3), num_extinguishers=2, num_distractors=2)
+    assert w.num_floors == 2 and _counts(w)[STAIRS] == 2
+    occ = np.asarray(w.occupancy)
+    assert not np.array_equal(occ[0], occ[1])  # the floors are their own plans
+    # The upper room has no dividing wall: the lower floor's wall at (7.0, 5.0) m is free upstairs.
+    r, c = W._cell_of((7.0, 5.0), float(w.resolution), np.asarray(w.origin))
+    assert occ[0, r, c] == 1 or occ[0, r, c - 1] == 1 or occ[0, r, c + 1] == 1
+    assert occ[1, r, c] == 0
+    _, ok = W.reachability(w)
+    assert ok[np.asarray(w.obj_mask)].all()
+    # Each staircase's rectangle is free on both floors.
+    for i in np.nonzero(np.asarray(w.obj_class) == STAIRS)[0]:
+        for xy in (np.asarray(w.obj_pos[i, :2]), np.asarray(w.stair_top[i, :2])):
+            rr, cc = W._cell_of(xy, float(w.resolution), np.asarray(w.origin))
+            assert occ[0, rr, cc] == 0 and occ[1, rr, cc] == 0
+    with pytest.raises(ValueError, match="2 floor plans given but num_floors=3"):
+        W.from_ros_map([lower, upper], jax.random.key(0), num_floors=3)
+
+
+def test_fallback_doors_where_no_clean_doorway(tmp_path):
+    """A corridor 1.5 m wide joining two rooms has no doorway with wider space on both sides of a
+    thin wall, but a door can stand across it: the fallback places the doors asked for."""
+    px = 0.05
+    img = np.full((int(8 / px), int(26 / px)), 205, np.uint8)
+    img[int(1 / px):int(7 / px), int(1 / px):int(25 / px)] = 0
+    img[int(1.1 / px):int(6.9 / px), int(1.1 / px):int(8.9 / px)] = 254  # room A
+    img[int(1.1 / px):int(6.9 / px), int(17.1 / px):int(24.9 / px)] = 254  # room B
+    img[int(3.25 / px):int(4.75 / px), int(8.9 / px):int(17.1 / px)] = 254  # 8 m corridor, 1.5 m wide
+    _write_p5(tmp_path / "c.pgm", img)
+    p = tmp_path / "c.yaml"
+    p.write_text("image: c.pgm\nresolution: 0.05\norigin: [0.0, 0.0, 0.0]\nnegate: 0\n")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        w = W.from_ros_map(p, jax.random.key(0), num_extinguishers=2, num_doors=2, num_distractors=1)
+    assert not [c for c in caught if "doors" in str(c.message)]
+    doors = np.nonzero(np.asarray(w.obj_class) == DOOR)[0]
+    assert len(doors) == 2
+    for i in doors:  # across the corridor (or in its mouths), 2 m apart at least
+        x, y = np.asarray(w.obj_pos[i, :2])
+        assert 8.5 <= x <= 17.5 and 3.0 <= y <= 5.0
+    a, b = (np.asarray(w.obj_pos[i, :2]) for i in doors)
+    assert np.hypot(*(a - b)) >= W.WALL_OBJECT_SPACING - 1e-6
+    _check_doors(w)
+
+
+def test_study_duration_scales_with_reachable_area(office_world, tmp_path):
+    assert W.study_duration(office_world) == 700.0  # the office itself: the paper's 700 s
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        small = W.from_ros_map(_two_room_map(tmp_path), jax.random.key(0), num_extinguishers=2)
+    assert W.study_duration(small) == 700.0  # never shorter than the paper's
+    reach, _ = W.reachability(office_world)
+    area = float(np.asarray(reach).sum(axis=(1, 2)).mean()) * float(office_world.resolution) ** 2
+    assert W.study_duration(office_world, base=100.0) == math.ceil(100.0 * max(1.0, area / W.OFFICE_REACHABLE_M2))
+    # The warehouse (about twice the office's reachable area) gets about twice the time.
+    wh = W.from_ros_map(MAPS_DIR / "nav2_warehouse" / "warehouse.yaml", jax.random.key(0))
+    reach, _ = W.reachability(wh)
+    ratio = float(np.asarray(reach).sum()) * float(wh.resolution) ** 2 / W.OFFICE_REACHABLE_M2
+    assert 1.5 < ratio < 2.5 and W.study_duration(wh) == math.ceil(700.0 * ratio)
