@@ -142,7 +142,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.saved:
         meta = json.loads(pathlib.Path(args.saved, "meta.json").read_text())
-        saved = {m: dict(np.load(os.path.join(args.saved, f"{m}.npz"))) for m in meta["methods"]}
+        saved = {m: dict(np.load(os.path.join(args.saved, f"{m}.npz"))) for m in meta["methods"]
+                 if os.path.exists(os.path.join(args.saved, f"{m}.npz"))}  # a run cut short keeps what finished
         saved = {m: at_duration(s, np.asarray(meta["durations"])) for m, s in saved.items()}
         print_report(saved, meta["names"], np.asarray(meta["index"]))
         return
@@ -170,6 +171,11 @@ def main(argv=None):
           f"worlds, {args.floors} floor(s), durations {sorted(set(per_map))} s, batch shape {batch.occupancy.shape}, "
           f"clearance_cells {cfg.clearance_cells}, cell_size {cfg.cell_size:g}",
           flush=True)
+    if args.out:  # first, so that the tables of a run cut short can be printed from what finished
+        os.makedirs(args.out, exist_ok=True)
+        pathlib.Path(args.out, "meta.json").write_text(json.dumps(
+            {"methods": methods, "names": [p.parent.name for p in maps], "index": index.tolist(),
+             "durations": durations.tolist(), "floors": args.floors, "episodes": args.episodes, "notes": notes}))
     saved = {}
     for i, m in enumerate(methods):
         t0 = time.perf_counter()
@@ -182,10 +188,6 @@ def main(argv=None):
         if not args.out:
             sm.save_episodes(path, final, trace, batch)
         saved[m] = at_duration(dict(np.load(path)), durations)
-    if args.out:
-        pathlib.Path(args.out, "meta.json").write_text(json.dumps(
-            {"methods": methods, "names": [p.parent.name for p in maps], "index": index.tolist(),
-             "durations": durations.tolist(), "floors": args.floors, "episodes": args.episodes, "notes": notes}))
     print_report(saved, [p.parent.name for p in maps], index)
 
 

@@ -8,10 +8,12 @@ axis, the final per-object metrics and beliefs, the world's hidden objects), as 
 the sum of capped closest distances to the objects of interest drops below its best so far by
 ``closer_m`` (the robot got nearer to some object than ever before), or when the robot stands on
 new ground: farther than ``new_ground_m`` from every earlier pose on the same floor. A decision is
-*without progress* when none of these happened in the trailing ``window_s`` seconds, objects of
-interest remain uninspected and the episode has not failed. Stall time is the number of such
-decisions times the decision period; the first ``window_s`` of each stall are not counted (a
-stand of a few seconds to read a gauge is no stall), so it is a lower bound of the idle time.
+*without progress* when none of these happened in the trailing ``window_s`` seconds, the robot
+stayed within ``box_m`` of where it stood at the window's start (a robot on a long detour over
+ground it already knows is travelling, not stuck), objects of interest remain uninspected and the
+episode has not failed. Stall time is the number of such decisions times the decision period; the
+first ``window_s`` of each stall are not counted (a stand of a few seconds to read a gauge is no
+stall), so it is a lower bound of the time lost.
 
 **Miss causes** (:func:`miss_causes`). Each object of interest not inspected at the end gets the
 first cause that applies, judged from the final belief and the trace:
@@ -76,7 +78,7 @@ def progress_events(time, pose, inspected, closest_sum, *, floor_height: float, 
 
 
 def stall_mask(time, pose, inspected, closest_sum, total, failed, *, floor_height: float, window_s: float = 30.0,
-               closer_m: float = 0.25, new_ground_m: float = 1.0) -> np.ndarray:
+               closer_m: float = 0.25, new_ground_m: float = 1.0, box_m: float = 2.0) -> np.ndarray:
     """``[E, D] bool``: decisions without progress in the trailing ``window_s`` while objects remain.
 
     ``total``: ``[E]`` objects of interest per episode; ``failed``: ``[E, D]`` bool.
@@ -91,7 +93,15 @@ def stall_mask(time, pose, inspected, closest_sum, total, failed, *, floor_heigh
     start = time[:, :1] - (time[:, 1:2] - time[:, :1] if d > 1 else 0.0)
     last = np.maximum(last, start)
     remaining = np.asarray(inspected) < np.asarray(total)[:, None]
-    return (time - last > window_s) & remaining & ~np.asarray(failed, bool)
+    # Stayed within box_m of the pose at the window's start (the last decision at or before t - window).
+    xy = np.asarray(pose, np.float64)[..., :2]
+    stayed = np.zeros((e, d), bool)
+    for i in range(e):
+        first = np.searchsorted(time[i], time[i] - window_s, side="right") - 1
+        for j in range(d):
+            if first[j] >= 0:
+                stayed[i, j] = np.max(np.linalg.norm(xy[i, first[j]:j + 1] - xy[i, first[j]], axis=-1)) <= box_m
+    return (time - last > window_s) & stayed & remaining & ~np.asarray(failed, bool)
 
 
 def stall_time(saved: Mapping[str, np.ndarray], *, floor_height: float = 5.0, window_s: float = 30.0) -> np.ndarray:

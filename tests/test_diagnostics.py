@@ -25,7 +25,10 @@ def _reference_stalls(time, pose, inspected, closest_sum, total, failed, fh, win
             best = min(best, closest_sum[i, j])
             if event:
                 last = time[i, j]
-            out[i, j] = (time[i, j] - last > window) and inspected[i, j] < total[i] and not failed[i, j]
+            start = [q for q in range(j + 1) if time[i, q] <= time[i, j] - window]
+            stayed = bool(start) and all(np.hypot(*(pose[i, q, :2] - pose[i, start[-1], :2])) <= 2.0
+                                         for q in range(start[-1], j + 1))
+            out[i, j] = (time[i, j] - last > window) and stayed and inspected[i, j] < total[i] and not failed[i, j]
     return out
 
 
@@ -63,6 +66,14 @@ def test_a_robot_standing_still_stalls_after_the_window_and_not_once_done():
                          floor_height=5.0, window_s=30.0)
     # Last progress at t = 20 (the last new ground); stalled from t = 51 until the inspection at t = 71.
     assert np.nonzero(mask[0])[0].tolist() == list(range(50, 70))
+    # Walking back over known ground (a detour) is travel, not a stall.
+    back = pose.copy()
+    back[0, 20:40, 0] = 22.8 - np.arange(20) * 1.2
+    back[0, 40:, 0] = back[0, 39, 0]
+    moving = dg.stall_mask(time, back, inspected, closest, np.array([2]), np.zeros((1, d), bool),
+                           floor_height=5.0, window_s=30.0)
+    # Stalled only once it has stood still for a whole window (from t = 40): decision 69 alone.
+    assert np.nonzero(moving[0])[0].tolist() == [69]
     saved = {"trace_time": time, "trace_pose": pose, "trace_inspected": inspected, "trace_closest_sum": closest,
              "trace_failed": np.zeros((1, d), bool), "world_obj_mask": np.array([[True, True, False]]),
              "world_obj_class": np.array([[FIRE_EXTINGUISHER, DOOR, OTHER]])}
