@@ -72,8 +72,8 @@ def test_a_robot_standing_still_stalls_after_the_window_and_not_once_done():
     back[0, 40:, 0] = back[0, 39, 0]
     moving = dg.stall_mask(time, back, inspected, closest, np.array([2]), np.zeros((1, d), bool),
                            floor_height=5.0, window_s=30.0)
-    # Stalled only once it has stood still for a whole window (from t = 40): decision 69 alone.
-    assert np.nonzero(moving[0])[0].tolist() == [69]
+    # Stalled only once a whole window lies within 2 m (from decision 38, 1.2 m from where it stops).
+    assert np.nonzero(moving[0])[0].tolist() == [68, 69]
     saved = {"trace_time": time, "trace_pose": pose, "trace_inspected": inspected, "trace_closest_sum": closest,
              "trace_failed": np.zeros((1, d), bool), "world_obj_mask": np.array([[True, True, False]]),
              "world_obj_class": np.array([[FIRE_EXTINGUISHER, DOOR, OTHER]])}
