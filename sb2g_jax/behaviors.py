@@ -63,6 +63,7 @@ class BehaviorParams:
     stair_pos_tol: float = 0.08  # m
     stair_yaw_tol: float = 0.05  # rad
     standoff_window: int = 12  # cells searched around an object for a stand-off cell
+    near_goal_cells: int = 1  # cells: a robot this close (Chebyshev) to its goal cells stands there
     min_gain: float = 1e-3  # nats: a search plan expecting less walks to the stand-off instead
     stair_view: float = 1.5  # m before the stair bottom: where the robot looks at the staircase before it
     stair_pos_std: float = 0.1  # m: believed stair position precise enough to commit to the approach
@@ -160,19 +161,20 @@ def _standoff(ctx: Context, target, standoff_m, params: BehaviorParams):
     return jnp.where(empty, cell, goal), jnp.where(empty, _bearing(ctx, target), yaw)
 
 
-def _near_goal(grid: OccupancyGrid, goal: chex.Array, pose: chex.Array) -> chex.Array:
-    """``[]`` bool: the robot's cell is a cell of ``goal [H, W]`` or one of their 8 neighbours."""
+def _near_goal(grid: OccupancyGrid, goal: chex.Array, pose: chex.Array, cells: int = 1) -> chex.Array:
+    """``[]`` bool: the robot's cell is within ``cells`` (Chebyshev, static) of a cell of ``goal [H, W]``."""
     cell = world_to_cell(grid, pose[:2])
     h, w = goal.shape
     r, c = jnp.clip(cell[0], 0, h - 1), jnp.clip(cell[1], 0, w - 1)
-    return jax.lax.reduce_window(goal.astype(jnp.int32), 0, jax.lax.max, (3, 3), (1, 1), "SAME")[r, c] > 0
+    k = 2 * cells + 1
+    return jax.lax.reduce_window(goal.astype(jnp.int32), 0, jax.lax.max, (k, k), (1, 1), "SAME")[r, c] > 0
 
 
 def at_standoff(ctx: Context, target, standoff_m, params: BehaviorParams) -> chex.Array:
     """Whether the robot stands in (or next to) its stand-off goal cell, facing the object's believed position."""
     data: DecisionData = ctx.extra
     goal, _ = _standoff(ctx, target, standoff_m, params)
-    near = _near_goal(data.grid, goal, ctx.robot_pose)
+    near = _near_goal(data.grid, goal, ctx.robot_pose, params.near_goal_cells)
     # Facing the object itself (its bearing from where the robot stands, not the goal cell's yaw).
     facing = jnp.abs(wrap_angle(ctx.robot_pose[3] - _bearing(ctx, target))) <= params.yaw_tol
     return near & facing & jnp.any(goal)
@@ -243,7 +245,7 @@ def inspection(label: int, params: BehaviorParams = BehaviorParams()) -> Behavio
         # turn: path following turns to the goal yaw only once inside a goal cell, and a robot held
         # off a goal cell by a wall pushed towards it facing away for 250 s.
         hold = _plan(goal.shape, APPROACH, goal=goal, goal_yaw=yaw, point=ctx.robot_pose[:2])
-        near = _near_goal(data.grid, goal, ctx.robot_pose) & jnp.any(goal)
+        near = _near_goal(data.grid, goal, ctx.robot_pose, params.near_goal_cells) & jnp.any(goal)
         return jax.tree.map(lambda a, b: jnp.where(near, a, b), hold, nav_plan)
 
     def done(ctx: Context, target):

@@ -110,9 +110,9 @@ class EpisodeConfig:
     behavior: beh.BehaviorParams = beh.BehaviorParams()
     clearance: float = 0.3  # m: planned paths keep cell centres this far from mapped walls (see decide)
     clearance_cells: int = 1  # static dilation half-width (cells); exact for clearance <= 1.5 cells
-    # m: the finest world resolution this config serves; sets the sampling density of the LIDAR and
-    # camera-coverage rays (every cell a ray crosses is sampled). config_for sets it (and
-    # clearance_cells) from a world.
+    # m: the world resolution the cell counts above and in behavior are meant for, and the ray
+    # sampling density (every cell a LIDAR or coverage ray crosses is sampled); config_for fits a
+    # config to a finer world.
     cell_size: float = 0.25
     escape_cells: int = 2  # free cells this close to the robot stay passable (it may stand in a margin)
     frontier_min_cells: int = 4  # frontier cells a 5x5 window needs to count (mapping.informative_frontier)
@@ -177,6 +177,9 @@ class EpisodeConfig:
         """Raises ``ValueError`` naming the field when a setting is inconsistent."""
         self.sim.validate()
         self.planner.validate()
+        if not self.sim.robot_radius <= self.clearance:
+            raise ValueError(f"EpisodeConfig.clearance ({self.clearance} m) must be at least sim.robot_radius "
+                             f"({self.sim.robot_radius} m): planned paths must keep the robot's body off the walls")
         if not (self.cell_size > 0 and math.isfinite(self.cell_size)):
             raise ValueError(f"EpisodeConfig.cell_size must be > 0 m, got {self.cell_size}")
         if not self.duration > 0:
@@ -216,21 +219,36 @@ class EpisodeConfig:
 
 
 def config_for(config: EpisodeConfig, world) -> EpisodeConfig:
-    """``config`` with its resolution-dependent static sizes made exact for ``world`` (a concrete
-    ``World`` or a stacked batch: its finest resolution): ``clearance_cells`` at least
-    ``navigation.clearance_cells(clearance, resolution)`` (else planned paths keep less than
-    ``clearance`` from walls: at 0.1 m cells one cell of dilation kept 0.15 m) and ``cell_size`` the
-    resolution (ray sampling). A config already fine enough is returned unchanged, so the default
-    office (0.25 m) keeps its compiled program."""
+    """``config`` with its resolution-dependent static sizes fitted to ``world`` (a concrete ``World``
+    or a stacked batch: its finest resolution ``res``).
+
+    The cell counts of a config mean metres at ``config.cell_size`` (0.25 m, the office's cells they
+    were tuned on). On a finer world each is scaled by ``cell_size / res`` (rounded up; areas by its
+    square): ``escape_cells``, ``uncovered_window`` / ``uncovered_min_cells``, ``lookahead_cells``,
+    ``frontier_reach_cells``, and the behaviours' ``standoff_window`` and ``near_goal_cells``;
+    ``clearance_cells`` becomes at least ``navigation.clearance_cells(clearance, res)`` (exact
+    clearance); ``cell_size`` becomes ``res`` (the rays then sample every cell they cross). Kept at
+    0.25 m counts on 0.1 m cells, planned paths kept 0.15 m from walls (the robot's sphere hit them),
+    the stand-off ring of 1.5 m lay outside the 1.2 m search window (the robot pushed against the wall
+    next to an extinguisher for 200 s) and "at the stand-off" meant within 0.1 m. A world no finer
+    than ``cell_size`` returns ``config`` unchanged (the office keeps its compiled program).
+    """
     res = float(np.min(np.asarray(world.resolution)))
     if not (math.isfinite(res) and res > 0):
         raise ValueError(f"config_for: the world's resolution must be > 0 m, got {res}")
     cells = max(config.clearance_cells, nav.clearance_cells(config.clearance, res))
-    cell_size = min(config.cell_size, res)
-    if cells == config.clearance_cells and cell_size == config.cell_size:
-        return config
-    return dataclasses.replace(config, clearance_cells=cells, cell_size=cell_size,
-                               frontier_reach_cells=max(config.frontier_reach_cells, cells + 1))
+    if res >= config.cell_size * (1 - 1e-6):
+        return config if cells == config.clearance_cells else dataclasses.replace(config, clearance_cells=cells)
+    f = config.cell_size / res
+    up = lambda n: int(math.ceil(n * f - 1e-6))  # noqa: E731
+    behavior = dataclasses.replace(config.behavior, standoff_window=up(config.behavior.standoff_window),
+                                   near_goal_cells=up(config.behavior.near_goal_cells))
+    return dataclasses.replace(
+        config, clearance_cells=cells, cell_size=res, escape_cells=up(config.escape_cells),
+        uncovered_window=up(config.uncovered_window),
+        uncovered_min_cells=int(math.ceil(config.uncovered_min_cells * f * f - 1e-6)),
+        lookahead_cells=up(config.lookahead_cells),
+        frontier_reach_cells=max(up(config.frontier_reach_cells), cells + 1), behavior=behavior)
 
 
 # ---------------------------------------------------------------------------------------------

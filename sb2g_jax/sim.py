@@ -15,9 +15,12 @@ against a whole building's boxes is what makes a naive model slow, and a robot m
 world (``F * NB`` geoms) for ``mjx.ray``. Unused boxes are parked 1 km below the building, out of
 every contact and ray. The MJCFs carry one material (``mjx.ray`` needs one, DESIGN section 9).
 
-Robot. A Spot-sized robot (1.1 m x 0.5 m) as a sphere of radius ``robot_radius`` (0.4 m) for
-contacts: MJX sphere-box contacts are several times cheaper than box-box (DESIGN section 9), and
-the sphere is the robot's clearance disc. Joints: slide x, slide y, slide z, hinge yaw; no
+Robot. A Spot-sized robot (1.1 m x 0.5 m) as a sphere of radius ``robot_radius`` (0.3 m: Spot's
+half width plus 5 cm) for contacts: MJX sphere-box contacts are several times cheaper than box-box
+(DESIGN section 9), and the sphere is the robot's clearance disc. It must fit inside the clearance
+the planner keeps (``EpisodeConfig.clearance``) and the world's reachability assumes
+(``world.ROBOT_CLEARANCE``): with 0.4 m the sphere did not pass the 0.7-0.8 m doorways that the
+world counted as reachable, and on real floor plans robots stood pushing at them. Joints: slide x, slide y, slide z, hinge yaw; no
 gravity (legged locomotion is abstracted to planar velocity control). Each physics step the
 commanded body-frame velocity ``(vx, vy, wz)`` (clipped to the robot's limits) is written to
 ``qvel`` and MJX resolves wall contacts, so a robot driven into a wall slides along it and stops
@@ -81,7 +84,7 @@ class SimConfig:
     physics_dt: float = 0.02  # s, MuJoCo timestep
     control_dt: float = 0.1  # s, one call of step(); a multiple of physics_dt
     sense_every: int = 1  # sensing frame every this many control steps (1 -> 10 Hz)
-    robot_radius: float = 0.4  # m, contact sphere of the Spot-sized robot
+    robot_radius: float = 0.3  # m, contact sphere of the Spot-sized robot (module docstring)
     wall_height: float = 2.5  # m
     max_forward_speed: float = 1.0  # m/s
     max_backward_speed: float = 0.5  # m/s

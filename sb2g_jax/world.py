@@ -81,7 +81,11 @@ DOORWAY_KEEPOUT = 1.0
 MAX_OBJECTS = 16
 OFFICE_MAX_WALL_BOXES = 96
 # ROS map defaults.
-ROS_MIN_RESOLUTION = 0.1
+# Default world cell size for ROS maps (m): the office's. The closed loop's cell counts are tuned at
+# 0.25 m (episode.config_for scales them for finer worlds), and a finer grid costs its square in
+# cells and 3-10x the wall boxes the simulator ray-casts (willow_garage_office: 4601 boxes a floor
+# at 0.1 m, 1450 at 0.25 m); thin walls survive the resampling (any occupied pixel occupies its cell).
+ROS_DEFAULT_RESOLUTION = 0.25
 ROS_CROP_MARGIN = 0.5
 ROS_DOOR_WIDTH_RANGE = (0.8, 1.6)
 ROS_FALLBACK_DOOR_WIDTH = (0.8, 2.5)  # m: fallback door sites (room entrances, corridors)
@@ -1087,7 +1091,7 @@ def _load_plans(paths, resolution, crop_margin):
     the rest of the grid is unknown."""
     loaded = [load_ros_map(p) for p in paths]
     file_res = [float(meta["resolution"]) for _, _, _, meta in loaded]
-    res = max(max(file_res), ROS_MIN_RESOLUTION) if resolution is None else float(resolution)
+    res = max(max(file_res), ROS_DEFAULT_RESOLUTION) if resolution is None else float(resolution)
     for p, (_, map_res, _, _), fr in zip(paths, loaded, file_res):
         if not (math.isfinite(res) and res >= min(map_res, fr) * (1 - 1e-9)):
             raise ValueError(f"{p}: resolution {resolution} must be >= the map's {fr} m")
@@ -1214,8 +1218,8 @@ def from_ros_map(yaml_path, key, *, resolution: float | None = None, num_floors:
     nonzero origin yaw rotates the map into the world frame (:func:`rotate_to_world`). Then each map is
     cropped to its known cells plus ``crop_margin`` m (outside the image counts as unknown, so the world is
     closed even when a map's free space reaches the image edge) and resampled to ``resolution`` (default
-    ``max(map resolution, 0.1 m)``: coarse cells keep sizes and wall-box counts sane); unknown becomes
-    occupied in the truth.
+    ``max(map resolution, ROS_DEFAULT_RESOLUTION = 0.25 m)``, the office's cells: sizes and wall-box
+    counts stay sane); unknown becomes occupied in the truth.
 
     The start pose is drawn among the roomiest traversable cells (clearance >= 0.5 m where possible) of the
     largest traversable component of floor 0. ``num_stairs`` (default 0 for one floor, else

@@ -39,7 +39,7 @@ _FIELD_ATOL = 1e-3
 _YAW_TOL = 0.05
 
 _RES = 0.25
-_ROBOT_CLEARANCE = 0.4  # sim.SimConfig.robot_radius
+_ROBOT_CLEARANCE = 0.4  # a robot clearance (m), two cells at 0.25 m
 _RADIUS_CELLS = nav.clearance_cells(_ROBOT_CLEARANCE, _RES)
 _LIMITS = dict(max_forward=1.0, max_lateral=0.5, max_yaw_rate=1.0)  # sim.SimConfig velocity limits
 _DT = 0.1

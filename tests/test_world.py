@@ -288,7 +288,7 @@ def test_every_shared_map_loads(map_worlds):
         _check_wall_objects(w)
         _check_doors(w)
         _check_boxes(w)
-        assert float(w.resolution) == pytest.approx(0.1)
+        assert float(w.resolution) == pytest.approx(W.ROS_DEFAULT_RESOLUTION)
         occ = np.asarray(w.occupancy[0])
         assert occ[0].all() and occ[-1].all() and occ[:, 0].all() and occ[:, -1].all(), "closed world"
 

@@ -1,0 +1,56 @@
+"""EpisodeConfig fitted to a world's resolution (episode.config_for) and its validation."""
+
+import dataclasses
+import math
+import types
+
+import numpy as np
+import pytest
+
+from sb2g_jax import episode as ep
+from sb2g_jax import navigation as nav
+from sb2g_jax import sim
+
+
+def _world(res):
+    return types.SimpleNamespace(resolution=np.float32(res))
+
+
+def test_office_resolution_keeps_the_config():
+    cfg = ep.EpisodeConfig()
+    assert ep.config_for(cfg, _world(0.25)) is cfg
+    assert ep.config_for(cfg, _world(0.5)) is cfg  # coarser: the tuned counts stay
+
+
+@pytest.mark.parametrize("res", [0.1, 0.05, 0.125])
+def test_finer_world_scales_cell_counts_to_the_same_metres(res):
+    cfg = ep.EpisodeConfig()
+    fit = ep.config_for(cfg, _world(res))
+    f = cfg.cell_size / res
+    assert fit.cell_size == pytest.approx(res)
+    # Exact clearance: the dilation covers every cell within the clearance.
+    assert fit.clearance_cells >= nav.clearance_cells(cfg.clearance, res)
+    for name in ("escape_cells", "uncovered_window", "lookahead_cells", "frontier_reach_cells"):
+        want = math.ceil(getattr(cfg, name) * f - 1e-6)
+        assert getattr(fit, name) >= want, name
+        assert getattr(fit, name) * res >= getattr(cfg, name) * cfg.cell_size - 1e-6, name  # as many metres
+    assert fit.uncovered_min_cells == math.ceil(cfg.uncovered_min_cells * f * f - 1e-6)
+    # The stand-off ring (1.5 m) lies inside the searched window, as it does at 0.25 m (12 cells = 3 m).
+    assert fit.behavior.standoff_window * res >= cfg.behavior.standoff_fe + res
+    assert fit.behavior.near_goal_cells * res >= cfg.behavior.near_goal_cells * cfg.cell_size - 1e-6
+    assert fit.frontier_reach_cells > fit.clearance_cells
+    fit.validate()
+    # A batch of worlds: its finest resolution.
+    batch = types.SimpleNamespace(resolution=np.array([0.25, res, 0.25], np.float32))
+    assert ep.config_for(cfg, batch) == fit
+
+
+def test_robot_must_fit_the_planner_clearance():
+    cfg = ep.EpisodeConfig()
+    assert cfg.sim.robot_radius <= cfg.clearance
+    bad = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, robot_radius=0.4))
+    with pytest.raises(ValueError, match="robot_radius"):
+        bad.validate()
+    with pytest.raises(ValueError, match="resolution"):
+        ep.config_for(cfg, _world(0.0))
+    assert sim.SimConfig().robot_radius == pytest.approx(0.3)
