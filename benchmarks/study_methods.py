@@ -103,6 +103,15 @@ def print_tables(rows) -> None:
             more = int(np.sum(by[a]["counts"] > by[b]["counts"]))
             fewer = int(np.sum(by[a]["counts"] < by[b]["counts"]))
             print(f"| {a} - {b} | {d:+.2f} | ±{hw:.2f} | {more} / {fewer} |")
+    ruled = [m for m in by if "@" in m]
+    if ruled:
+        print("\n| traversal rule (method@coverage:frontier_m) vs the first rule | objects inspected: mean difference | 95% CI | all inspected | time to all (s) |")
+        print("|---|---|---|---|---|")
+        for m in ruled:
+            base = next(b for b in ruled if b.split("@")[0] == m.split("@")[0])
+            d, hw = paired_difference(by[m]["counts"], by[base]["counts"])
+            tta = "-" if by[m]["time_to_all"] is None else f"{by[m]['time_to_all']:.0f}"
+            print(f"| {m} - {base} | {d:+.2f} | ±{hw:.2f} | {by[m]['all_done']}/{by[m]['episodes']} | {tta} |")
     if "sb2g" in by and "oracle" in by and by["sb2g"]["time_to_all"] and by["oracle"]["time_to_all"]:
         print(f"\nsb2g's time to inspect all / the oracle's: {by['sb2g']['time_to_all'] / by['oracle']['time_to_all']:.2f} "
               f"(means over the {by['sb2g']['all_done']} and {by['oracle']['all_done']} episodes that did)")
@@ -126,6 +135,10 @@ def main(argv=None):
     ap.add_argument("--worlds", type=int, default=20)
     ap.add_argument("--duration", type=float, default=700.0)
     ap.add_argument("--methods", default=",".join(ep.METHODS))
+    ap.add_argument("--rules", default=None,
+                    help="stair traversal rules to compare, comma separated COVERAGE:FRONTIER_M (e.g. "
+                         "'0.8:inf,0:inf,0.8:10'; MethodFlags.traverse_coverage / traverse_frontier); each method "
+                         "runs once per rule on the same worlds, in the same compiled program, named method@rule")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="folder for per-episode arrays ({method}.npz); none by default")
     ap.add_argument("--from", dest="saved", default=None,
@@ -155,16 +168,19 @@ def main(argv=None):
     device = jax.devices()[0].device_kind
     print(f"study_methods on {device}, {datetime.date.today()}: {args.worlds} offices x {args.duration:.0f} s, "
           f"methods {methods}", flush=True)
+    rules = [None] if not args.rules else [tuple(float(v) for v in r.split(":")) for r in args.rules.split(",")]
+    runs = [(m if r is None else f"{m}@{r[0]:g}:{r[1]:g}", m, r) for m in methods for r in rules]
     rows = []
-    for i, m in enumerate(methods):
+    for i, (name, m, r) in enumerate(runs):
+        flags = ep.method_flags(m) if r is None else ep.method_flags(m, traverse_coverage=r[0], traverse_frontier=r[1])
         t0 = time.perf_counter()
-        final, trace = jax.block_until_ready(run(worlds, keys, ep.method_flags(m)))
+        final, trace = jax.block_until_ready(run(worlds, keys, flags))
         wall = time.perf_counter() - t0
         s = summarize(final, trace, worlds)
         if args.out:
-            save_episodes(os.path.join(args.out, f"{m}.npz"), final, trace, worlds)
-        rows.append((m, s, wall))
-        print(f"  {m}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}: inspected {s['inspected'][0]:.2f} "
+            save_episodes(os.path.join(args.out, f"{name}.npz"), final, trace, worlds)
+        rows.append((name, s, wall))
+        print(f"  {name}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}: inspected {s['inspected'][0]:.2f} "
               f"± {s['inspected'][1]:.2f}, all inspected {s['all_done']}/{s['episodes']}, "
               f"false {s['false_inspections'][0]:.2f}, failures {s['failures'][0]:.2f}", flush=True)
     print_tables(rows)

@@ -75,25 +75,52 @@ METHODS = ("sb2g", "coverage", "coverage_inspect", "oracle")
 CLOSEST_CAP = 5.0  # m: each object's closest-distance metric is capped here
 
 
+# The stair traversal rule's defaults (DESIGN section 7): a staircase is taken once the floor's
+# camera coverage of its known free space reaches this fraction (or no coverage target is left) ...
+TRAVERSE_COVERAGE = 0.8
+# ... or once the nearest coverage target is farther than this (m, geodesic; inf: never by distance).
+TRAVERSE_FRONTIER = float("inf")
+
+
 @chex.dataclass(frozen=True)
 class MethodFlags:
-    """Traced switches that turn the shared graph into one of the methods."""
+    """Traced switches and settings that turn the shared graph into one of the methods.
+
+    ``traverse_coverage`` and ``traverse_frontier`` are the stair traversal rule (DESIGN section 7):
+    the floor counts as covered, so a confirmed staircase may be taken, when its camera coverage
+    reaches ``traverse_coverage`` (0: as soon as the staircase is confirmed), when no coverage
+    target is left, or when the nearest one is farther than ``traverse_frontier`` metres along the
+    robot's passable cells. Traced, so rules are compared on the same worlds in one compilation.
+    """
 
     search: chex.Array  # [] bool active semantic search edges
     inspect: chex.Array  # [] bool semantic behaviours
     unconfirmed: chex.Array  # [] bool inspect on entering B^search-l (no search; the oracle, whose belief is certain)
     on_the_way: chex.Array  # [] bool count B^l passes as inspections (coverage baseline)
     oracle: chex.Array  # [] bool start from the true objects and map, ignore clutter
+    traverse_coverage: chex.Array  # [] float32 camera coverage of the floor before a stair traversal
+    traverse_frontier: chex.Array  # [] float32 m: or the nearest coverage target this far away
 
 
-def method_flags(method: str) -> MethodFlags:
-    """The flags of a method name in ``METHODS``."""
+def method_flags(method: str, *, traverse_coverage: float = TRAVERSE_COVERAGE,
+                 traverse_frontier: float = TRAVERSE_FRONTIER) -> MethodFlags:
+    """The flags of a method name in ``METHODS``, with a stair traversal rule (``MethodFlags``).
+
+    Raises ``ValueError`` for an unknown method, ``traverse_coverage`` outside [0, 1] or a negative
+    or NaN ``traverse_frontier``.
+    """
     table = {"sb2g": (1, 1, 0, 0, 0), "coverage": (0, 0, 0, 1, 0), "coverage_inspect": (0, 1, 0, 0, 0),
              "oracle": (0, 1, 1, 0, 1)}
     if method not in table:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    return MethodFlags(**{k: jnp.asarray(bool(v)) for k, v in zip(
-        ("search", "inspect", "unconfirmed", "on_the_way", "oracle"), table[method])})
+    if not 0.0 <= float(traverse_coverage) <= 1.0:
+        raise ValueError(f"traverse_coverage must be in [0, 1], got {traverse_coverage}")
+    if not float(traverse_frontier) >= 0.0:
+        raise ValueError(f"traverse_frontier must be >= 0 m (inf: off), got {traverse_frontier}")
+    flags = {k: jnp.asarray(bool(v)) for k, v in zip(("search", "inspect", "unconfirmed", "on_the_way", "oracle"),
+                                                     table[method])}
+    return MethodFlags(**flags, traverse_coverage=jnp.float32(traverse_coverage),
+                       traverse_frontier=jnp.float32(traverse_frontier))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,7 +177,6 @@ class EpisodeConfig:
     # 4 m, 4.5 with 6 m).
     coverage_range: float = 6.0
     coverage_rays: int = 13  # rays per camera for coverage (about 0.7 m apart at 6 m)
-    covered_fraction: float = 0.8  # floor counts as covered above this camera coverage
     inspect_tolerance: float = 1.0  # m: a true object this close to the inspected slot is the one read
     arrival_radius: float = 2.0  # m: stair slots this close to where a traversal ends are that staircase
     association: str = "gated"
@@ -653,6 +679,19 @@ def reopen_rejected(objects: bel.ObjectBelief, before: bel.ObjectBelief, rejecti
     return objects.replace(status=jnp.where(again, TO_INSPECT, objects.status)), rejections
 
 
+def traversal_allowed(coverage, has_target, target_dist, flags: MethodFlags) -> chex.Array:
+    """``[]`` bool: the stair traversal rule of ``flags`` (``MethodFlags``) holds on this floor.
+
+    Args:
+      coverage: ``[]`` camera coverage of the floor's known free space (0..1).
+      has_target: ``[]`` bool, a coverage target is left on the floor.
+      target_dist: ``[]`` m, geodesic distance to the nearest one (inf: none reachable).
+    The oracle knows the building: it may always traverse.
+    """
+    return ((coverage >= flags.traverse_coverage) | ~has_target | (target_dist > flags.traverse_frontier)
+            | flags.oracle)
+
+
 def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig) -> EpisodeState:
     """The episode's initial state. Consumes ``key``."""
     k_sim, k_ep = jax.random.split(key)
@@ -834,7 +873,11 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
     f_goal = jnp.where(keep, kept, f_goal)
     # The oracle knows the floor plan and its objects: there is nothing to discover.
     covered_frac = mapping.coverage_fraction(fmap)
-    covered = (covered_frac >= cfg.covered_fraction) | ~has_frontier | flags.oracle
+    # The stair traversal rule (MethodFlags): coverage reached, nothing left to cover, or the
+    # nearest coverage target far away.
+    approach = passable & nav.dilate((explore | unseen) & ~excluded, cfg.frontier_reach_cells)
+    d_target = jnp.min(jnp.where(approach, from_robot, jnp.inf)) * grid.resolution
+    covered = traversal_allowed(covered_frac, has_frontier, d_target, flags)
     o = state.belief.objects
     nav_strict = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells,
                                  unknown_is_free=True).at[cell[0], cell[1]].set(True)
@@ -1034,7 +1077,7 @@ class _Extra(NamedTuple):
         return getattr(self.data, name)
 
 
-__all__ = ["METHODS", "MethodFlags", "method_flags", "EpisodeConfig", "config_for", "NODES", "build_graph", "Metrics",
+__all__ = ["METHODS", "MethodFlags", "method_flags", "TRAVERSE_COVERAGE", "TRAVERSE_FRONTIER", "traversal_allowed", "EpisodeConfig", "config_for", "NODES", "build_graph", "Metrics",
            "EpisodeState", "Trace", "interest_mask", "init_episode", "run_episode", "decide", "mark_arrival",
            "drift_growth", "reopen_rejected", "coverage_exclusion", "drop_blocked_goal", "no_motion", "goal_progress",
            "CLOSEST_CAP"]

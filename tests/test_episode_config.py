@@ -54,3 +54,25 @@ def test_robot_must_fit_the_planner_clearance():
     with pytest.raises(ValueError, match="resolution"):
         ep.config_for(cfg, _world(0.0))
     assert sim.SimConfig().robot_radius == pytest.approx(0.3)
+
+
+def test_traversal_rule():
+    import jax.numpy as jnp
+
+    default = ep.method_flags("sb2g")
+    assert float(default.traverse_coverage) == pytest.approx(ep.TRAVERSE_COVERAGE) == pytest.approx(0.8)
+    allowed = lambda cov, has, dist, flags: bool(ep.traversal_allowed(jnp.float32(cov), jnp.bool_(has),  # noqa: E731
+                                                                     jnp.float32(dist), flags))
+    # DESIGN section 7's default: covered to 0.8, or nothing left to cover.
+    assert not allowed(0.79, True, 1.0, default) and allowed(0.8, True, 1.0, default)
+    assert allowed(0.1, False, np.inf, default)
+    assert not allowed(0.5, True, 1e6, default)  # distance plays no part by default
+    asap = ep.method_flags("sb2g", traverse_coverage=0.0)
+    assert allowed(0.0, True, 1.0, asap)
+    far = ep.method_flags("sb2g", traverse_frontier=10.0)
+    assert not allowed(0.5, True, 9.9, far) and allowed(0.5, True, 10.1, far)
+    assert allowed(0.0, True, 0.0, ep.method_flags("oracle"))
+    for bad in (dict(traverse_coverage=1.5), dict(traverse_coverage=-0.1), dict(traverse_frontier=-1.0),
+                dict(traverse_frontier=float("nan"))):
+        with pytest.raises(ValueError, match="traverse_"):
+            ep.method_flags("sb2g", **bad)
