@@ -162,6 +162,11 @@ class EpisodeConfig:
     # for 230 s, moving and turning in every decision.
     stuck_progress: float = 0.25  # m
     stuck_decisions: int = 5
+    # A search, inspection or stair goal the robot got no closer to in this many decisions in a row
+    # is unreachable (the graph gives the target up; reopen_rejected may give it back): on real
+    # floor plans robots stood in NAVIGATE against a passage their body did not fit for the rest of
+    # the episode, the oracle too (2 of 6 oracle episodes on small SLAM maps, 250 s each).
+    stuck_target_decisions: int = 10
     nav_iters: int = 48  # distance-field sweeps per decision
     # rad: heading error above which path following stops to turn before it moves on. pi: never;
     # the legged robot walks sideways and backwards while it turns (within the velocity limits),
@@ -231,6 +236,9 @@ class EpisodeConfig:
                              f"{self.stuck_turn}")
         if not self.stuck_progress > 0:
             raise ValueError(f"EpisodeConfig.stuck_progress must be > 0 m, got {self.stuck_progress}")
+        if not (isinstance(self.stuck_target_decisions, int) and self.stuck_target_decisions >= 1):
+            raise ValueError(f"EpisodeConfig.stuck_target_decisions must be an int >= 1, got "
+                             f"{self.stuck_target_decisions!r}")
         if not (isinstance(self.stuck_decisions, int) and self.stuck_decisions >= 1):
             raise ValueError(f"EpisodeConfig.stuck_decisions must be an int >= 1, got {self.stuck_decisions!r}")
         if not (isinstance(self.max_rejections, int) and self.max_rejections >= 1):
@@ -449,6 +457,9 @@ class EpisodeState(NamedTuple):
     coverage_goal: chex.Array  # [2] xy of the coverage behaviour's goal at the last decision (nan: none)
     goal_best: chex.Array  # [] cells: nearest geodesic distance to that goal reached so far (goal_progress)
     goal_stall: chex.Array  # [] int32 decisions in a row without getting nearer to it (goal_progress)
+    target_goal: chex.Array  # [2] xy of a semantic behaviour's navigation goal at the last decision (nan: none)
+    target_best: chex.Array  # [] cells: as goal_best, for that goal
+    target_stall: chex.Array  # [] int32: as goal_stall, for that goal
     visited: chex.Array  # [F, H, W] bool cells within visit_radius of where the robot has been
     floor_at_start: chex.Array  # [] int32
     rejections: chex.Array  # [N, L] int32 times each slot was given up as each class (reopen_rejected)
@@ -711,7 +722,8 @@ def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig) -> Episo
     return EpisodeState(sim=s, belief=b, maps=maps, node=jnp.int32(0), target=jnp.int32(gr.NO_TARGET),
                         at_goal_time=jnp.zeros(()), goal_reachable=jnp.ones((), bool), coverage_goal=jnp.full(2, jnp.nan),
                         goal_best=jnp.full((), jnp.inf), goal_stall=jnp.zeros((), jnp.int32),
-                        visited=jnp.zeros(world.occupancy.shape, bool), floor_at_start=jnp.int32(0),
+                        target_goal=jnp.full(2, jnp.nan), target_best=jnp.full((), jnp.inf),
+                        target_stall=jnp.zeros((), jnp.int32), visited=jnp.zeros(world.occupancy.shape, bool), floor_at_start=jnp.int32(0),
                         rejections=jnp.zeros(b.objects.class_probs.shape, jnp.int32), metrics=metrics, key=k_ep)
 
 
@@ -1054,9 +1066,18 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
         field, cell, end_cell, goal_xy, state.coverage_goal, state.goal_best, state.goal_stall, navigating,
         progress_cells=cfg.stuck_progress / grid.resolution, stall_decisions=cfg.stuck_decisions)
     visited = drop_blocked_goal(visited, plan.goal, caught | stalled, cfg.frontier_reach_cells)
+    # The same for a semantic behaviour's goal (stand-off, viewpoint): no progress in
+    # stuck_target_decisions decisions makes it unreachable, and the graph gives the target up.
+    to_target = (node != 0) & (plan.mode == beh.NAVIGATE) & ~s.climbing & (f_arr == floor)
+    target_best, target_stall, target_stuck = goal_progress(
+        field, cell, end_cell, goal_xy, state.target_goal, state.target_best, state.target_stall, to_target,
+        progress_cells=cfg.stuck_progress / grid.resolution, stall_decisions=cfg.stuck_target_decisions)
+    goal_reachable = goal_reachable & ~target_stuck
     new = EpisodeState(sim=s, belief=b, maps=maps, node=node, target=target, at_goal_time=at_goal_time,
                        goal_reachable=goal_reachable, coverage_goal=jnp.where(node == 0, goal_xy, jnp.nan),
                        goal_best=goal_best, goal_stall=goal_stall,
+                       target_goal=jnp.where(to_target, goal_xy, jnp.nan), target_best=target_best,
+                       target_stall=target_stall,
                        visited=state.visited.at[floor].set(visited),
                        floor_at_start=floor_at_start, rejections=rejections, metrics=metrics, key=key)
     rec = Trace(time=s.time, pose=sim.true_pose(s), node=node, target=target, mode=plan.mode, goal=goal_xy, odom_pose=b.robot.mean,
