@@ -87,7 +87,8 @@ def at_duration(saved: dict, durations: np.ndarray) -> dict:
 
 
 def row(saved: dict, sel) -> dict:
-    d = {k: v[sel] for k, v in saved.items() if hasattr(v, "shape") and v.shape and v.shape[0] == len(sel)}
+    e = len(saved["trace_time"])
+    d = {k: v[sel] for k, v in saved.items() if hasattr(v, "shape") and v.shape and v.shape[0] == e}
     s = sm.summarize_saved(d)
     total = dg.interest(d).sum(-1)
     s["share"] = float(np.mean(s["counts"] / np.maximum(total, 1)))
