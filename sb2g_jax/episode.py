@@ -1010,6 +1010,11 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
             fm_new = mapping.update_coverage(fm_new, sensor.odom_pose, cams, coverage_range=cfg.coverage_range,
                                              num_rays_per_camera=cfg.coverage_rays, num_samples=cov_samples)
             fm_new = jax.tree.map(lambda a, c: jnp.where(sensor.sensed, a, c), fm_new, fm)
+            # The oracle's occupancy map is the floor plan itself, not what its LIDAR makes of it:
+            # beams grazing a wall corner mark the free cell beyond it occupied (half a cell past
+            # the hit), and such phantom cells closed a 1 m corridor behind an oracle on a real
+            # floor plan, which then had no path to any object for the rest of the episode.
+            fm_new = fm_new.replace(log_odds=jnp.where(flags.oracle, fm.log_odds, fm_new.log_odds))
             maps = _set_floor_map(maps, f_now, fm_new)
         true_after = sensor.true_pose
         step_len = jnp.where(sensor.climbing, 0.0, jnp.linalg.norm(true_after[:2] - true_before[:2]))
