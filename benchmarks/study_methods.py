@@ -146,7 +146,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     methods = args.methods.split(",")
     for m in methods:
-        ep.method_flags(m)  # validates the name
+        ep.method_flags(m.split("@")[0])  # validates the name (method@rule: a saved run of --rules)
     if args.saved:
         found = [m for m in methods if os.path.exists(os.path.join(args.saved, f"{m}.npz"))]
         if not found:
