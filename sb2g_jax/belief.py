@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sb2g_jax import checks
 from sb2g_jax import observation as obs
 from sb2g_jax.config import INSPECTED, OTHER, TO_INSPECT, SensorParams, TransitionThresholds
 from sb2g_jax.grid import OccupancyGrid
@@ -241,19 +242,36 @@ def detection_update(mean, cov, class_probs, robot_pose, z_pos, z_label, z_score
 
     Returns:
       ``(mean [3], cov [3, 3], class_probs [L])``.
+
+    Raises:
+      ValueError (naming the argument): shapes that are not one object's, concrete ``params`` out of
+      range, or a concrete ``z_label`` outside ``[0, L)``. A traced ``z_label`` outside ``[0, L)`` is
+      not clamped to a class: all three outputs are NaN (``sb2g_jax.checks``).
     """
+    where = "belief.detection_update"
+    checks.sensor_params(where, params)
+    checks.target_belief(where, mean, cov, class_probs, params)
+    checks.shape(where, "robot_pose", robot_pose, (4,))
+    checks.shape(where, "z_pos", z_pos, (3,))
+    ok = checks.label_ok(where, "z_label", z_label, params.num_classes)
     geo = obs.geometry(params, robot_pose, mean)
     new_probs = _bayes(class_probs, detection_log_likelihood(params, geo.distance, z_label, z_score))
     noise = obs.position_covariance(params, robot_pose, mean, z_label)
     new_mean, new_cov = _kalman(mean, cov, z_pos, noise)
-    return new_mean, new_cov, new_probs
+    return tuple(jnp.where(ok, a, jnp.nan) for a in (new_mean, new_cov, new_probs))
 
 
 def miss_update(mean, class_probs, robot_pose, params: SensorParams, grid: Optional[OccupancyGrid] = None):
     """Negative information: class belief times ``1 - p_d[l]`` with the gated ``p_d``.
 
-    No change when the object (its mean) is out of view. Returns ``class_probs [L]``.
+    No change when the object (its mean) is out of view. Returns ``class_probs [L]``. Shapes and
+    concrete ``params`` are checked as in ``detection_update``.
     """
+    where = "belief.miss_update"
+    checks.sensor_params(where, params)
+    checks.shape(where, "mean", mean, (3,))
+    checks.shape(where, "class_probs", class_probs, (params.num_classes,))
+    checks.shape(where, "robot_pose", robot_pose, (4,))
     p_d = obs.detection_probabilities(params, robot_pose, mean, grid)
     return _bayes(class_probs, jnp.log1p(-p_d))
 
@@ -370,12 +388,20 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
 
     Returns:
       The posterior ``Belief``.
+
+    Raises:
+      ValueError / TypeError (naming the argument): detections of the wrong shapes or types, concrete
+      ``params`` out of range, a concrete label outside ``[0, L)`` on a real detection. A traced
+      out-of-range label is not clamped to a class: the slot it joins or opens gets NaN class
+      probabilities (``sb2g_jax.checks``).
     """
+    checks.sensor_params("belief.update", params)
     if association not in ASSOCIATIONS:
         raise ValueError(f"association must be one of {ASSOCIATIONS}, got {association!r}")
     objects = belief.objects
     num_classes = objects.class_probs.shape[-1]
     _validate_detections(detections, num_classes)
+    checks.label_ok("belief.update", "Detections.label", detections.label, num_classes, detections.mask)
     if isinstance(gate, (int, float)) and not gate > 0:
         raise ValueError(f"gate must be > 0, got {gate}")
     if isinstance(floor_height, (int, float)) and not floor_height > 0:
@@ -430,13 +456,14 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
         dist = obs.geometry(params, robot.mean, m0).distance
         loglik = detection_log_likelihood(params, dist, z_label, z_score)
         m_j, c_j = _kalman(m0, c0, z, noise[slot])
-        p_j = _bayes(p0, loglik)
+        label_ok = (z_label >= 0) & (z_label < num_classes)  # else NaN, not a clamped class (checks)
+        p_j = jnp.where(label_ok, _bayes(p0, loglik), jnp.nan)
         yaw_j, yaw_var_j = yaw_update(objs.yaw[slot], objs.yaw_var[slot], z_yaw, noise_yaw[slot])
 
         # Opened: the detection itself is the position belief; class prior times its likelihood.
         noise_new, noise_yaw_new = detection_noise(params, robot, z, z, z_label)
         dist_new = obs.geometry(params, robot.mean, z).distance
-        p_new = _bayes(prior, detection_log_likelihood(params, dist_new, z_label, z_score))
+        p_new = jnp.where(label_ok, _bayes(prior, detection_log_likelihood(params, dist_new, z_label, z_score)), jnp.nan)
 
         write = do_join | do_open
         sel = lambda a, b: jnp.where(do_join, a, b)  # noqa: E731

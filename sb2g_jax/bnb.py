@@ -111,7 +111,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.custom_batching import custom_vmap
 
-from sb2g_jax import entropy
+from sb2g_jax import checks, entropy
 from sb2g_jax.config import PlannerConfig, SensorParams
 from sb2g_jax.grid import OccupancyGrid, segment_free
 from sb2g_jax.observation import wrap_angle
@@ -394,15 +394,17 @@ def exhaustive(mean, cov, class_probs, robot_pose, grid, params: SensorParams, c
                key) -> SearchResult:
     """The best of all ``n^T`` sequences by brute force (same primitives and samples as ``search``).
 
-    ``nodes_expanded`` is the number of internal tree nodes, ``(n^T - 1) / (n - 1)``.
+    ``nodes_expanded`` is the number of internal tree nodes, ``(n^T - 1) / (n - 1)``. Inputs are
+    checked as in ``search``.
     """
+    checks.planner_inputs("bnb.exhaustive", mean, cov, class_probs, robot_pose, grid, params, config)
     n, horizon = config.num_primitives, config.horizon
     indices, _, values = exhaustive_values(mean, cov, class_probs, robot_pose, grid, params, config, key)
     best = jnp.argmin(values)
     found = values[best] < jnp.inf
     internal = sum(n ** k for k in range(horizon))
-    return _result(mean, cov, class_probs, robot_pose, grid, params, config, key, indices[best], found,
-                   jnp.array(True), jnp.inf, internal)
+    return checks.poison_search(_result(mean, cov, class_probs, robot_pose, grid, params, config, key, indices[best],
+                                        found, jnp.array(True), jnp.inf, internal), mean, cov, class_probs, robot_pose)
 
 
 # ----------------------------------------------------------------------------- branch and bound
@@ -459,7 +461,15 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
 
     Returns:
       ``SearchResult``; ``value`` equals ``expected_entropy(..., poses[None], ..., key_obs, K, grid)[0]``.
+
+    Raises:
+      ValueError / TypeError (at trace time, naming the argument): a shape that is not one instance's
+      (``mean (3,)``, ``cov (3, 3)``, ``class_probs (L,)``, ``robot_pose (4,)``, ``grid.data (H, W)``),
+      an invalid ``config``, or concrete ``params`` out of range (``SensorParams.validate``). A
+      non-finite belief or pose (traced values are not checked) gives ``value`` and ``lower_bound``
+      NaN and ``optimal`` False (``checks.poison_search``), never a finite value called optimal.
     """
+    checks.planner_inputs("bnb.search", mean, cov, class_probs, robot_pose, grid, params, config)
     horizon, n, batch = config.horizon, config.num_primitives, config.expansion_batch
     cap = config.frontier_capacity
     prob = _make_problem(mean, cov, class_probs, params, config, key)
@@ -514,8 +524,8 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
     open_lb = jnp.minimum(open_lb, st.dropped_lb)
     found = st.best_value < jnp.inf
     optimal = open_lb >= st.best_value
-    return _result(mean, cov, class_probs, robot_pose, grid, params, config, key, st.best_path, found,
-                   optimal, open_lb, st.nodes_expanded)
+    return checks.poison_search(_result(mean, cov, class_probs, robot_pose, grid, params, config, key, st.best_path,
+                                        found, optimal, open_lb, st.nodes_expanded), mean, cov, class_probs, robot_pose)
 
 
 def no_plan(robot_pose: chex.Array, config: PlannerConfig) -> SearchResult:

@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sb2g_jax import observation
+from sb2g_jax import checks, observation
 from sb2g_jax.config import SensorParams
 from sb2g_jax.grid import OccupancyGrid
 
@@ -199,6 +199,17 @@ def _check_poses(poses: chex.Array) -> None:
         raise ValueError(f"poses must have shape (S, T, 4), got {poses.shape}")
 
 
+def _check_inputs(where, mean, cov, class_probs, poses, params, grid, w_pose, w_class) -> None:
+    """Static shapes (always), concrete parameters and weights (eagerly); see ``sb2g_jax.checks``."""
+    checks.sensor_params(where, params)
+    checks.target_belief(where, mean, cov, class_probs, params)
+    checks.shape(where, "poses", poses, (None, None, 4))
+    checks.grid(where, grid)
+    for name, w in (("w_pose", w_pose), ("w_class", w_class)):
+        if not checks.is_traced(w) and not (np.all(np.isfinite(np.asarray(w))) and np.all(np.asarray(w) >= 0)):
+            raise ValueError(f"{where}: {name} must be finite and >= 0, got {w}")
+
+
 def _tables_for(mean, poses, params, grid) -> StepTables:
     per_step = jax.vmap(step_tables, in_axes=(None, 0, None, None))
     return jax.vmap(per_step, in_axes=(None, 0, None, None))(mean, poses, params, grid)  # [S, T, ...]
@@ -252,7 +263,14 @@ def expected_entropy(mean: chex.Array, cov: chex.Array, class_probs: chex.Array,
     Returns:
       ``[S]`` the sample mean of ``w_pose H_pose(cov_T) + w_class H_class(p_T)`` (nats); every
       sequence sees the same samples.
+
+    Raises:
+      ValueError (naming the argument): ``num_samples`` not an int >= 1, a shape that is not one
+      belief's (``mean (3,)``, ``cov (3, 3)``, ``class_probs (L,)``; ``poses (S, T, 4)``), or concrete
+      ``params`` / weights out of range. Traced values are not checked: a NaN belief gives NaN.
     """
+    checks.positive_int("entropy.expected_entropy", "num_samples", num_samples)
+    _check_inputs("entropy.expected_entropy", mean, cov, class_probs, poses, params, grid, w_pose, w_class)
     return jnp.mean(sample_entropies(mean, cov, class_probs, poses, params, key, num_samples, grid,
                                      w_pose=w_pose, w_class=w_class), axis=-1)
 
@@ -274,9 +292,9 @@ def expected_entropy_exact(mean: chex.Array, cov: chex.Array, class_probs: chex.
 
     ``J = sum_c p_0(c) sum_o P(o | c, X) [w_pose H_pose + w_class H_class](posterior after o)``, the
     posterior after ``o`` being the same deterministic rollout the sampled objective uses.
-    Arguments as in ``expected_entropy``.
+    Arguments (and their checks) as in ``expected_entropy``.
     """
-    _check_poses(poses)
+    _check_inputs("entropy.expected_entropy_exact", mean, cov, class_probs, poses, params, grid, w_pose, w_class)
     horizon = poses.shape[1]
     num_classes = class_probs.shape[-1]
     outcomes = jnp.asarray(outcome_sequences(num_classes + 1, horizon))  # [M, T]

@@ -62,7 +62,7 @@ import numpy as np
 
 from sb2g_jax import behaviors as beh
 from sb2g_jax import belief as bel
-from sb2g_jax import bnb, entropy, mapping, sim
+from sb2g_jax import bnb, checks, entropy, mapping, sim
 from sb2g_jax import graph as gr
 from sb2g_jax import navigation as nav
 from sb2g_jax.grid import FREE, OCCUPIED, world_to_cell
@@ -687,6 +687,29 @@ def drift_growth(objects: bel.ObjectBelief, robot_pose: chex.Array, d_odom_cov: 
     return objects.replace(cov=objects.cov + grow, yaw_var=objects.yaw_var + jnp.where(objects.active, q_yaw, 0.0))
 
 
+def _check_episode_inputs(world, flags, params, belief_params, thresholds, config) -> None:
+    where = "episode.run_episode"
+    if not isinstance(config, EpisodeConfig):
+        raise TypeError(f"{where}: config must be an EpisodeConfig, got {type(config).__name__}")
+    try:
+        config.validate()
+    except ValueError as err:
+        raise ValueError(f"{where}: config: {err}") from None
+    if not isinstance(flags, MethodFlags):
+        raise TypeError(f"{where}: flags must be MethodFlags (method_flags(name)), got {type(flags).__name__}")
+    if np.ndim(getattr(world, "occupancy", None)) != 3:
+        raise ValueError(f"{where}: world must be one World with occupancy [F, H, W] (vmap for a batch), got "
+                         f"occupancy of shape {np.shape(getattr(world, 'occupancy', None))}")
+    for name, p in (("params", params), ("belief_params", belief_params)):
+        if p is not None:
+            checks.sensor_params(f"{where}: {name}", p)
+    if thresholds is not None and not checks.is_traced(thresholds):
+        try:
+            thresholds.validate()
+        except ValueError as err:
+            raise ValueError(f"{where}: thresholds: {err}") from None
+
+
 def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None = None,
                 belief_params: SensorParams | None = None, thresholds: TransitionThresholds | None = None,
                 config: EpisodeConfig = EpisodeConfig()):
@@ -704,7 +727,14 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
 
     Equivalent to ``init_episode`` followed by ``config.num_decisions`` calls of ``decide`` (a
     ``lax.scan``); call those two directly to run an episode in chunks (e.g. to report progress).
+
+    Raises:
+      ValueError / TypeError (at trace time, naming the argument): an invalid ``config``
+      (``EpisodeConfig.validate``), a ``world`` that is not one World (``occupancy [F, H, W]``; vmap
+      over a stacked World for a batch), ``flags`` not ``MethodFlags``, or concrete sensor models or
+      thresholds out of range.
     """
+    _check_episode_inputs(world, flags, params, belief_params, thresholds, config)
     state = init_episode(world, key, flags, config)
     step = functools.partial(decide, world, flags=flags, params=params, belief_params=belief_params,
                              thresholds=thresholds, config=config)
