@@ -8,23 +8,47 @@ Modules: ``config`` (parameter pytrees), ``grid`` (occupancy grids, segment trav
 ``calibrate`` / ``collect`` (fitting the observation model to detection logs), ``graph`` (the
 SB2G graph: behaviours, belief-set edges), ``behaviors`` (coverage, search, inspection, stairs),
 ``episode`` (Algorithm 1 closed loop in the simulator, the four methods), ``study`` (batched,
-checkpointed, device-sharded Monte Carlo studies).
+checkpointed, device-sharded Monte Carlo studies), ``checks`` (input checks at the entry points).
+
+Submodules and the names below load on first use (PEP 562): ``import sb2g_jax`` alone does not
+import JAX, MuJoCo or orbax, so the ``sb2g`` command answers ``--help``, ``--version`` and a bad
+flag in a moment instead of seconds. ``sb2g_jax.bnb``, ``from sb2g_jax import SensorParams`` and
+``import sb2g_jax.bnb`` all work as with eager imports.
 """
 
-from sb2g_jax import (active_search, behaviors, belief, bnb, calibrate, collect, config, entropy, episode, graph, grid,
-                      mapping, navigation, observation, sim, study, world)
-from sb2g_jax.belief import Belief, Detections, ObjectBelief, RobotBelief
-from sb2g_jax.config import (
-    CLASS_NAMES, DOOR, FIRE_EXTINGUISHER, INSPECTED, NUM_CLASSES, OTHER, REJECTED, STAIRS, TO_INSPECT,
-    PlannerConfig, SensorParams, TransitionThresholds)
-from sb2g_jax.bnb import SearchResult
-from sb2g_jax.grid import OccupancyGrid
+import importlib
 
 __version__ = "0.1.0"
 
+_SUBMODULES = ("active_search", "behaviors", "belief", "bnb", "calibrate", "checks", "collect", "compile_cache",
+               "config", "entropy", "episode", "graph", "grid", "mapping", "navigation", "observation", "sim",
+               "study", "world")
+_NAMES = {  # exported name -> the submodule that defines it
+    "PlannerConfig": "config", "SensorParams": "config", "TransitionThresholds": "config", "CLASS_NAMES": "config",
+    "FIRE_EXTINGUISHER": "config", "DOOR": "config", "STAIRS": "config", "OTHER": "config",
+    "NUM_CLASSES": "config", "TO_INSPECT": "config", "INSPECTED": "config", "REJECTED": "config",
+    "SearchResult": "bnb", "OccupancyGrid": "grid",
+    "Belief": "belief", "Detections": "belief", "ObjectBelief": "belief", "RobotBelief": "belief",
+}
+
+
+def __getattr__(name):
+    if name in _SUBMODULES:
+        return importlib.import_module(f"sb2g_jax.{name}")
+    if name in _NAMES:
+        value = getattr(importlib.import_module(f"sb2g_jax.{_NAMES[name]}"), name)
+        globals()[name] = value  # later lookups skip this function
+        return value
+    raise AttributeError(f"module 'sb2g_jax' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_SUBMODULES) | set(_NAMES))
+
+
 __all__ = [
-    "active_search", "behaviors", "belief", "bnb", "calibrate", "episode", "graph", "collect", "config", "entropy", "grid", "mapping", "navigation",
-    "observation", "sim", "study", "world",
+    "active_search", "behaviors", "belief", "bnb", "calibrate", "checks", "episode", "graph", "collect", "config",
+    "entropy", "grid", "mapping", "navigation", "observation", "sim", "study", "world",
     "PlannerConfig", "SearchResult",
     "Belief", "Detections", "ObjectBelief", "RobotBelief", "SensorParams", "TransitionThresholds",
     "OccupancyGrid", "CLASS_NAMES", "FIRE_EXTINGUISHER", "DOOR", "STAIRS", "OTHER", "NUM_CLASSES",

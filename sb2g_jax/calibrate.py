@@ -118,6 +118,8 @@ import os
 import pathlib
 import time
 import warnings
+import zipfile
+import zlib
 from typing import Any, Mapping, Optional, Union
 
 import chex
@@ -184,9 +186,30 @@ class DetectionLog:
         return int(self.detected.shape[0])
 
 
+class NanRowsError(ValueError):
+    """A log has NaN rows under ``nan_policy="refuse"``; ``base`` says how many and where (no advice)."""
+
+    def __init__(self, base: str):
+        self.base = base
+        super().__init__(base + "; pass nan_policy='skip' or 'report' to drop them")
+
+
 def _read_npz(path: pathlib.Path) -> dict[str, np.ndarray]:
-    with np.load(path, allow_pickle=False) as data:
-        return {k: np.asarray(data[k]) for k in data.files}
+    """The arrays of an ``.npz`` log; a truncated, empty or foreign file is a ``ValueError`` naming it."""
+    if path.stat().st_size == 0:
+        raise ValueError(f"{path}: empty file (not an .npz detection log)")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if not hasattr(data, "files"):
+                raise ValueError(f"{path}: a single .npy array, not an .npz detection log of named columns")
+            return {k: np.asarray(data[k]) for k in data.files}
+    except (zipfile.BadZipFile, EOFError, zlib.error) as err:
+        raise ValueError(f"{path}: truncated or not an .npz file ({err})") from None
+    except ValueError as err:
+        if "allow_pickle" in str(err):  # object arrays: no log sb2g writes holds Python objects
+            raise ValueError(f"{path}: holds Python object arrays, which a detection log never does "
+                             "(write logs with sb2g collect or calibrate.write_log)") from None
+        raise ValueError(f"{path}: not a readable .npz file ({err})") from None
 
 
 def _read_csv(path: pathlib.Path) -> dict[str, np.ndarray]:
@@ -315,7 +338,7 @@ def validate_log(columns: Mapping[str, Any], *, source: str = "<log>", nan_polic
         msg = (f"{source}: {nan_idx.size} NaN row(s) (NaN in a needed column), first at rows "
                f"{nan_idx[:_FIRST_INDICES].tolist()}")
         if nan_policy == "refuse":
-            raise ValueError(msg + "; pass nan_policy='skip' or 'report' to drop them")
+            raise NanRowsError(msg)
         if nan_policy == "report":
             warnings.warn(msg + "; these rows are dropped", UserWarning, stacklevel=2)
     keep = ~needed
@@ -996,6 +1019,7 @@ def calibrate_main(log_path: PathLike, out_path: PathLike, *, nan_policy: str = 
 
 __all__ = [
     "LOG_COLUMNS", "CSV_HEADER", "NAN_POLICIES", "UNKNOWN_CLASS", "FITTED_FIELDS", "DetectionLog", "FitResult",
+    "NanRowsError",
     "load_log_columns", "validate_log", "read_log", "write_log", "sample_log", "simulate_log", "log_likelihood",
     "log_geometry", "log_likelihood_given_geometry",
     "normalise_gamma", "fit", "reliability_table", "reliability_plot", "sensor_to_dict", "sensor_from_dict",

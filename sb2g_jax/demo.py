@@ -18,6 +18,7 @@ and the belief sets of DESIGN section 7. The whole walk is one jitted ``lax.scan
 from __future__ import annotations
 
 import pathlib
+import textwrap
 import time
 
 import jax
@@ -33,6 +34,15 @@ from sb2g_jax.grid import OccupancyGrid
 
 DEFAULT_DURATION = 200.0  # s simulated per episode: under 5 minutes on a 2-core CPU, compile included
 DEFAULT_OUT = "sb2g_demo"
+PAPER_DURATION = 700.0  # s: the paper's episodes (DESIGN section 8)
+# What one short episode per method can and cannot show, said before and after the run.
+SHOWS = ("what this shows: how each method explores one office and what it inspects in {duration:g} s. "
+         "What it cannot show: the paper's comparison. That needs {paper:g} s episodes over many offices: on 20 "
+         "offices x 700 s, SB2G inspected 9.30 of 10 objects, coverage + inspection 6.30, coverage 5.25 "
+         "(README, benchmarks/RESULTS.md); at {duration:g} s the methods have covered too little of the office to "
+         "be told apart, and one episode per method says nothing about spread.")
+PAPER_COMMAND = ("sb2g study --methods sb2g,coverage_inspect,coverage --episodes 5 --duration 700 "
+                 "--out runs/paper")
 
 
 def demo_spec(*, duration: float = DEFAULT_DURATION, seed: int = 0, methods=ep.METHODS) -> study.StudySpec:
@@ -57,28 +67,40 @@ def metrics_table(summary: dict, methods) -> str:
     return "\n".join(lines)
 
 
+def what_it_shows(duration: float) -> str:
+    """The plain statement of what a demo of ``duration`` s can and cannot show (``SHOWS``)."""
+    if duration >= PAPER_DURATION:
+        return (f"what this shows: one {duration:g} s episode per method in one office, the paper's episode length; "
+                "the paper's comparison is a mean over many offices: " + PAPER_COMMAND)
+    return SHOWS.format(duration=duration, paper=PAPER_DURATION)
+
+
 def run(*, duration: float = DEFAULT_DURATION, seed: int = 0, out_dir=DEFAULT_OUT, methods=ep.METHODS,
-        say=print, live=None) -> dict:
+        say=print, live=None, force: bool = False) -> dict:
     """Runs the demo into ``out_dir`` (a study folder) and writes its figures; returns a dict with the
     ``summary``, the ``figures`` written and the ``wall`` seconds.
 
     A folder that already holds this demo is reused (resumed or only re-plotted); one holding
-    another study raises ``ValueError`` and is not touched.
+    another study raises ``study.DifferentStudyError`` and is not touched; a non-empty folder
+    holding no study raises ``study.NotEmptyError`` unless ``force``.
     """
     t0 = time.perf_counter()
     spec = demo_spec(duration=duration, seed=seed, methods=methods).validate()
     out = pathlib.Path(out_dir)
     say(f"sb2g demo: {len(spec.methods)} methods ({', '.join(spec.methods)}) x 1 episode of {spec.duration:g} s "
         f"on the default two-floor office (seed {spec.seed}), one vmapped batch on {jax.devices()[0].device_kind}")
-    summary = study.run_study(spec, out, progress=None, live=live if live is not None else study.ProgressLine())
+    say(textwrap.fill(what_it_shows(spec.duration), 100, subsequent_indent="  "))
+    summary = study.run_study(spec, out, progress=None, live=live if live is not None else study.ProgressLine(),
+                              force=force)
     figures = plots.write_figures(out)
     wall = time.perf_counter() - t0
     say(metrics_table(summary, spec.methods))
     say("figures:")
     for p in figures:
         say(f"  {p}")
-    say(f"results in {out} (sb2g plot {out} redraws the figures); wall {wall:.0f} s. The paper's episodes are "
-        f"700 s: sb2g study --methods sb2g,coverage_inspect,coverage --episodes 5 --duration 700 --out runs/paper")
+    say(f"results in {out} (sb2g plot {out} redraws the figures); wall {wall:.0f} s.")
+    if spec.duration < PAPER_DURATION:
+        say(f"The paper's finding needs {PAPER_DURATION:g} s episodes over many offices: {PAPER_COMMAND}")
     return {"summary": summary, "figures": figures, "wall": wall}
 
 

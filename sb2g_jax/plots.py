@@ -25,6 +25,8 @@ import json
 import math
 import pathlib
 import textwrap
+import zipfile
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -96,8 +98,10 @@ def load(results_dir) -> StudyData:
         with np.load(path / "details.npz") as z:
             details = {k: z[k] for k in z.files}
         methods = list(spec["methods"])
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise NotAStudyError(f"{path}: unreadable study files: {err}") from err
+    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile, zlib.error) as err:
+        # A truncated .npz (a copy cut short, a full disk) fails here or on reading an array.
+        raise NotAStudyError(f"{path}: unreadable study files (truncated or damaged?): "
+                             f"{type(err).__name__}: {err}") from None
     need = ["time", *(f"{m}/inspected_mean" for m in methods)]
     need_d = ["nodes", "obj_interest", "world/occupancy", *(f"{m}/{k}" for m in methods
                                                            for k in ("pose", "node", "inspect_time", "inspect_path"))]
@@ -153,8 +157,85 @@ def _object_marker(ax, xy, cls: int, inspected: bool, *, size=10.0):
                 markerfacecolor=color if inspected else "white", markeredgecolor="black" if inspected else color)
 
 
+@dataclass(frozen=True)
+class PathsLayout:
+    """Sizes (inches) of the paths figure: ``rows`` x ``cols`` map panels, then a band for the legends.
+
+    Each method is a block of ``block_rows`` x ``block_cols`` panels, its floors (side by side for a
+    wide map, one above the other for a tall one); the blocks fill ``grid_cols`` columns, row by row.
+    """
+
+    rows: int
+    cols: int
+    block_rows: int
+    block_cols: int
+    grid_cols: int
+    panel_w: float
+    panel_h: float  # the map and its title line
+    legend_h: float
+    behaviour_cols: int
+    object_cols: int
+    width: float  # of the content (the caption band comes on top)
+    height: float
+
+    def cell(self, method: int, floor: int) -> tuple[int, int]:
+        """Grid row and column of a method's floor panel."""
+        br, bc = divmod(method, self.grid_cols)
+        if self.block_rows > 1:
+            return br * self.block_rows + floor, bc * self.block_cols
+        return br * self.block_rows, bc * self.block_cols + floor
+
+
+# Inches: the longer side of a map panel; the smallest figure width (title and legends need it);
+# the largest figure; one legend entry; one legend row; the margins for axis labels and titles.
+_PANEL_SIDE, _MIN_WIDTH, _MAX_WIDTH, _MAX_HEIGHT = 6.0, 8.5, 20.0, 18.0
+_ENTRY_W, _ROW_H, _LABEL_W, _LABEL_H, _TITLE_H = 2.1, 0.27, 1.0, 0.9, 0.45
+_TARGET_RATIO = 0.8  # height / width the grid of blocks aims for (a landscape page)
+
+
+def paths_layout(aspect: float, num_methods: int, num_floors: int, num_behaviours: int,
+                 num_objects: int) -> PathsLayout:
+    """The layout of the paths figure for maps of ``aspect`` = height / width (1:3 to 3:1 and beyond).
+
+    Panels keep the map's aspect, the longer side ``_PANEL_SIDE`` inches at most. A method's floors
+    form a block (side by side for a wide map, stacked for a tall one); the number of block columns
+    is the one that gives the largest panels within ``_MAX_WIDTH`` x ``_MAX_HEIGHT``; among those
+    within 10%, the fewest empty grid slots, then the figure closest to ``_TARGET_RATIO``. The figure is at least ``_MIN_WIDTH``
+    wide (the title, the caption and the legends need it); legend entries wrap into as many rows
+    as that width needs.
+    """
+    tall = aspect > 1.0
+    block_r, block_c = (num_floors, 1) if tall else (1, num_floors)
+    pw0 = _PANEL_SIDE / aspect if tall else _PANEL_SIDE
+    ph0 = pw0 * aspect
+    best = None
+    for gc in range(1, num_methods + 1):
+        gr = -(-num_methods // gc)
+        rows, cols = gr * block_r, gc * block_c
+        width0 = max(_MIN_WIDTH, cols * pw0 + _LABEL_W)
+        per_row = max(1, int(width0 // _ENTRY_W))
+        legend_rows = -(-num_behaviours // min(num_behaviours, per_row)) + -(-num_objects // min(num_objects, per_row))
+        legend_h = 2 * 0.3 + _ROW_H * legend_rows + 0.2
+        scale = min(1.0, (_MAX_WIDTH - _LABEL_W) / (cols * pw0),
+                    (_MAX_HEIGHT - _LABEL_H - legend_h) / (rows * (ph0 + _TITLE_H)))
+        width = max(_MIN_WIDTH, cols * pw0 * scale + _LABEL_W)
+        height = rows * (ph0 * scale + _TITLE_H) + legend_h + _LABEL_H
+        empty = gr * gc - num_methods
+        key = (round(math.log(scale) / math.log(1.1)), -empty, -abs(math.log(height / width / _TARGET_RATIO)), -gc)
+        if best is None or key > best[0]:
+            per_row = max(1, int(width // _ENTRY_W))
+            best = (key, PathsLayout(rows=rows, cols=cols, block_rows=block_r, block_cols=block_c, grid_cols=gc,
+                                     panel_w=pw0 * scale,
+                                     panel_h=ph0 * scale + _TITLE_H, legend_h=legend_h,
+                                     behaviour_cols=min(num_behaviours, per_row),
+                                     object_cols=min(num_objects, per_row), width=width, height=height))
+    return best[1]
+
+
 def paths_figure(data: StudyData, episode: int = 0) -> Figure:
-    """Robot paths of one traced episode: rows methods, columns floors, coloured by behaviour."""
+    """Robot paths of one traced episode over the floor plan, coloured by behaviour: one panel per
+    method and floor, laid out by ``paths_layout`` (methods in rows for wide maps, in columns for
+    tall ones)."""
     d = data.details
     k = d["world/occupancy"].shape[0]
     if not 0 <= episode < k:
@@ -174,16 +255,26 @@ def paths_figure(data: StudyData, episode: int = 0) -> Figure:
     methods = data.methods
 
     aspect = (extent[3] - extent[2]) / max(extent[1] - extent[0], 1e-9)
-    panel_w = 6.0
-    panel_h = panel_w * aspect + 0.5
-    legend_h = 1.0
-    fig = _figure(panel_w * len(floors) + 0.8, panel_h * len(methods) + legend_h + 0.6, data)
-    gs = fig.add_gridspec(len(methods) + 1, len(floors), height_ratios=[panel_h] * len(methods) + [legend_h])
-    axes = np.empty((len(methods), len(floors)), object)
-    for r in range(len(methods)):
-        for c in range(len(floors)):
-            axes[r, c] = fig.add_subplot(gs[r, c], sharex=axes[0, 0] if r or c else None,
-                                         sharey=axes[0, 0] if r or c else None)
+    used = sorted({int(n) for m in methods for n in d[f"{m}/node"][episode]})
+    behaviour = [Line2D([], [], color=NODE_COLOR.get(nodes[i], "k"), lw=3, label=NODE_LABEL.get(nodes[i], nodes[i]))
+                 for i in used]
+    objects = [Line2D([], [], marker=CLASS_STYLE[c][0], color=CLASS_STYLE[c][1], linestyle="none", markersize=9,
+                      mew=1.8, markeredgecolor="black", label=CLASS_STYLE[c][2]) for c in (0, 1, 2)]
+    objects += [Line2D([], [], marker="o", color="#d62728", markerfacecolor="white", mew=1.8, linestyle="none",
+                       markersize=9, label="hollow: not inspected"),
+                Line2D([], [], marker="x", color=CLASS_STYLE[3][1], mew=1.5, linestyle="none", markersize=7,
+                       label="distractor (look-alike)"),
+                Line2D([], [], marker="*", color="k", linestyle="none", markersize=12, label="start"),
+                Line2D([], [], marker="o", color="k", markerfacecolor="white", linestyle="none", markersize=8,
+                       label="end")]
+    lay = paths_layout(aspect, len(methods), len(floors), max(len(behaviour), 1), len(objects))
+    fig = _figure(lay.width, lay.height, data)
+    gs = fig.add_gridspec(lay.rows + 1, lay.cols, height_ratios=[lay.panel_h] * lay.rows + [lay.legend_h])
+    cells = {(r, c): lay.cell(r, c) for r in range(len(methods)) for c in range(len(floors))}
+    taken = set(cells.values())
+    axes = {}
+    for (r, c), (gr, gc) in cells.items():
+        axes[r, c] = fig.add_subplot(gs[gr, gc], sharex=axes.get((0, 0)), sharey=axes.get((0, 0)))
     for r, m in enumerate(methods):
         pose = d[f"{m}/pose"][episode]
         node = d[f"{m}/node"][episode]
@@ -214,36 +305,30 @@ def paths_figure(data: StudyData, episode: int = 0) -> Figure:
             ax.set_ylim(extent[2], extent[3])
             ax.set_aspect("equal")
             ax.tick_params(labelsize=8)
-            if r == 0:
-                ax.set_title(f"floor {f}", fontsize=11)
-            if c == 0:
-                ax.set_ylabel(f"{_label(m)}\ninspected {count}/{total}\n\ny (m)", fontsize=10)
+            floor = f", floor {f}" if len(floors) > 1 else ""
+            # At most two lines within the panel's width (about 14 characters of 9 pt text an inch).
+            title = textwrap.wrap(f"{_label(m)}{floor}: inspected {count}/{total}", max(12, int(lay.panel_w * 14)))
+            ax.set_title("\n".join(title[:2]), fontsize=9)
+            gr, gc = cells[r, c]
+            # Axis labels on the outer panels only (the maps share their axes).
+            if gc == 0:
+                ax.set_ylabel("y (m)", fontsize=9)
             else:
                 ax.tick_params(labelleft=False)
-            if r == len(methods) - 1:
+            if (gr + 1, gc) not in taken:
                 ax.set_xlabel("x (m)", fontsize=9)
             else:
                 ax.tick_params(labelbottom=False)
-    used = sorted({int(n) for m in methods for n in d[f"{m}/node"][episode]})
-    behaviour = [Line2D([], [], color=NODE_COLOR.get(nodes[i], "k"), lw=3, label=NODE_LABEL.get(nodes[i], nodes[i]))
-                 for i in used]
-    objects = [Line2D([], [], marker=CLASS_STYLE[c][0], color=CLASS_STYLE[c][1], linestyle="none", markersize=9,
-                      mew=1.8, markeredgecolor="black", label=CLASS_STYLE[c][2]) for c in (0, 1, 2)]
-    objects += [Line2D([], [], marker="o", color="#d62728", markerfacecolor="white", mew=1.8, linestyle="none",
-                       markersize=9, label="hollow: not inspected"),
-                Line2D([], [], marker="x", color=CLASS_STYLE[3][1], mew=1.5, linestyle="none", markersize=7,
-                       label="distractor (look-alike)"),
-                Line2D([], [], marker="*", color="k", linestyle="none", markersize=12, label="start"),
-                Line2D([], [], marker="o", color="k", markerfacecolor="white", linestyle="none", markersize=8,
-                       label="end")]
-    lax = fig.add_subplot(gs[len(methods), :])
+    lax = fig.add_subplot(gs[lay.rows, :])
     lax.axis("off")
-    first = lax.legend(handles=behaviour, loc="upper center", ncol=max(1, len(behaviour)), fontsize=9, frameon=False,
+    first = lax.legend(handles=behaviour, loc="upper center", ncol=lay.behaviour_cols, fontsize=9, frameon=False,
                        title="path colour: active behaviour", title_fontsize=9)
     lax.add_artist(first)
-    lax.legend(handles=objects, loc="lower center", ncol=len(objects), fontsize=9, frameon=False,
+    lax.legend(handles=objects, loc="lower center", ncol=lay.object_cols, fontsize=9, frameon=False,
                title="objects (filled: inspected by that method)", title_fontsize=9)
-    fig.suptitle(f"Robot paths per method (episode {episode}, {d['world/name'][episode]})", fontsize=13)
+    name = pathlib.Path(str(d["world/name"][episode])).name
+    fig.suptitle(textwrap.fill(f"Robot paths per method (episode {episode}, {name})", int(lay.width * 7)),
+                 fontsize=13)
     return fig
 
 
@@ -397,5 +482,5 @@ def write_figures(results_dir, out_dir=None, *, episode: int = 0, formats=FORMAT
     return written
 
 
-__all__ = ["FIGURES", "NotAStudyError", "StudyData", "load", "caption", "paths_figure", "progress_figure",
+__all__ = ["FIGURES", "NotAStudyError", "StudyData", "load", "caption", "PathsLayout", "paths_layout", "paths_figure", "progress_figure",
            "objects_figure", "write_figures"]

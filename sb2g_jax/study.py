@@ -66,6 +66,8 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
+import hashlib
+import inspect
 import json
 import math
 import os
@@ -80,6 +82,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from sb2g_jax import compile_cache
+from sb2g_jax.outputs import check_writable
 from sb2g_jax import episode as ep
 from sb2g_jax.config import CLASS_NAMES, OTHER
 from sb2g_jax import world as wd
@@ -93,6 +97,40 @@ CHUNK_DECISIONS = 50  # decisions per compiled call of a batch (progress is repo
 RESULT_KEYS = (*SCALARS, *(f"series_{k}" for k in (*SERIES, "time")), "inspect_time", "inspect_path", "obj_class",
                "obj_interest", "trace_pose", "trace_node")  # per-method arrays of the results (checkpoints)
 TRACE_FIELDS = ("time", "pose", "node", "inspected", "closest_sum", "path_length")  # Trace fields kept
+MAX_DURATION = 86400.0  # s: one simulated day; the per-decision results grow with it (host memory)
+MAX_SEED = 2**32 - 2  # PRNGKey(seed + 1) must fit 32 bits: larger seeds wrap and collide with small ones
+# A start whose traversable component is smaller than this (m^2) leaves no method room to move.
+MIN_REACHABLE_AREA = 4.0
+# Share of the device memory (host memory on a CPU) a batch may be estimated to take.
+MEMORY_FRACTION = 0.8
+
+
+class SpecError(ValueError):
+    """A study setting is invalid or does not fit: ``field`` is the ``StudySpec`` field, ``detail``
+    says what is allowed (``str(err)`` is ``"StudySpec.<field> <detail>"``)."""
+
+    def __init__(self, field: str, detail: str):
+        self.field, self.detail = field, detail
+        super().__init__(f"StudySpec.{field} {detail}")
+
+
+class DifferentStudyError(ValueError):
+    """``out_dir`` holds another study: ``differences`` lists ``(field, detail)`` for each setting that
+    differs (``field`` a ``StudySpec`` field, or "episode_config")."""
+
+    def __init__(self, out, differences):
+        self.out, self.differences = out, list(differences)
+        what = "; ".join(f"{f}: {d}" for f, d in self.differences)
+        super().__init__(f"{out} holds a different study ({what}); use another out_dir")
+
+
+class NotEmptyError(ValueError):
+    """``out_dir`` is not empty and holds no study (pass ``force=True`` to write into it)."""
+
+    def __init__(self, out, entries):
+        self.out, self.entries = out, list(entries)
+        shown = ", ".join(self.entries[:4]) + (" ..." if len(self.entries) > 4 else "")
+        super().__init__(f"{out} is not empty ({shown}) and holds no study; use another out_dir or force=True")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,33 +150,42 @@ class StudySpec:
         object.__setattr__(self, "worlds", tuple(str(w) for w in self.worlds))
 
     def validate(self) -> "StudySpec":
-        """Raises ``ValueError`` naming the field when a setting is invalid."""
+        """Checks every setting; returns ``self``. Raises ``SpecError`` (a ``ValueError``) naming the field.
+
+        Allowed: ``methods`` distinct names of ``episode.METHODS``; ``worlds`` "office" or existing
+        map YAML files; ``episodes`` and ``batch_size`` ints >= 1 (``batch_size`` a multiple of the
+        local device count); ``duration`` a number in (0, ``MAX_DURATION``] s; ``seed`` an int in
+        [0, ``MAX_SEED``]; ``mix_methods`` a bool. Ints must be ints (not bools or floats).
+        """
+        def is_int(v):
+            return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
         if not self.methods:
-            raise ValueError("StudySpec.methods must name at least one method")
+            raise SpecError("methods", "must name at least one method")
         for m in self.methods:
             if m not in ep.METHODS:
-                raise ValueError(f"StudySpec.methods: {m!r} is not one of {ep.METHODS}")
+                raise SpecError("methods", f"{m!r} is not one of {', '.join(ep.METHODS)}")
         if len(set(self.methods)) != len(self.methods):
-            raise ValueError(f"StudySpec.methods has duplicates: {self.methods}")
+            raise SpecError("methods", f"has duplicates: {', '.join(self.methods)}")
         if not self.worlds:
-            raise ValueError("StudySpec.worlds must name at least one world")
+            raise SpecError("worlds", "must name at least one world")
         for w in self.worlds:
             if w != OFFICE and not (w.endswith((".yaml", ".yml")) and pathlib.Path(w).is_file()):
-                raise ValueError(f"StudySpec.worlds: {w!r} is neither 'office' nor an existing map yaml")
-        if not isinstance(self.episodes, int) or self.episodes < 1:
-            raise ValueError(f"StudySpec.episodes must be an int >= 1, got {self.episodes!r}")
-        if not (isinstance(self.duration, (int, float)) and self.duration > 0):
-            raise ValueError(f"StudySpec.duration must be > 0 seconds, got {self.duration!r}")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"StudySpec.seed must be an int >= 0, got {self.seed!r}")
-        if not isinstance(self.batch_size, int) or self.batch_size < 1:
-            raise ValueError(f"StudySpec.batch_size must be an int >= 1, got {self.batch_size!r}")
+                raise SpecError("worlds", f"{w!r} is neither 'office' nor an existing map yaml")
+        if not is_int(self.episodes) or self.episodes < 1:
+            raise SpecError("episodes", f"must be an integer >= 1, got {self.episodes!r}")
+        if isinstance(self.duration, (bool, np.bool_)) or not isinstance(self.duration, (int, float, np.number)) \
+                or not 0 < self.duration <= MAX_DURATION:
+            raise SpecError("duration", f"must be a number of seconds in (0, {MAX_DURATION:g}], got {self.duration!r}")
+        if not is_int(self.seed) or not 0 <= self.seed <= MAX_SEED:
+            raise SpecError("seed", f"must be an integer in [0, {MAX_SEED}], got {self.seed!r}")
+        if not is_int(self.batch_size) or self.batch_size < 1:
+            raise SpecError("batch_size", f"must be an integer >= 1, got {self.batch_size!r}")
         if not isinstance(self.mix_methods, bool):
-            raise ValueError(f"StudySpec.mix_methods must be a bool, got {self.mix_methods!r}")
+            raise SpecError("mix_methods", f"must be a bool, got {self.mix_methods!r}")
         n = jax.local_device_count()
         if self.batch_size % n:
-            raise ValueError(f"StudySpec.batch_size ({self.batch_size}) must be a multiple of the local "
-                             f"device count ({n})")
+            raise SpecError("batch_size", f"({self.batch_size}) must be a multiple of the local device count ({n})")
         return self
 
     def to_dict(self) -> dict:
@@ -193,6 +240,247 @@ def study_worlds(spec: StudySpec, episodes=None):
     """The stacked ``World`` of the study's episodes (all by default, else those listed; leading axis
     ``episodes``), padded to one common shape."""
     return wd.stack_worlds([_episode_world(spec, i) for i in (range(spec.episodes) if episodes is None else episodes)])
+
+
+def _build_worlds(spec: StudySpec):
+    """``study_worlds(spec)``, with a missing or unreadable map reported as ``SpecError("worlds", ...)``."""
+    try:
+        return study_worlds(spec)
+    except (FileNotFoundError, ValueError) as err:
+        raise SpecError("worlds", f"cannot be built: {err}") from err
+
+
+# ----------------------------------------------------------------------------- world fingerprints
+#
+# A resume must run the same worlds as the start, and a map is more than its path: the same path
+# may hold another (or an edited) map, and the same map may move. So spec.json records, per entry
+# of spec.worlds, the SHA-256 of the map's YAML and image bytes and the generator's parameters
+# (its keyword defaults and world.py's constants); paths are not compared. The generator's code
+# itself is not hashed (the sb2g_jax version is recorded beside it).
+
+
+def _sha256(path: pathlib.Path) -> str:
+    return hashlib.sha256(pathlib.Path(path).read_bytes()).hexdigest()
+
+
+def _json_value(v):
+    return json.loads(json.dumps(v, default=repr))  # tuples -> lists, anything else -> its repr
+
+
+def _generator_params(fn) -> dict:
+    params = {k: _json_value(p.default) for k, p in inspect.signature(fn).parameters.items()
+              if p.default is not inspect.Parameter.empty}
+    consts = {f"world.{k}": _json_value(v) for k, v in sorted(vars(wd).items())
+              if k.isupper() and not k.startswith("_") and isinstance(v, (int, float, tuple))}
+    return {**params, **consts}
+
+
+def _map_image(yaml_path: pathlib.Path) -> pathlib.Path:
+    image = pathlib.Path(str(wd.parse_map_yaml(yaml_path).get("image", "")))
+    return image if image.is_absolute() else yaml_path.parent / image
+
+
+def world_fingerprint(name: str) -> dict:
+    """What identifies a study world: for a map, the SHA-256 of its YAML and image files; for both
+    kinds, the generator's parameters. JSON-ready; equal dicts mean the same worlds for every key."""
+    if name == OFFICE:
+        return {"kind": OFFICE, "generator": _generator_params(wd.office)}
+    path = pathlib.Path(name)
+    image = _map_image(path)
+    return {"kind": "ros_map", "yaml": path.name, "yaml_sha256": _sha256(path), "image": image.name,
+            "image_sha256": _sha256(image), "generator": _generator_params(wd.from_ros_map)}
+
+
+def _world_differences(old_names, old_prints, new_names, new_prints) -> list[tuple[str, str]]:
+    if len(old_names) != len(new_names):
+        return [("worlds", f"{len(old_names)} world(s) in the folder's study, {len(new_names)} requested")]
+    if old_prints is None or new_prints is None:  # spec.json of an sb2g_jax without fingerprints: paths only
+        return [] if list(old_names) == list(new_names) else [
+            ("worlds", f"{', '.join(old_names)} in the folder's study, {', '.join(new_names)} requested")]
+    found = []
+    for name, old, new in zip(new_names, old_prints, new_prints):
+        if old.get("kind") != new["kind"]:
+            found.append(f"{name} is a {new['kind']} world, the folder's study had a {old.get('kind')} world there")
+            continue
+        for part, label in (("yaml_sha256", "map YAML"), ("image_sha256", f"map image {new.get('image')}")):
+            if part in new and old.get(part) != new[part]:
+                found.append(f"{name}: the {label} differs from the one the study started with "
+                             f"(sha256 {str(old.get(part))[:12]} in spec.json, {new[part][:12]} now)")
+        g_old, g_new = old.get("generator", {}), new["generator"]
+        changed = [f"{k} {g_old.get(k)!r} -> {g_new.get(k)!r}" for k in sorted(set(g_old) | set(g_new))
+                   if g_old.get(k) != g_new.get(k)]
+        if changed:
+            found.append(f"{name}: the world generator's parameters differ ({', '.join(changed[:4])}"
+                         f"{' ...' if len(changed) > 4 else ''})")
+    return [("worlds", d) for d in dict.fromkeys(found)]
+
+
+def _record_differences(old: dict, new: dict) -> list[tuple[str, str]]:
+    """``(field, detail)`` for each setting of the spec.json record ``old`` that differs from ``new``."""
+    try:
+        spec = StudySpec(**old["spec"]).to_dict()  # fields added later take their defaults
+    except (KeyError, TypeError):
+        return [("spec", "the folder's spec.json is not a study record")]
+    diffs = [(k, f"{spec[k]!r} in the folder's study, {v!r} requested") for k, v in new["spec"].items()
+             if k != "worlds" and spec.get(k) != v]
+    if old.get("episode_config") != new["episode_config"]:
+        diffs.append(("episode_config", "the episode settings (EpisodeConfig) differ from the folder's study "
+                                        "(other settings, or another sb2g_jax version)"))
+    return diffs + _world_differences(spec["worlds"], old.get("worlds"), new["spec"]["worlds"], new.get("worlds"))
+
+
+def check_resume(out: pathlib.Path, record: dict) -> bool:
+    """Whether ``out`` holds the study of spec.json ``record`` (resume); raises ``DifferentStudyError``
+    naming each setting that differs when it holds another one. Reads only."""
+    spec_path = pathlib.Path(out) / "spec.json"
+    if not spec_path.is_file():
+        return False
+    try:
+        old = json.loads(spec_path.read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{spec_path}: unreadable ({err}); use another out_dir") from err
+    diffs = _record_differences(old, record) if isinstance(old, dict) else [("spec", "not a study record")]
+    if diffs:
+        raise DifferentStudyError(out, diffs)
+    return True
+
+
+def _prepare_out(out: pathlib.Path, record: dict, *, force: bool, need_bytes: int) -> bool:
+    """Checks that ``out`` can take the study and writes its spec.json; returns whether it resumes.
+
+    Refuses (nothing written) a folder whose spec.json differs (``DifferentStudyError``), a non-empty
+    folder without spec.json unless ``force`` (``NotEmptyError``; even with ``force``, one that holds
+    checkpoints: they belong to an unknown study), and one that cannot be written (``OSError``).
+    """
+    if check_resume(out, record):
+        check_writable(out, need_bytes)
+        return True
+    spec_path = out / "spec.json"
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"{out} exists and is not a folder")
+    entries = sorted(p.name for p in out.iterdir() if p.name != ".spec.json.tmp") if out.is_dir() else []
+    if entries and (not force or "checkpoints" in entries):
+        raise NotEmptyError(out, entries)
+    check_writable(out, need_bytes)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = spec_path.with_name(".spec.json.tmp")
+    tmp.write_text(json.dumps(record, indent=2, sort_keys=True))
+    tmp.replace(spec_path)  # a killed start leaves no half-written spec.json
+    return False
+
+
+def check_reachable(spec: StudySpec, worlds) -> None:
+    """Raises ``SpecError("worlds")`` when the start of a map world has less than ``MIN_REACHABLE_AREA``
+    m^2 of traversable cells (with the robot's clearance) to move in: every method would stand still."""
+    seen = set()
+    for i in range(spec.episodes):
+        name = spec.worlds[i % len(spec.worlds)]
+        if name == OFFICE or name in seen:  # the office generator always leaves rooms to explore
+            continue
+        seen.add(name)
+        w = jax.tree.map(lambda a: np.asarray(a[i]), worlds)
+        reach, _ = wd.reachability(w)
+        res = float(w.resolution)
+        area = float(reach.sum()) * res * res
+        if area < MIN_REACHABLE_AREA:
+            raise SpecError("worlds", f"{name}: the start's traversable area is {area:.1f} m^2 at {res:g} m cells "
+                                      f"(robot clearance {wd.ROBOT_CLEARANCE} m), under {MIN_REACHABLE_AREA:g} m^2: "
+                                      "no method could move; use a map with more free space or finer cells")
+
+
+# ------------------------------------------------------------------------------------- memory
+#
+# Device memory of a batch: a linear fit to XLA's memory analysis (arguments + outputs +
+# temporaries) of the compiled chunk program for four worlds (two offices of 8512 and 34048 cells,
+# the aws_small_house and intel_lab_seattle maps: 24477 cells / 128 wall boxes and 134112 cells /
+# 2496 boxes; CPU, default EpisodeConfig, batch 1; residuals under 0.6 MB): 5.1 MB + 66 B per cell
+# (floors x rows x columns: the belief's maps, the distance fields) + 9.5 KB per wall box of a floor
+# (the simulator's geoms, which every LIDAR ray tests). A second episode in the batch added less
+# than that (0.5 MB of the 1.5 MB predicted at 8512 cells), so counting every term but the fixed one
+# per episode is on the safe side. Measured on a CPU; a GPU's temporaries may differ.
+_BATCH_BYTES_FIXED = 5 * 2**20
+_EPISODE_BYTES_PER_CELL = 66
+_EPISODE_BYTES_PER_BOX = 9500
+_TRACE_BYTES_PER_DECISION = 64
+
+
+def episode_bytes(config: ep.EpisodeConfig, worlds, chunk: int = CHUNK_DECISIONS) -> int:
+    """Estimated device bytes one episode adds to a batch (``worlds`` stacked or one World)."""
+    f, h, w = (int(n) for n in worlds.occupancy.shape[-3:])
+    boxes = int(worlds.wall_boxes.shape[-2])
+    length, _ = chunking(config.num_decisions, chunk)
+    return (_EPISODE_BYTES_PER_CELL * f * h * w + _EPISODE_BYTES_PER_BOX * boxes
+            + _TRACE_BYTES_PER_DECISION * length)
+
+
+def results_bytes(spec: StudySpec, num_decisions: int, num_objects: int) -> int:
+    """Host bytes of the per-episode results (``_empty_results``) of the whole study."""
+    e, d, o, k = spec.episodes, num_decisions, num_objects, min(TRACED_EPISODES, spec.episodes)
+    per_method = 4 * e * (len(SCALARS) + 4 * d + 3 * o) + e * o + k * d * 20
+    return per_method * len(spec.methods)
+
+
+def output_bytes(spec: StudySpec, config: ep.EpisodeConfig, worlds) -> int:
+    """Disk bytes a study writes, roughly: two checkpoints of the results, the details and the rest."""
+    f, h, w = (int(n) for n in worlds.occupancy.shape[-3:])
+    results = results_bytes(spec, config.num_decisions, int(worlds.obj_mask.shape[-1]))
+    return 3 * results + min(TRACED_EPISODES, spec.episodes) * f * h * w + 2**20
+
+
+def available_memory() -> tuple[int, str]:
+    """``(bytes, where)``: the first local device's memory limit, or on a CPU the host's available memory."""
+    dev = jax.local_devices()[0]
+    try:
+        stats = dev.memory_stats() or {}
+    except (AttributeError, NotImplementedError, RuntimeError):
+        stats = {}
+    if stats.get("bytes_limit"):
+        return int(stats["bytes_limit"]), f"{dev.device_kind} memory"
+    try:
+        with open("/proc/meminfo") as f:
+            info = dict(line.split(":", 1) for line in f)
+        return int(info["MemAvailable"].split()[0]) * 1024, "available host memory"
+    except (OSError, KeyError, ValueError):
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"), "host memory"
+
+
+def memory_plan(spec: StudySpec, config: ep.EpisodeConfig, worlds, *, limit: int | None = None,
+                chunk: int = CHUNK_DECISIONS) -> dict:
+    """The memory estimate of a study: ``episode`` (``episode_bytes``) and ``batch`` bytes on the device
+    (a fixed part plus one ``episode`` per episode of a batch), ``results`` bytes
+    on the host, the ``limit`` they are held to (``MEMORY_FRACTION`` of ``available_memory()``
+    unless given), ``where`` that limit comes from and the largest batch size that ``fits``."""
+    avail, where = available_memory()
+    limit = int(MEMORY_FRACTION * avail) if limit is None else int(limit)
+    per = episode_bytes(config, worlds, chunk)
+    n = jax.local_device_count()
+    return {"episode": per, "batch": _BATCH_BYTES_FIXED + per * spec.batch_size, "limit": limit, "where": where,
+            "results": results_bytes(spec, config.num_decisions, int(worlds.obj_mask.shape[-1])),
+            "fits": max(0, limit - _BATCH_BYTES_FIXED) // per // n * n}
+
+
+def _gib(b: float) -> str:
+    return f"{b / 2**30:.1f} GiB" if b >= 2**30 else f"{b / 2**20:.0f} MiB"
+
+
+def check_memory(spec: StudySpec, config: ep.EpisodeConfig, worlds, *, limit: int | None = None,
+                 chunk: int = CHUNK_DECISIONS) -> dict:
+    """``memory_plan``, raising ``SpecError`` (``batch_size``, or ``episodes`` for the host-side results)
+    when the study would not fit, with the batch size that would."""
+    plan = memory_plan(spec, config, worlds, limit=limit, chunk=chunk)
+    f, h, w = (int(n) for n in worlds.occupancy.shape[-3:])
+    if plan["batch"] > plan["limit"]:
+        size = f"{f} floor(s) of {h} x {w} cells"
+        hint = (f"use a batch size of {plan['fits']} or less" if plan["fits"] >= 1 else
+                "even one episode does not fit: use a smaller map or coarser cells")
+        raise SpecError("batch_size", f"{spec.batch_size}: a batch needs about {_gib(plan['batch'])} "
+                                      f"({_gib(plan['episode'])} per episode of {size}), over the {_gib(plan['limit'])} "
+                                      f"it may take ({MEMORY_FRACTION:.0%} of the {plan['where']}); {hint}")
+    if plan["results"] > plan["limit"]:
+        raise SpecError("episodes", f"{spec.episodes} x {spec.duration:g} s: the per-decision results need about "
+                                    f"{_gib(plan['results'])} of host memory, over {_gib(plan['limit'])}; "
+                                    "run fewer episodes or shorter ones")
+    return plan
 
 
 def episode_keys(spec: StudySpec):
@@ -333,16 +621,19 @@ def _empty_results(spec: StudySpec, num_decisions: int, num_objects: int) -> dic
 
 
 def _spec_record(spec: StudySpec, config: ep.EpisodeConfig) -> dict:
-    return {"spec": spec.to_dict(), "episode_config": repr(config)}
+    """spec.json: the spec, the EpisodeConfig repr, the world fingerprints and the writer's version."""
+    from sb2g_jax import __version__
+
+    try:
+        prints = [world_fingerprint(w) for w in spec.worlds]
+    except (OSError, ValueError) as err:  # a map YAML or image that cannot be read
+        raise SpecError("worlds", f"cannot be read: {err}") from err
+    return {"spec": spec.to_dict(), "episode_config": repr(config), "worlds": prints, "sb2g_jax": __version__}
 
 
 def _same_record(old: dict, new: dict) -> bool:
     """Whether a spec.json record describes the requested study (fields added later take their defaults)."""
-    try:
-        spec = StudySpec(**old["spec"])
-    except (KeyError, TypeError):
-        return False
-    return spec.to_dict() == new["spec"] and old.get("episode_config") == new["episode_config"]
+    return not _record_differences(old, new)
 
 
 def _ci(x: np.ndarray) -> float:
@@ -485,12 +776,19 @@ def load_results(out_dir) -> dict:
 
 def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | None = print,
               config: ep.EpisodeConfig | None = None, live: Callable[..., None] | None = None,
-              chunk: int = CHUNK_DECISIONS) -> dict:
+              chunk: int = CHUNK_DECISIONS, force: bool = False, memory_limit: int | None = None) -> dict:
     """Runs (or resumes) a study and writes its outputs to ``out_dir``; returns the summary dict.
+
+    Everything is checked before anything is written: the spec, the episode settings, the worlds
+    (maps readable, room to move: ``check_reachable``), the memory a batch needs
+    (``check_memory``), the output folder (writable, free space; a spec.json there must describe
+    this study, worlds included: ``world_fingerprint``). A refused start leaves ``out_dir`` as it was.
 
     Args:
       spec: the study.
-      out_dir: output folder (created). If it holds a spec.json, it must equal this study's.
+      out_dir: output folder (created). If it holds a spec.json, it must describe this study (same
+        settings and the same world files, wherever they now lie): the study resumes. Otherwise it
+        must be empty or absent, unless ``force``.
       progress: called with one line per batch (``None`` for silence).
       config: episode settings other than the duration (default ``EpisodeConfig()``);
         ``spec.duration`` replaces its duration.
@@ -498,21 +796,25 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
         (bar, episodes, simulated seconds, wall time, ETA); default a ``ProgressLine`` on stderr,
         or nothing when ``progress`` is ``None``.
       chunk: decisions per compiled call (``run_batch``); results do not depend on it.
+      force: write into a non-empty folder that holds no study (its files of the study's names are
+        replaced; a folder with a checkpoints/ folder but no spec.json is refused even then).
+      memory_limit: bytes a batch may take (default ``MEMORY_FRACTION`` of the device's memory).
+
+    Raises:
+      SpecError: a setting is invalid, a world cannot be built or leaves no room to move, or a batch
+        would not fit in memory (the message suggests a batch size).
+      DifferentStudyError, NotEmptyError, OSError: the output folder cannot take this study.
     """
     spec.validate()
     config = dataclasses.replace(config or ep.EpisodeConfig(), duration=float(spec.duration)).validate()
     chunking(config.num_decisions, chunk)  # validates chunk
     out = pathlib.Path(out_dir)
     record = _spec_record(spec, config)
-    spec_path = out / "spec.json"
-    if spec_path.exists():
-        old = json.loads(spec_path.read_text())
-        if not _same_record(old, record):
-            raise ValueError(f"{out} holds a different study (spec.json differs from the requested spec): "
-                             f"{old} != {record}; use another out_dir")
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        spec_path.write_text(json.dumps(record, indent=2, sort_keys=True))
+    check_resume(out, record)  # before building worlds: a refusal costs nothing
+    worlds = _build_worlds(spec)
+    check_reachable(spec, worlds)
+    plan = check_memory(spec, config, worlds, limit=memory_limit, chunk=chunk)
+    _prepare_out(out, record, force=force, need_bytes=output_bytes(spec, config, worlds))
     say = progress or (lambda _: None)
     if live is None:
         live = ProgressLine() if progress is not None else (lambda text, done=False: None)
@@ -535,7 +837,8 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
     batches = spec.batches()
     total, bs = len(batches), spec.batch_size
     if start < total:
-        worlds = study_worlds(spec)
+        say(f"memory: about {_gib(plan['episode'])} per episode, {_gib(plan['batch'])} per batch of {spec.batch_size} "
+            f"({_gib(plan['limit'])} allowed, {MEMORY_FRACTION:.0%} of the {plan['where']})")
         if results is None:
             results = _empty_results(spec, config.num_decisions, int(worlds.obj_mask.shape[1]))
         interest = np.asarray(jax.vmap(ep.interest_mask)(worlds))
@@ -558,7 +861,7 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
                 f_b = jax.device_put(stack_flags([m for m, _ in padded]), sharding)
             label = _batch_label(items)
             if step == start:
-                live(f"batch {step + 1}/{total} {label}: compiling (a minute or more on a CPU), then "
+                live(f"batch {step + 1}/{total} {label}: {compile_cache.compiling_note()}, then "
                      f"{count} chunk(s) of {length} decisions")
             t_chunk = [time.perf_counter()]
 
@@ -596,6 +899,8 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
     return summary
 
 
-__all__ = ["StudySpec", "run_study", "run_batch", "stack_flags", "batch_sharding", "batch_put", "chunking", "load_results", "ProgressLine",
+__all__ = ["StudySpec", "SpecError", "DifferentStudyError", "NotEmptyError", "world_fingerprint", "check_reachable",
+           "check_resume", "check_memory", "memory_plan", "episode_bytes", "results_bytes", "output_bytes", "available_memory",
+           "check_writable", "MAX_DURATION", "MAX_SEED", "MIN_REACHABLE_AREA", "MEMORY_FRACTION", "run_study", "run_batch", "stack_flags", "batch_sharding", "batch_put", "chunking", "load_results", "ProgressLine",
            "maybe_initialize_distributed", "study_worlds", "episode_keys", "summarize", "timeseries", "details",
            "TRACED_EPISODES", "CHUNK_DECISIONS"]

@@ -1351,6 +1351,13 @@ def builtin_worlds(directory=None) -> list[str]:
     return names
 
 
+def builtin_map_yaml(name: str, directory=None) -> pathlib.Path | None:
+    """The map YAML of the built-in map ``name`` (a folder of the maps dir), or ``None`` if there is none."""
+    d = pathlib.Path(directory) if directory is not None else maps_dir()
+    folder = d / name
+    return _map_yaml(folder) if name and "/" not in name and folder.is_dir() else None
+
+
 def builtin_world(name: str, key, *, directory=None, **kwargs) -> World:
     """Builds a built-in world by name (see ``builtin_worlds``): ``office(key, **kwargs)`` or the map folder's
     ``from_ros_map(yaml, key, **kwargs)``."""
@@ -1403,5 +1410,6 @@ def world_summary(world: World) -> str:
 __all__ = [
     "World", "office", "from_ros_map", "load_ros_map", "parse_map_yaml", "pad_world", "stack_worlds",
     "reachability", "wall_boxes_cells", "rasterize_boxes", "world_summary", "builtin_worlds", "builtin_world",
+    "builtin_map_yaml",
     "maps_dir", "ROBOT_CLEARANCE", "REACH_M", "MAX_OBJECTS", "OFFICE_MAX_WALL_BOXES",
 ]
