@@ -173,6 +173,7 @@ def _load_sensor(path):
 
 
 def _methods(text: str) -> tuple:
+    _quiet_mjx_import()
     from sb2g_jax import episode as ep
 
     methods = tuple(m.strip() for m in text.split(","))
@@ -182,8 +183,20 @@ def _methods(text: str) -> tuple:
     return methods
 
 
+def _quiet_mjx_import() -> None:
+    """Imports MuJoCo MJX with its notices about optional backends it did not find ("Failed to import
+    warp", printed to stdout) kept off the command's output, which holds results."""
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        import mujoco.mjx  # noqa: F401
+
+
 def _enable_cache(args) -> None:
     from sb2g_jax import compile_cache
+
+    _quiet_mjx_import()
 
     if getattr(args, "no_cache", False):
         import jax
@@ -216,8 +229,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     _check_duration(args.duration)
     seed = _check_seed(args.seed) if args.seed is not None else 0
     out = pathlib.Path(args.out)
-    _check_study_out(out, args.force, "demo")
+    _check_out_folder(out)
     methods = _methods(args.methods)
+    _check_study_out(out, args.force, "demo")
     _enable_cache(args)
     from sb2g_jax import compile_cache, demo, study
 
@@ -321,6 +335,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
                               out=lambda s: print(s, file=sys.stderr))
     tmp = out.with_name(f".{out.name}.partial{out.suffix}")
     try:
+        out.parent.mkdir(parents=True, exist_ok=True)
         cal.write_log(tmp, columns)
         tmp.replace(out)  # a log is either complete or absent
     except OSError as err:
@@ -489,6 +504,7 @@ def _study_spec(args: argparse.Namespace):
             raise _UsageError(f"{names[_STUDY_KEYS[key]]} must be {allowed}, got {v:g}"
                               if isinstance(v, float) else f"{names[_STUDY_KEYS[key]]} must be {allowed}, got {v}")
     _use_maps_dir(args)
+    _quiet_mjx_import()
     from sb2g_jax import episode as ep
     from sb2g_jax import study
 
@@ -504,10 +520,19 @@ def _study_spec(args: argparse.Namespace):
         raise _UsageError(_spec_message(err, names)) from err
 
 
+def _summary_line(method: str, row: dict) -> str:
+    """One method's line of the study summary; no interval where summary.json has null (one episode)."""
+    ci = row["inspected_ci95"]
+    spread = f"+-{ci:.2f}" if ci is not None else "no interval: one episode"
+    n = row["episodes"]
+    return f"  {method}: inspected {row['inspected_mean']:.2f} ({spread}) over {n} episode{'s' if n != 1 else ''}"
+
+
 def _cmd_study(args: argparse.Namespace) -> int:
     out = pathlib.Path(args.out)
+    _check_out_folder(out)
+    spec, names = _study_spec(args)  # the flags first, then the folder
     _check_study_out(out, args.force)
-    spec, names = _study_spec(args)
     _enable_cache(args)
     from sb2g_jax import compile_cache, study
 
@@ -533,9 +558,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
         raise _UsageError(f"--out: {err.strerror or err}{hint}") from err
     _record_compile(clock)
     for method, row in summary.items():
-        ci = row["inspected_ci95"]
-        spread = f"+-{ci:.2f}" if ci is not None else "no interval: one episode"
-        print(f"  {method}: inspected {row['inspected_mean']:.2f} ({spread}) over {row['episodes']} episodes")
+        print(_summary_line(method, row))
     print(f"results in {out}/summary.json, episodes.csv, timeseries.npz, details.npz; figures: sb2g plot {out}")
     print(f"done in {_clock(time.perf_counter() - t0)} wall ({compile_cache.summary(clock)})")
     return 0

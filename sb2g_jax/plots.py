@@ -224,11 +224,12 @@ def paths_layout(aspect: float, num_methods: int, num_floors: int, num_behaviour
         key = (round(math.log(scale) / math.log(1.1)), -empty, -abs(math.log(height / width / _TARGET_RATIO)), -gc)
         if best is None or key > best[0]:
             per_row = max(1, int(width // _ENTRY_W))
+            balanced = lambda n: -(-n // -(-n // per_row))  # noqa: E731 (as many columns, rows equally full)
             best = (key, PathsLayout(rows=rows, cols=cols, block_rows=block_r, block_cols=block_c, grid_cols=gc,
                                      panel_w=pw0 * scale,
                                      panel_h=ph0 * scale + _TITLE_H, legend_h=legend_h,
-                                     behaviour_cols=min(num_behaviours, per_row),
-                                     object_cols=min(num_objects, per_row), width=width, height=height))
+                                     behaviour_cols=balanced(num_behaviours), object_cols=balanced(num_objects),
+                                     width=width, height=height))
     return best[1]
 
 

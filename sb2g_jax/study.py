@@ -19,7 +19,8 @@ chunks a progress line (bar, episodes, simulated seconds, wall time, ETA) goes t
 
 ``run_study(spec, out_dir)`` writes::
 
-  out_dir/spec.json          the spec (plus the EpisodeConfig repr); a rerun must match it
+  out_dir/spec.json          the spec, the EpisodeConfig repr and a fingerprint of every world
+                             (``world_fingerprint``); a rerun must match it
   out_dir/checkpoints/step_N orbax checkpoint after N batches: all results so far + next batch index
   out_dir/summary.json       per method: inspected_mean, inspected_ci95, time_to_all_mean, path_length_mean,
                              false_inspections_mean, failures_mean, episodes
@@ -55,10 +56,22 @@ Sharding: the episode axis of each batch is split over a 1-D ``Mesh`` of all loc
 ``SB2G_NUM_PROCESSES`` and ``SB2G_PROCESS_ID`` are set; ``run_study`` itself still shards over local
 devices only (each process would run the whole study: splitting work across processes is not done yet).
 
-Resume: on start, if ``out_dir/spec.json`` exists and equals the requested spec, the study continues
-from the latest complete checkpoint (orbax writes a step to a temporary directory and renames it,
-so a process killed mid-write leaves the previous step); if it differs, ``ValueError`` and nothing
-in ``out_dir`` is touched.
+Resume: on start, if ``out_dir/spec.json`` exists and describes the requested study, the study
+continues from the latest complete checkpoint (orbax writes a step to a temporary directory and
+renames it, so a process killed mid-write leaves the previous step). "Describes" means the same
+settings, the same EpisodeConfig and the same worlds, where a map world is identified by the
+SHA-256 of its YAML and image files and both kinds by the generator's parameters (keyword
+defaults and world.py's constants), not by its path: a map edited or replaced under the same path
+is refused, the same files moved elsewhere resume. (A spec.json written before fingerprints
+existed is compared by path.) Otherwise ``DifferentStudyError`` names each difference and nothing
+in ``out_dir`` is touched. A folder without spec.json must be empty or absent (``NotEmptyError``
+unless ``force``).
+
+Before anything is written, ``run_study`` checks what would make the start fail or mislead: the
+spec's values (``SpecError`` naming the field and the allowed range), that every world builds,
+that a map leaves the robot room to move (``check_reachable``), that a batch fits in memory
+(``check_memory``, which suggests a batch size), that the output folder is writable with room
+for the results. So a refused start leaves no spec.json behind.
 """
 
 from __future__ import annotations
@@ -890,9 +903,11 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
                                                             "results": results}))
             mngr.wait_until_finished()
             wall = time.perf_counter() - t0
-            eta = wall / (step + 1 - start) * (total - step - 1)
+            # As the live line: from the chunks after the first (which compiled), not the wall so far.
+            timed, left = chunk_walls[1:], (total - step - 1) * count
+            eta = sum(timed) / len(timed) * left if timed else (0.0 if left == 0 else float("nan"))
             say(f"{label} (batch {step + 1}/{total}): {len(items) * spec.duration:.0f} simulated s "
-                f"in this batch, wall {wall:.1f} s, ETA {eta:.0f} s")
+                f"in this batch, wall {wall:.1f} s, ETA {_clock(eta)} (compile excluded)")
     mngr.close()
     summary = _write_outputs(out, spec, results)
     say(f"study done: {out / 'summary.json'}")

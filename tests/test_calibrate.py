@@ -99,13 +99,23 @@ def test_fit_recovers_random_truths(seed):
     result.params.validate()
 
 
-def test_calibrate_main_end_to_end(tmp_path):
-    """Draw 0 through the file path: npz -> calibrate_main -> JSON (+ PNG, orbax) -> SensorParams."""
+def test_calibrate_main_end_to_end(tmp_path, capsys):
+    """Draw 0 through the command: npz -> sb2g calibrate (calibrate_main) -> JSON (+ PNG, orbax) -> SensorParams,
+    and what it prints: every fitted field with its standard error, where the fit and the plot went."""
+    from sb2g_jax import cli
+
     truth = _draw_truth(0)
     log_path = tmp_path / "log.npz"
     cal.write_log(log_path, _simulate(0, truth))
     out = tmp_path / "fit.json"
-    doc = cal.calibrate_main(log_path, out, checkpoint_dir=tmp_path / "ckpt")
+    assert cli.main(["calibrate", str(log_path), "--out", str(out), "--checkpoint", str(tmp_path / "ckpt")]) == 0
+    printed = capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    for name in cal.FITTED_FIELDS:
+        line = next(l for l in printed.splitlines() if l.split() and l.split()[0] == name)
+        assert line.count("+-") == np.size(doc["report"]["values"][name]) and "?" not in line, line
+    assert "unidentified" not in printed
+    assert f"fit written to {out}" in printed and str(tmp_path / "fit.reliability.png") in printed
     report = doc["report"]
     _check_recovery(truth, report["values"], report["std_errors"])
     fitted = cal.read_sensor_json(out)
@@ -297,3 +307,14 @@ def test_json_and_orbax_round_trip(tmp_path):
     (tmp_path / "badp.json").write_text(json.dumps(dict(flat, p0=[1.5, 0.9, 0.9, 0.4])))
     with pytest.raises(ValueError, match="SensorParams.p0"):
         cal.read_sensor_json(tmp_path / "badp.json")
+
+
+def test_fit_table_flags_unidentified_fields():
+    from sb2g_jax import cli
+
+    doc = {"report": {"values": {"p0": [0.9, 0.5], "sigma_pd": 0.05},
+                      "std_errors": {"p0": [0.01, "inf"], "sigma_pd": 0.002},
+                      "hessian": {"unidentified": ["p0"]}}}
+    lines = cli._fit_table(doc)
+    assert lines[0].split()[0] == "p0" and "0.9 +- 0.01" in lines[0] and "0.5 +- ?" in lines[0]
+    assert "unidentified" in lines[0] and "unidentified" not in lines[1] and "0.05 +- 0.002" in lines[1]

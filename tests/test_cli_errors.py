@@ -375,3 +375,11 @@ def test_version_and_help(place):
     assert r.returncode == 0
     text = " ".join(r.stdout.split())
     assert "checkpointed" in text and "resumes" in text and "--no-cache" in text and "--force" in text
+
+
+def test_one_episode_summary_prints_no_interval_where_summary_json_has_null():
+    from sb2g_jax import cli
+
+    assert cli._summary_line("sb2g", {"inspected_ci95": None, "inspected_mean": 4.0, "episodes": 1}) == \
+        "  sb2g: inspected 4.00 (no interval: one episode) over 1 episode"
+    assert "(+-0.50)" in cli._summary_line("sb2g", {"inspected_ci95": 0.5, "inspected_mean": 4.0, "episodes": 5})

@@ -5,6 +5,11 @@ so its compiled program is shared with test_study and test_cli in one pytest pro
 """
 
 import json
+import pathlib
+
+import matplotlib.legend
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+import numpy as np
 
 import pytest
 
@@ -78,3 +83,70 @@ def test_cli_plot_bad_episode_exits_2(study_dir, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--episode" in err[0]
     assert not (study_dir / "nope").exists()
+
+
+# ------------------------------------------------------------------------------- paths layout
+
+
+def _synthetic(aspect: float, floors: int, methods=("sb2g", "coverage_inspect", "coverage", "oracle"),
+               long_side: int = 60, res: float = 0.5) -> plots.StudyData:
+    """A StudyData of one episode over a walled map of ``aspect`` = height / width (no study run needed)."""
+    h, w = (long_side, int(long_side / aspect)) if aspect > 1 else (int(long_side * aspect), long_side)
+    occ = np.zeros((1, floors, h, w), np.int8)
+    occ[..., 0, :] = occ[..., -1, :] = occ[..., :, 0] = occ[..., :, -1] = 1
+    o, t = 6, np.linspace(0.0, 1.0, 30)
+    rng = np.random.default_rng(0)
+    pos = np.concatenate([rng.uniform([1, 1], [w * res - 1, h * res - 1], (o, 2)), np.ones((o, 1))], 1)
+    d = {"methods": np.array(methods), "nodes": np.array(ep.NODES), "world/occupancy": occ,
+         "world/floor_mask": np.ones((1, floors), bool), "world/resolution": np.array([res]),
+         "world/origin": np.zeros((1, 2)), "world/floor_height": np.array([5.0]),
+         "world/start_pose": np.array([[1.0, 1.0, 0.0, 0.0]]), "world/obj_pos": pos[None],
+         "world/obj_class": np.array([[0, 0, 1, 2, 3, 3]]), "world/obj_floor": (np.arange(o) % floors)[None],
+         "world/obj_mask": np.ones((1, o), bool), "world/stair_top": np.zeros((1, o, 4)),
+         "world/name": np.array(["maps/lab/map.yaml"]), "obj_interest": np.ones((1, o), bool),
+         "obj_class": np.zeros((1, o), int)}
+    for i, m in enumerate(methods):
+        z = np.where(t > 0.5, 5.0, 0.0) if floors > 1 else np.zeros_like(t)
+        d[f"{m}/pose"] = np.stack([1 + (w * res - 2) * t, 1 + (h * res - 2) * t, z, t], -1)[None]
+        d[f"{m}/node"] = (np.arange(len(t)) % len(ep.NODES))[None]
+        d[f"{m}/inspect_time"] = np.where(np.arange(o) < i, 10.0, np.inf)[None]
+    spec = {"methods": list(methods), "worlds": ["maps/lab/map.yaml"], "episodes": 1, "duration": 30.0, "seed": 0}
+    return plots.StudyData(path=pathlib.Path("synthetic"), spec=spec, summary={}, series={}, details=d)
+
+
+@pytest.mark.parametrize("aspect,floors", [(1 / 3, 2), (1.0, 1), (3.0, 1), (3.0, 2)])
+def test_paths_figure_layout(aspect, floors):
+    """Every aspect ratio from 1:3 to 3:1, one or two floors: no text leaves the figure, no panels overlap
+    and the maps are not thumbnails (they cover a good share of the figure; each is 1.8 in or more)."""
+    fig = plots.paths_figure(_synthetic(aspect, floors))
+    fig.set_dpi(40)  # layout is in inches: a coarse raster checks it as well, faster
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    box = fig.bbox
+    texts = [fig._suptitle] + [t for ax in fig.axes for t in (ax.title, ax.xaxis.label, ax.yaxis.label)]
+    texts += [leg for ax in fig.axes for leg in ax.findobj(matplotlib.legend.Legend)]
+    for t in texts:
+        if t is None or (hasattr(t, "get_text") and not t.get_text()):
+            continue
+        b = t.get_window_extent(renderer)
+        assert b.x0 >= box.x0 - 1 and b.x1 <= box.x1 + 1 and b.y0 >= box.y0 - 1 and b.y1 <= box.y1 + 1, t
+    maps = [ax for ax in fig.axes if ax.images]
+    assert len(maps) == 4 * floors
+    dpi = fig.dpi
+    areas = []
+    for i, a in enumerate(maps):
+        ba = a.get_window_extent(renderer)
+        assert min(ba.width, ba.height) / dpi >= 0.6 and max(ba.width, ba.height) / dpi >= 1.8, (aspect, floors)
+        areas.append(ba.width * ba.height)
+        for b in maps[i + 1:]:
+            assert not ba.overlaps(b.get_window_extent(renderer))
+    assert sum(areas) / (box.width * box.height) > 0.3, (aspect, floors, sum(areas) / (box.width * box.height))
+
+
+def test_paths_layout_puts_tall_maps_side_by_side():
+    tall, wide = plots.paths_layout(3.0, 4, 1, 7, 7), plots.paths_layout(1 / 3, 4, 2, 7, 7)
+    assert tall.block_rows == 1 and tall.grid_cols == 4  # four tall panels in a row
+    assert wide.block_cols == 2 and wide.grid_cols == 1  # per method a row of its two floors
+    assert {tall.cell(m, 0) for m in range(4)} == {(0, c) for c in range(4)}
+    assert wide.cell(2, 1) == (2, 1)
