@@ -291,6 +291,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    _quiet_mjx_import()
     from sb2g_jax import bench
 
     _check_seed(args.seed)

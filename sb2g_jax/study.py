@@ -459,17 +459,18 @@ def available_memory() -> tuple[int, str]:
 
 def memory_plan(spec: StudySpec, config: ep.EpisodeConfig, worlds, *, limit: int | None = None,
                 chunk: int = CHUNK_DECISIONS) -> dict:
-    """The memory estimate of a study: ``episode`` (``episode_bytes``) and ``batch`` bytes on the device
-    (a fixed part plus one ``episode`` per episode of a batch), ``results`` bytes
-    on the host, the ``limit`` they are held to (``MEMORY_FRACTION`` of ``available_memory()``
-    unless given), ``where`` that limit comes from and the largest batch size that ``fits``."""
+    """The memory estimate of a study: ``episode`` (``episode_bytes``) and ``batch`` bytes on one device
+    (a fixed part plus one ``episode`` per episode of the batch's share of that device), ``results``
+    bytes on the host, the ``limit`` they are held to (``MEMORY_FRACTION`` of ``available_memory()``,
+    one device's, unless given), ``where`` that limit comes from and the largest batch size that
+    ``fits`` (a multiple of the device count)."""
     avail, where = available_memory()
     limit = int(MEMORY_FRACTION * avail) if limit is None else int(limit)
     per = episode_bytes(config, worlds, chunk)
-    n = jax.local_device_count()
-    return {"episode": per, "batch": _BATCH_BYTES_FIXED + per * spec.batch_size, "limit": limit, "where": where,
-            "results": results_bytes(spec, config.num_decisions, int(worlds.obj_mask.shape[-1])),
-            "fits": max(0, limit - _BATCH_BYTES_FIXED) // per // n * n}
+    n = jax.local_device_count()  # a batch is split over the local devices: each holds batch_size / n
+    return {"episode": per, "batch": _BATCH_BYTES_FIXED + per * (spec.batch_size // n), "limit": limit,
+            "where": where, "results": results_bytes(spec, config.num_decisions, int(worlds.obj_mask.shape[-1])),
+            "fits": max(0, limit - _BATCH_BYTES_FIXED) // per * n}
 
 
 def _gib(b: float) -> str:
@@ -486,7 +487,7 @@ def check_memory(spec: StudySpec, config: ep.EpisodeConfig, worlds, *, limit: in
         size = f"{f} floor(s) of {h} x {w} cells"
         hint = (f"use a batch size of {plan['fits']} or less" if plan["fits"] >= 1 else
                 "even one episode does not fit: use a smaller map or coarser cells")
-        raise SpecError("batch_size", f"{spec.batch_size}: a batch needs about {_gib(plan['batch'])} "
+        raise SpecError("batch_size", f"{spec.batch_size}: a batch needs about {_gib(plan['batch'])} a device "
                                       f"({_gib(plan['episode'])} per episode of {size}), over the {_gib(plan['limit'])} "
                                       f"it may take ({MEMORY_FRACTION:.0%} of the {plan['where']}); {hint}")
     if plan["results"] > plan["limit"]:
