@@ -253,7 +253,10 @@ def test_memory_over_the_device_is_refused_with_a_batch_size(place):
 def test_ctrl_c_prints_how_to_resume(place):
     # A real SIGINT while the command works (patched in where the study is set up, so that no import of
     # JAX or compile is needed to get there).
+    # Python's own SIGINT handler is set explicitly: a process started in the background of a
+    # non-interactive shell inherits SIGINT ignored, and would sleep through the signal.
     prelude = ("import os, signal, time\n"
+               "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
                "from sb2g_jax import cli\n"
                "def interrupted(args):\n"
                "    os.kill(os.getpid(), signal.SIGINT)\n"
