@@ -13,7 +13,7 @@ def test_all_names_import():
 def test_module_all_names_exist():
     for mod_name in ("config", "grid", "observation", "belief", "world", "sim", "mapping", "entropy", "bnb",
                      "active_search", "navigation", "calibrate", "collect", "graph", "behaviors",
-                     "episode", "study"):
+                     "episode", "study", "checks", "compile_cache", "outputs"):
         mod = importlib.import_module(f"sb2g_jax.{mod_name}")
         for name in mod.__all__:
             assert hasattr(mod, name), f"{mod_name}.{name}"
@@ -25,3 +25,12 @@ def test_cli_demo_runs(capsys):
     assert cli.main(["demo", "--belief", "--seed", "1"]) == 0
     out = capsys.readouterr().out
     assert "final slot" in out
+
+
+def test_import_is_lazy():
+    """``import sb2g_jax`` loads no JAX (the sb2g command answers --help and bad flags without it)."""
+    import subprocess
+    import sys
+
+    code = "import sys, sb2g_jax, sb2g_jax.cli; print('jax' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
