@@ -100,7 +100,13 @@ def test_demo_tiny_writes_figures_and_a_table(tmp_path, capsys):
     out = tmp_path / "demo"
     argv = ["demo", "--methods", "sb2g,coverage", "--duration", "2", "--out", str(out)]
     assert cli.main(argv) == 0
-    text = capsys.readouterr().out
+    captured = capsys.readouterr()
+    text = captured.out
+    # Progress on stderr, one stream: the compile note, then the live line; results and the wall time on stdout.
+    assert "compiling (first run: about" in captured.err and "simulated s x 2 episodes" in captured.err
+    flat = " ".join(text.split())
+    assert "what this shows" in flat and "cannot show: the paper's comparison" in flat
+    assert text.strip().splitlines()[-1].startswith("done in")
     for name in ("paths", "progress", "objects"):
         for fmt in ("png", "svg"):
             p = out / "figures" / f"{name}.{fmt}"
