@@ -11,9 +11,11 @@ How the work is split (``Cluster``):
   first. With ``P`` processes of ``L`` devices each (every process must have the same ``L``), a batch
   of ``B`` episodes (``B`` a multiple of ``P * L``) gives process ``p`` the contiguous rows
   ``[p B / P, (p + 1) B / P)`` (``Cluster.rows``), ``B / (P L)`` per device.
-* Each process builds only the worlds of its own rows, over all batches, padded to sizes that the
-  processes agree on (the element-wise maximum of theirs, ``world.stack_sizes``), which are the sizes
-  of the single-process study; keys and flags come from the spec. Its inputs become global arrays
+* Each process builds only the worlds of its own rows, over all batches (``study._build_worlds``),
+  padded to sizes that the processes agree on (the element-wise maximum of theirs,
+  ``world.stack_sizes``), which are the sizes of the single-process study; the finest resolution,
+  which fits the episode settings (``episode.config_for``), is agreed the same way. Keys and flags
+  come from the spec. Its inputs become global arrays
   (``jax.make_array_from_process_local_data``) and the compiled programs run SPMD over them. The
   episodes are independent, but the programs hold collectives all the same: ``bnb.search_where``
   sorts and gathers the batch's searching episodes at every decision, which crosses devices and
@@ -26,6 +28,14 @@ How the work is split (``Cluster``):
 * Every process compiles its programs itself (``Cluster.ready``: all compile, then meet, then run).
   JAX writes the persistent compilation cache from process 0 only, and on CPU the other processes'
   cache keys differ from process 0's, so on CPU only process 0 starts faster from a warm cache.
+
+The checks of a start (``study.run_study``) hold as in one process: every process checks the spec
+and its own worlds (maps readable, room to move, the memory of a batch on its devices), process 0
+alone the output folder (another study there, a non-empty folder, writable, free space), and
+process 0 writes spec.json only after a barrier that every process reaches once its checks passed.
+A refusal in any process (one line, as in one process) stops the others at that barrier with a
+``DistributedError`` that quotes it, and nothing is written. One process runs the same code as a
+job of one (``Local``: no runtime, sync points that return at once).
 
 Checkpoints, and why one writer: the batch state is the per-episode results, host arrays of a few
 kB per episode that must be in one place anyway for the summary files. Process 0 holds the gathered
@@ -47,7 +57,8 @@ Failures are bounded in time and, where Python sees them, one line that names th
 * joining: a process that cannot join all ``N`` within ``init_timeout`` prints one line and exits
   with ``EXIT_STATUS`` (a watchdog: JAX's own timeout aborts the process with a stack trace);
 * agreement: right after joining, the processes compare the study record (spec, EpisodeConfig,
-  chunk), the package versions (and a hash of sb2g_jax's source files), the platform and the local
+  chunk, and the world fingerprints: each map's YAML and image SHA-256, so that one path holding
+  other files on another host is found), the package versions (and a hash of sb2g_jax's source files), the platform and the local
   device count; any difference raises in every process, naming the processes that differ from
   process 0 and the first differing field;
 * each sync point (gather, barrier, broadcast) waits at most ``sync_timeout``, then raises naming
@@ -408,10 +419,10 @@ class Cluster:
                 out.append({n: z[n] for n in z.files})
         return out
 
-    def check_study(self, record: dict, batch_size: int):
+    def check_study(self, record: dict):
         """Raises ``DistributedError`` in every process unless all run the same study (``record``: the
-        spec record, chunk, ...) with the same packages, platform and local device count, and
-        ``batch_size`` is a multiple of the global device count."""
+        spec.json record, whose world fingerprints identify each map by its files' bytes, the chunk,
+        ...) with the same packages, platform and local device count."""
         import jax
 
         mine = {"study": record, "versions": versions(),
@@ -419,13 +430,9 @@ class Cluster:
         found = disagreement([json.loads(t) for t in self.allgather("agreement", json.dumps(mine))])
         if found:
             self._fail(f"the processes disagree ({found}); start every process with the same command, "
-                       "packages and devices")
-        if batch_size % jax.device_count():
-            self._fail(f"batch_size ({batch_size}) must be a multiple of the global device count "
-                       f"({jax.device_count()} = {self.num_processes} processes x {jax.local_device_count()})")
+                       "packages, map files and devices")
 
-    @staticmethod
-    def orbax_options() -> dict:
+    def orbax_options(self) -> dict:
         """``CheckpointManagerOptions`` keywords for the writer's own manager: process 0 alone saves and
         restores, so orbax must not wait for the others at its barriers."""
         import orbax.checkpoint as ocp
@@ -502,20 +509,6 @@ class Cluster:
             self._fail(f"its devices do not hold all its rows {rows.start}..{rows.stop - 1} of an array {x.shape}")
         return out
 
-    def study_worlds(self, spec, batches: list):
-        """The stacked worlds of this process's rows of ``batches`` (the padded batches of ``spec``, as
-        ``(method, episode)`` lists), padded to the sizes of every process's worlds; and a dict
-        episode -> index into them. Every process must call it (its sizes are agreed)."""
-        from sb2g_jax import study
-        from sb2g_jax import world as wd
-
-        rows = self.rows(spec.batch_size)
-        mine = sorted({i for items in batches for _, i in items[rows]})
-        worlds = [study._episode_world(spec, i) for i in mine]
-        sizes = [json.loads(t) for t in self.allgather("world sizes", json.dumps(wd.stack_sizes(worlds)))]
-        common = {k: max(s[k] for s in sizes) for k in sizes[0]}
-        return wd.stack_worlds(worlds, sizes=common), {i: j for j, i in enumerate(mine)}
-
     def gather_batch(self, name: str, reduced: dict, trace: dict, items: list):
         """Process 0 gets the whole batch: ``(reduced, {"pose", "node"})`` with leading axis ``B`` from
         every process's rows (``reduced``: ``study._reduce``'s dict; ``trace``: this process's ``run_batch``
@@ -538,5 +531,32 @@ class Cluster:
         return whole, paths
 
 
-__all__ = ["DistributedConfig", "DistributedError", "Cluster", "initialize", "current", "cluster_env_detected",
+class Local(Cluster):
+    """A job of one process, without the distributed runtime: what ``study.run_study`` runs on when
+    it is not given a ``Cluster``, so that one process runs the code of several. Its sync points
+    return at once and it holds every row of a batch."""
+
+    def __init__(self):
+        super().__init__(DistributedConfig(num_processes=1, process_id=0))
+
+    def allgather(self, name: str, text: str) -> list:
+        return [text]
+
+    def broadcast(self, name: str, text: str | None) -> str:
+        return text
+
+    def gather(self, name: str, arrays: dict) -> list:
+        return [arrays]
+
+    def abort(self, why: str):
+        pass
+
+    def ready(self, program, *args):
+        pass  # the first call compiles; nobody to wait for
+
+    def orbax_options(self) -> dict:
+        return {}
+
+
+__all__ = ["DistributedConfig", "DistributedError", "Cluster", "Local", "initialize", "current", "cluster_env_detected",
            "watchdog", "versions", "source_hash", "disagreement", "EXIT_STATUS"]

@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import NamedTuple
 
 import chex
@@ -62,7 +63,7 @@ import numpy as np
 
 from sb2g_jax import behaviors as beh
 from sb2g_jax import belief as bel
-from sb2g_jax import bnb, entropy, mapping, sim
+from sb2g_jax import bnb, checks, entropy, mapping, sim
 from sb2g_jax import graph as gr
 from sb2g_jax import navigation as nav
 from sb2g_jax.grid import FREE, OCCUPIED, world_to_cell
@@ -74,25 +75,52 @@ METHODS = ("sb2g", "coverage", "coverage_inspect", "oracle")
 CLOSEST_CAP = 5.0  # m: each object's closest-distance metric is capped here
 
 
+# The stair traversal rule's defaults (DESIGN section 7): a staircase is taken once the floor's
+# camera coverage of its known free space reaches this fraction (or no coverage target is left) ...
+TRAVERSE_COVERAGE = 0.8
+# ... or once the nearest coverage target is farther than this (m, geodesic; inf: never by distance).
+TRAVERSE_FRONTIER = float("inf")
+
+
 @chex.dataclass(frozen=True)
 class MethodFlags:
-    """Traced switches that turn the shared graph into one of the methods."""
+    """Traced switches and settings that turn the shared graph into one of the methods.
+
+    ``traverse_coverage`` and ``traverse_frontier`` are the stair traversal rule (DESIGN section 7):
+    the floor counts as covered, so a confirmed staircase may be taken, when its camera coverage
+    reaches ``traverse_coverage`` (0: as soon as the staircase is confirmed), when no coverage
+    target is left, or when the nearest one is farther than ``traverse_frontier`` metres along the
+    robot's passable cells. Traced, so rules are compared on the same worlds in one compilation.
+    """
 
     search: chex.Array  # [] bool active semantic search edges
     inspect: chex.Array  # [] bool semantic behaviours
     unconfirmed: chex.Array  # [] bool inspect on entering B^search-l (no search; the oracle, whose belief is certain)
     on_the_way: chex.Array  # [] bool count B^l passes as inspections (coverage baseline)
     oracle: chex.Array  # [] bool start from the true objects and map, ignore clutter
+    traverse_coverage: chex.Array  # [] float32 camera coverage of the floor before a stair traversal
+    traverse_frontier: chex.Array  # [] float32 m: or the nearest coverage target this far away
 
 
-def method_flags(method: str) -> MethodFlags:
-    """The flags of a method name in ``METHODS``."""
+def method_flags(method: str, *, traverse_coverage: float = TRAVERSE_COVERAGE,
+                 traverse_frontier: float = TRAVERSE_FRONTIER) -> MethodFlags:
+    """The flags of a method name in ``METHODS``, with a stair traversal rule (``MethodFlags``).
+
+    Raises ``ValueError`` for an unknown method, ``traverse_coverage`` outside [0, 1] or a negative
+    or NaN ``traverse_frontier``.
+    """
     table = {"sb2g": (1, 1, 0, 0, 0), "coverage": (0, 0, 0, 1, 0), "coverage_inspect": (0, 1, 0, 0, 0),
              "oracle": (0, 1, 1, 0, 1)}
     if method not in table:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    return MethodFlags(**{k: jnp.asarray(bool(v)) for k, v in zip(
-        ("search", "inspect", "unconfirmed", "on_the_way", "oracle"), table[method])})
+    if not 0.0 <= float(traverse_coverage) <= 1.0:
+        raise ValueError(f"traverse_coverage must be in [0, 1], got {traverse_coverage}")
+    if not float(traverse_frontier) >= 0.0:
+        raise ValueError(f"traverse_frontier must be >= 0 m (inf: off), got {traverse_frontier}")
+    flags = {k: jnp.asarray(bool(v)) for k, v in zip(("search", "inspect", "unconfirmed", "on_the_way", "oracle"),
+                                                     table[method])}
+    return MethodFlags(**flags, traverse_coverage=jnp.float32(traverse_coverage),
+                       traverse_frontier=jnp.float32(traverse_frontier))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +137,10 @@ class EpisodeConfig:
     behavior: beh.BehaviorParams = beh.BehaviorParams()
     clearance: float = 0.3  # m: planned paths keep cell centres this far from mapped walls (see decide)
     clearance_cells: int = 1  # static dilation half-width (cells); exact for clearance <= 1.5 cells
+    # m: the world resolution the cell counts above and in behavior are meant for, and the ray
+    # sampling density (every cell a LIDAR or coverage ray crosses is sampled); config_for fits a
+    # config to a finer world.
+    cell_size: float = 0.25
     escape_cells: int = 2  # free cells this close to the robot stay passable (it may stand in a margin)
     frontier_min_cells: int = 4  # frontier cells a 5x5 window needs to count (mapping.informative_frontier)
     uncovered_window: int = 2  # camera-uncovered free cells count as coverage targets where a
@@ -130,6 +162,11 @@ class EpisodeConfig:
     # for 230 s, moving and turning in every decision.
     stuck_progress: float = 0.25  # m
     stuck_decisions: int = 5
+    # A search, inspection or stair goal the robot got no closer to in this many decisions in a row
+    # is unreachable (the graph gives the target up; reopen_rejected may give it back): on real
+    # floor plans robots stood in NAVIGATE against a passage their body did not fit for the rest of
+    # the episode, the oracle too (2 of 6 oracle episodes on small SLAM maps, 250 s each).
+    stuck_target_decisions: int = 10
     nav_iters: int = 48  # distance-field sweeps per decision
     # rad: heading error above which path following stops to turn before it moves on. pi: never;
     # the legged robot walks sideways and backwards while it turns (within the velocity limits),
@@ -145,7 +182,6 @@ class EpisodeConfig:
     # 4 m, 4.5 with 6 m).
     coverage_range: float = 6.0
     coverage_rays: int = 13  # rays per camera for coverage (about 0.7 m apart at 6 m)
-    covered_fraction: float = 0.8  # floor counts as covered above this camera coverage
     inspect_tolerance: float = 1.0  # m: a true object this close to the inspected slot is the one read
     arrival_radius: float = 2.0  # m: stair slots this close to where a traversal ends are that staircase
     association: str = "gated"
@@ -172,6 +208,11 @@ class EpisodeConfig:
         """Raises ``ValueError`` naming the field when a setting is inconsistent."""
         self.sim.validate()
         self.planner.validate()
+        if not self.sim.robot_radius <= self.clearance:
+            raise ValueError(f"EpisodeConfig.clearance ({self.clearance} m) must be at least sim.robot_radius "
+                             f"({self.sim.robot_radius} m): planned paths must keep the robot's body off the walls")
+        if not (self.cell_size > 0 and math.isfinite(self.cell_size)):
+            raise ValueError(f"EpisodeConfig.cell_size must be > 0 m, got {self.cell_size}")
         if not self.duration > 0:
             raise ValueError(f"EpisodeConfig.duration must be > 0 seconds, got {self.duration}")
         ratio = self.planner.dt / self.sim.control_dt
@@ -195,6 +236,9 @@ class EpisodeConfig:
                              f"{self.stuck_turn}")
         if not self.stuck_progress > 0:
             raise ValueError(f"EpisodeConfig.stuck_progress must be > 0 m, got {self.stuck_progress}")
+        if not (isinstance(self.stuck_target_decisions, int) and self.stuck_target_decisions >= 1):
+            raise ValueError(f"EpisodeConfig.stuck_target_decisions must be an int >= 1, got "
+                             f"{self.stuck_target_decisions!r}")
         if not (isinstance(self.stuck_decisions, int) and self.stuck_decisions >= 1):
             raise ValueError(f"EpisodeConfig.stuck_decisions must be an int >= 1, got {self.stuck_decisions!r}")
         if not (isinstance(self.max_rejections, int) and self.max_rejections >= 1):
@@ -206,6 +250,39 @@ class EpisodeConfig:
         if self.association not in bel.ASSOCIATIONS:
             raise ValueError(f"EpisodeConfig.association must be one of {bel.ASSOCIATIONS}")
         return self
+
+
+def config_for(config: EpisodeConfig, world) -> EpisodeConfig:
+    """``config`` with its resolution-dependent static sizes fitted to ``world`` (a concrete ``World``
+    or a stacked batch: its finest resolution ``res``; or ``res`` itself, in m).
+
+    The cell counts of a config mean metres at ``config.cell_size`` (0.25 m, the office's cells they
+    were tuned on). On a finer world each is scaled by ``cell_size / res`` (rounded up; areas by its
+    square): ``escape_cells``, ``uncovered_window`` / ``uncovered_min_cells``, ``lookahead_cells``,
+    ``frontier_reach_cells``, and the behaviours' ``standoff_window`` and ``near_goal_cells``;
+    ``clearance_cells`` becomes at least ``navigation.clearance_cells(clearance, res)`` (exact
+    clearance); ``cell_size`` becomes ``res`` (the rays then sample every cell they cross). Kept at
+    0.25 m counts on 0.1 m cells, planned paths kept 0.15 m from walls (the robot's sphere hit them),
+    the stand-off ring of 1.5 m lay outside the 1.2 m search window (the robot pushed against the wall
+    next to an extinguisher for 200 s) and "at the stand-off" meant within 0.1 m. A world no finer
+    than ``cell_size`` returns ``config`` unchanged (the office keeps its compiled program).
+    """
+    res = float(np.min(np.asarray(getattr(world, "resolution", world))))
+    if not (math.isfinite(res) and res > 0):
+        raise ValueError(f"config_for: the world's resolution must be > 0 m, got {res}")
+    cells = max(config.clearance_cells, nav.clearance_cells(config.clearance, res))
+    if res >= config.cell_size * (1 - 1e-6):
+        return config if cells == config.clearance_cells else dataclasses.replace(config, clearance_cells=cells)
+    f = config.cell_size / res
+    up = lambda n: int(math.ceil(n * f - 1e-6))  # noqa: E731
+    behavior = dataclasses.replace(config.behavior, standoff_window=up(config.behavior.standoff_window),
+                                   near_goal_cells=up(config.behavior.near_goal_cells))
+    return dataclasses.replace(
+        config, clearance_cells=cells, cell_size=res, escape_cells=up(config.escape_cells),
+        uncovered_window=up(config.uncovered_window),
+        uncovered_min_cells=int(math.ceil(config.uncovered_min_cells * f * f - 1e-6)),
+        lookahead_cells=up(config.lookahead_cells),
+        frontier_reach_cells=max(up(config.frontier_reach_cells), cells + 1), behavior=behavior)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -380,6 +457,9 @@ class EpisodeState(NamedTuple):
     coverage_goal: chex.Array  # [2] xy of the coverage behaviour's goal at the last decision (nan: none)
     goal_best: chex.Array  # [] cells: nearest geodesic distance to that goal reached so far (goal_progress)
     goal_stall: chex.Array  # [] int32 decisions in a row without getting nearer to it (goal_progress)
+    target_goal: chex.Array  # [2] xy of a semantic behaviour's navigation goal at the last decision (nan: none)
+    target_best: chex.Array  # [] cells: as goal_best, for that goal
+    target_stall: chex.Array  # [] int32: as goal_stall, for that goal
     visited: chex.Array  # [F, H, W] bool cells within visit_radius of where the robot has been
     floor_at_start: chex.Array  # [] int32
     rejections: chex.Array  # [N, L] int32 times each slot was given up as each class (reopen_rejected)
@@ -610,6 +690,19 @@ def reopen_rejected(objects: bel.ObjectBelief, before: bel.ObjectBelief, rejecti
     return objects.replace(status=jnp.where(again, TO_INSPECT, objects.status)), rejections
 
 
+def traversal_allowed(coverage, has_target, target_dist, flags: MethodFlags) -> chex.Array:
+    """``[]`` bool: the stair traversal rule of ``flags`` (``MethodFlags``) holds on this floor.
+
+    Args:
+      coverage: ``[]`` camera coverage of the floor's known free space (0..1).
+      has_target: ``[]`` bool, a coverage target is left on the floor.
+      target_dist: ``[]`` m, geodesic distance to the nearest one (inf: none reachable).
+    The oracle knows the building: it may always traverse.
+    """
+    return ((coverage >= flags.traverse_coverage) | ~has_target | (target_dist > flags.traverse_frontier)
+            | flags.oracle)
+
+
 def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig) -> EpisodeState:
     """The episode's initial state. Consumes ``key``."""
     k_sim, k_ep = jax.random.split(key)
@@ -629,7 +722,8 @@ def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig) -> Episo
     return EpisodeState(sim=s, belief=b, maps=maps, node=jnp.int32(0), target=jnp.int32(gr.NO_TARGET),
                         at_goal_time=jnp.zeros(()), goal_reachable=jnp.ones((), bool), coverage_goal=jnp.full(2, jnp.nan),
                         goal_best=jnp.full((), jnp.inf), goal_stall=jnp.zeros((), jnp.int32),
-                        visited=jnp.zeros(world.occupancy.shape, bool), floor_at_start=jnp.int32(0),
+                        target_goal=jnp.full(2, jnp.nan), target_best=jnp.full((), jnp.inf),
+                        target_stall=jnp.zeros((), jnp.int32), visited=jnp.zeros(world.occupancy.shape, bool), floor_at_start=jnp.int32(0),
                         rejections=jnp.zeros(b.objects.class_probs.shape, jnp.int32), metrics=metrics, key=k_ep)
 
 
@@ -687,6 +781,29 @@ def drift_growth(objects: bel.ObjectBelief, robot_pose: chex.Array, d_odom_cov: 
     return objects.replace(cov=objects.cov + grow, yaw_var=objects.yaw_var + jnp.where(objects.active, q_yaw, 0.0))
 
 
+def _check_episode_inputs(world, flags, params, belief_params, thresholds, config) -> None:
+    where = "episode.run_episode"
+    if not isinstance(config, EpisodeConfig):
+        raise TypeError(f"{where}: config must be an EpisodeConfig, got {type(config).__name__}")
+    try:
+        config.validate()
+    except ValueError as err:
+        raise ValueError(f"{where}: config: {err}") from None
+    if not isinstance(flags, MethodFlags):
+        raise TypeError(f"{where}: flags must be MethodFlags (method_flags(name)), got {type(flags).__name__}")
+    if np.ndim(getattr(world, "occupancy", None)) != 3:
+        raise ValueError(f"{where}: world must be one World with occupancy [F, H, W] (vmap for a batch), got "
+                         f"occupancy of shape {np.shape(getattr(world, 'occupancy', None))}")
+    for name, p in (("params", params), ("belief_params", belief_params)):
+        if p is not None:
+            checks.sensor_params(f"{where}: {name}", p)
+    if thresholds is not None and not checks.is_traced(thresholds):
+        try:
+            thresholds.validate()
+        except ValueError as err:
+            raise ValueError(f"{where}: thresholds: {err}") from None
+
+
 def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None = None,
                 belief_params: SensorParams | None = None, thresholds: TransitionThresholds | None = None,
                 config: EpisodeConfig = EpisodeConfig()):
@@ -704,7 +821,14 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
 
     Equivalent to ``init_episode`` followed by ``config.num_decisions`` calls of ``decide`` (a
     ``lax.scan``); call those two directly to run an episode in chunks (e.g. to report progress).
+
+    Raises:
+      ValueError / TypeError (at trace time, naming the argument): an invalid ``config``
+      (``EpisodeConfig.validate``), a ``world`` that is not one World (``occupancy [F, H, W]``; vmap
+      over a stacked World for a batch), ``flags`` not ``MethodFlags``, or concrete sensor models or
+      thresholds out of range.
     """
+    _check_episode_inputs(world, flags, params, belief_params, thresholds, config)
     state = init_episode(world, key, flags, config)
     step = functools.partial(decide, world, flags=flags, params=params, belief_params=belief_params,
                              thresholds=thresholds, config=config)
@@ -739,8 +863,8 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
     fh = world.floor_height
     interest = interest_mask(world)
     cams = belief_params
-    lidar_samples = int(np.ceil(cfg.sim.lidar_range / (0.25 / 2))) + 1  # fine enough for >= 0.25 m cells
-    cov_samples = int(np.ceil(cfg.coverage_range / (0.25 / 2))) + 1
+    lidar_samples = int(np.ceil(cfg.sim.lidar_range / (cfg.cell_size / 2))) + 1  # every cell a ray crosses
+    cov_samples = int(np.ceil(cfg.coverage_range / (cfg.cell_size / 2))) + 1
     idx = {name: i for i, name in enumerate(NODES)}
     semantic_label = jnp.array([-1, -1, -1, -1, FIRE_EXTINGUISHER, DOOR, -1])
 
@@ -791,7 +915,11 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
     f_goal = jnp.where(keep, kept, f_goal)
     # The oracle knows the floor plan and its objects: there is nothing to discover.
     covered_frac = mapping.coverage_fraction(fmap)
-    covered = (covered_frac >= cfg.covered_fraction) | ~has_frontier | flags.oracle
+    # The stair traversal rule (MethodFlags): coverage reached, nothing left to cover, or the
+    # nearest coverage target far away.
+    approach = passable & nav.dilate((explore | unseen) & ~excluded, cfg.frontier_reach_cells)
+    d_target = jnp.min(jnp.where(approach, from_robot, jnp.inf)) * grid.resolution
+    covered = traversal_allowed(covered_frac, has_frontier, d_target, flags)
     o = state.belief.objects
     nav_strict = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells,
                                  unknown_is_free=True).at[cell[0], cell[1]].set(True)
@@ -912,6 +1040,11 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
             fm_new = mapping.update_coverage(fm_new, sensor.odom_pose, cams, coverage_range=cfg.coverage_range,
                                              num_rays_per_camera=cfg.coverage_rays, num_samples=cov_samples)
             fm_new = jax.tree.map(lambda a, c: jnp.where(sensor.sensed, a, c), fm_new, fm)
+            # The oracle's occupancy map is the floor plan itself, not what its LIDAR makes of it:
+            # beams grazing a wall corner mark the free cell beyond it occupied (half a cell past
+            # the hit), and such phantom cells closed a 1 m corridor behind an oracle on a real
+            # floor plan, which then had no path to any object for the rest of the episode.
+            fm_new = fm_new.replace(log_odds=jnp.where(flags.oracle, fm.log_odds, fm_new.log_odds))
             maps = _set_floor_map(maps, f_now, fm_new)
         true_after = sensor.true_pose
         step_len = jnp.where(sensor.climbing, 0.0, jnp.linalg.norm(true_after[:2] - true_before[:2]))
@@ -968,9 +1101,18 @@ def _decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPar
         field, cell, end_cell, goal_xy, state.coverage_goal, state.goal_best, state.goal_stall, navigating,
         progress_cells=cfg.stuck_progress / grid.resolution, stall_decisions=cfg.stuck_decisions)
     visited = drop_blocked_goal(visited, plan.goal, caught | stalled, cfg.frontier_reach_cells)
+    # The same for a semantic behaviour's goal (stand-off, viewpoint): no progress in
+    # stuck_target_decisions decisions makes it unreachable, and the graph gives the target up.
+    to_target = (node != 0) & (plan.mode == beh.NAVIGATE) & ~s.climbing & (f_arr == floor)
+    target_best, target_stall, target_stuck = goal_progress(
+        field, cell, end_cell, goal_xy, state.target_goal, state.target_best, state.target_stall, to_target,
+        progress_cells=cfg.stuck_progress / grid.resolution, stall_decisions=cfg.stuck_target_decisions)
+    goal_reachable = goal_reachable & ~target_stuck
     new = EpisodeState(sim=s, belief=b, maps=maps, node=node, target=target, at_goal_time=at_goal_time,
                        goal_reachable=goal_reachable, coverage_goal=jnp.where(node == 0, goal_xy, jnp.nan),
                        goal_best=goal_best, goal_stall=goal_stall,
+                       target_goal=jnp.where(to_target, goal_xy, jnp.nan), target_best=target_best,
+                       target_stall=target_stall,
                        visited=state.visited.at[floor].set(visited),
                        floor_at_start=floor_at_start, rejections=rejections, metrics=metrics, key=key)
     rec = Trace(time=s.time, pose=sim.true_pose(s), node=node, target=target, mode=plan.mode, goal=goal_xy, odom_pose=b.robot.mean,
@@ -991,7 +1133,7 @@ class _Extra(NamedTuple):
         return getattr(self.data, name)
 
 
-__all__ = ["METHODS", "MethodFlags", "method_flags", "EpisodeConfig", "NODES", "build_graph", "Metrics",
+__all__ = ["METHODS", "MethodFlags", "method_flags", "TRAVERSE_COVERAGE", "TRAVERSE_FRONTIER", "traversal_allowed", "EpisodeConfig", "config_for", "NODES", "build_graph", "Metrics",
            "EpisodeState", "Trace", "interest_mask", "init_episode", "run_episode", "decide", "mark_arrival",
            "drift_growth", "reopen_rejected", "coverage_exclusion", "drop_blocked_goal", "no_motion", "goal_progress",
            "CLOSEST_CAP"]
