@@ -11,7 +11,8 @@ that test_cli, test_plots and test_study compile in this pytest process.
 
 Cost (2-core CPU): the job's programs compile once, in process 0 of the first job (module fixture
 ``runs``; the reference's program is the one test_study compiles in this process anyway, and the
-cheap failure cases, a different spec and a missing process, run meanwhile); the later launches
+cheap failure cases, which stop before compiling, run meanwhile: a different spec, other map files
+under the same path, a start that one process refuses, a missing process); the later launches
 load them from the session's persistent compilation cache. Two test-only
 measures make that possible, applied by ``_PRELUDE`` in the launched processes (sb2g_jax is not
 involved): on CPU, jax 0.10 gives the processes different cache keys for one program (its topology
@@ -99,10 +100,10 @@ class _Run:
     """A launched process: its command, and (after ``wait``) its exit status, output and run time
     (measured when it exits, by a reaper thread, whenever the test looks)."""
 
-    def __init__(self, code: str, args: list, devices: int):
+    def __init__(self, code: str, args: list, devices: int, cwd=None):
         self.args = args
         self.t0 = time.monotonic()
-        self.proc = subprocess.Popen([sys.executable, "-c", code, *args], env=_env(devices), text=True,
+        self.proc = subprocess.Popen([sys.executable, "-c", code, *args], env=_env(devices), text=True, cwd=cwd,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         self.rc = self.out = self.err = self.seconds = None
         self._reaper = threading.Thread(target=self._reap, daemon=True)
@@ -126,12 +127,26 @@ class _Run:
         return f"{self.args}: rc {self.rc} after {self.seconds} s\nstdout:\n{self.out}\nstderr:\n{self.err}"
 
 
-def _cli_pair(out, *, extra=(), extra1=()):
-    """``sb2g study`` as processes 0 and 1 of a 2-process job on a free port (``extra1``: process 1 only)."""
+def _cli_pair(out, *, study=STUDY, extra=(), extra1=(), devices=2, cwds=(None, None)):
+    """``sb2g study`` as processes 0 and 1 of a 2-process job on a free port (``extra1``: process 1 only;
+    ``cwds``: each process's working folder, as on two hosts)."""
     port = _free_port()
-    common = ["study", *STUDY, "--out", str(out), "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+    common = ["study", *study, "--out", str(out), "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
               "--heartbeat-timeout", str(HEARTBEAT_S), *extra]
-    return [_Run(_CLI, [*common, "--process-id", "0"], 2), _Run(_CLI, [*common, "--process-id", "1", *extra1], 2)]
+    return [_Run(_CLI, [*common, "--process-id", "0"], devices, cwds[0]),
+            _Run(_CLI, [*common, "--process-id", "1", *extra1], devices, cwds[1])]
+
+
+def _hosts_with_maps(root):
+    """Two working folders, as on two hosts, each with maps/lab.yaml (a walled room: the same YAML, other
+    pixels) and maps/tiny.yaml (10 x 10 cells of 0.5 m: no room to move)."""
+    from test_cli_errors import write_map
+
+    hosts = [root / "host0", root / "host1"]
+    for k, host in enumerate(hosts):
+        write_map(host / "maps", name="lab", inner_wall=k == 1)
+        write_map(host / "maps", name="tiny", size=(10, 10), inner_wall=False, res=0.5)
+    return hosts
 
 
 # The same study as STUDY, in this process on its one device: batches of 2 (module docstring).
@@ -145,8 +160,18 @@ def runs(tmp_path_factory):
     2-process job. The job starts after the reference so that two compiles never hold memory at once
     (a compile takes GBs; this machine has 23 GB for 4 engineers' tests)."""
     root = tmp_path_factory.mktemp("distributed")
+    hosts = _hosts_with_maps(root)
     launched = {
         "mismatch": _cli_pair(root / "mismatch", extra=["--sync-timeout", "60"], extra1=["--duration", "3"]),
+        # The same flags, but maps/lab.yaml holds another plan on "host" 1.
+        "other map": _cli_pair(root / "other_map", study=["--methods", "coverage", "--world", "maps/lab.yaml",
+                                                          "--episodes", "4", "--duration", "2"],
+                               extra=["--sync-timeout", "60"], devices=1, cwds=hosts),
+        # Episodes 0-1 (office) are process 0's rows, 2-3 (tiny: no room to move) process 1's.
+        "no room": _cli_pair(root / "no_room", study=["--methods", "coverage", "--world",
+                                                      "office,office,maps/tiny.yaml,maps/tiny.yaml", "--episodes",
+                                                      "4", "--duration", "2"],
+                             extra=["--sync-timeout", "120"], devices=1, cwds=(hosts[0], hosts[0])),
         "alone": [_Run(_CLI, ["study", *STUDY, "--out", str(root / "alone"), "--coordinator",
                               f"127.0.0.1:{_free_port()}", "--num-processes", "2", "--process-id", "1",
                               "--init-timeout", "5"], 2)],
@@ -154,7 +179,7 @@ def runs(tmp_path_factory):
     try:
         st.run_study(SINGLE, root / "single", progress=None)
         launched["pair"] = _cli_pair(root / "pair")
-        for name in ("mismatch", "alone", "pair"):
+        for name in ("mismatch", "other map", "no room", "alone", "pair"):
             for r in launched[name]:
                 r.wait(FAIL_WITHIN_S if name != "pair" else COMPILE_TIMEOUT_S)
     finally:  # nothing outlives a failed fixture
@@ -198,11 +223,13 @@ def test_two_processes_match_one(runs):
     _assert_same_outputs(root / "single", root / "pair")
     summary = json.loads((root / "pair" / "summary.json").read_text())
     assert summary["coverage"]["episodes"] == 16
-    # What each process prints (README): its place in the job; process 0 the study's lines, process 1
-    # only that it is done.
+    # What each process prints (README): its place in the job; process 0 the study's lines (progress on
+    # stderr, results on stdout), process 1 only that it is done.
     lines0 = _lines(p0.out)
     assert lines0[0].startswith("process 0 of 2 on ") and "writes" in lines0[0], lines0
-    assert "coverage episodes 8-15 (batch 2/2)" in p0.out and "coverage: inspected" in p0.out
+    assert lines0[1].startswith("  coverage: inspected") and lines0[-1].startswith("done in "), lines0
+    assert "coverage episodes 8-15 (batch 2/2)" in p0.err and "memory: about" in p0.err, p0.err
+    assert _lines(p1.err) == [], p1.err  # no progress from the others
     lines1 = _lines(p1.out)
     assert lines1[0].startswith("process 1 of 2 on ") and "process 0 writes" in lines1[0]
     assert lines1[-1] == f"process 1 of 2: done; process 0 wrote the results to {root / 'pair'}", lines1
@@ -218,6 +245,35 @@ def test_different_spec_fails_in_bounded_time_with_one_line(runs):
         assert lines[0].startswith(f"sb2g study: error: process {pid} of 2: the processes disagree"), lines
         assert "duration" in lines[0] and "process 1 has 3.0" in lines[0], lines
     assert not (root / "mismatch").exists()  # checked before anything is written
+
+
+def test_different_map_files_under_the_same_path_fail_the_agreement(runs):
+    """The world fingerprints (the map files' SHA-256) are part of what the processes compare."""
+    root, launched = runs
+    for pid, r in enumerate(launched["other map"]):
+        assert r.rc == dist.EXIT_STATUS and r.seconds < FAIL_WITHIN_S, str(r)
+        lines = _error_lines(r)
+        assert len(lines) == 1, str(r)
+        assert lines[0].startswith(f"sb2g study: error: process {pid} of 2: the processes disagree (study.worlds "
+                                   "differs"), lines
+        assert "image_sha256" in lines[0] and "map files" in lines[0], lines
+    assert not (root / "other_map").exists()
+
+
+def test_a_check_on_one_process_worlds_stops_both_and_writes_nothing(runs):
+    """Process 1 alone builds the map with no room to move: it refuses as one process would (exit 2,
+    the flag named), process 0 stops at the start barrier quoting it, and --out is not created."""
+    root, launched = runs
+    p0, p1 = launched["no room"]
+    assert p1.rc == 2 and p1.seconds < FAIL_WITHIN_S, str(p1)
+    assert [line.split(": the start's")[0] for line in _error_lines(p1)] == [
+        "sb2g study: error: --world maps/tiny.yaml"], str(p1)
+    assert p0.rc == dist.EXIT_STATUS and p0.seconds < FAIL_WITHIN_S, str(p0)
+    lines = _error_lines(p0)
+    assert len(lines) == 1 and lines[0].startswith(
+        "sb2g study: error: process 0 of 2: stopping because process 1 of 2 stopped: StudySpec.worlds maps/tiny.yaml: "
+        "the start's traversable area"), str(p0)
+    assert not (root / "no_room").exists()
 
 
 def test_missing_process_fails_in_bounded_time_with_one_line(runs):
