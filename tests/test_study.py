@@ -160,9 +160,15 @@ def test_four_devices_match(reference, tmp_path):
 
 
 def test_batch_size_must_divide_devices(monkeypatch):
-    monkeypatch.setattr(st.jax, "local_device_count", lambda: 4)
-    with pytest.raises(ValueError, match="batch_size"):
+    monkeypatch.setattr(st.jax, "device_count", lambda: 4)
+    with pytest.raises(ValueError, match=r"batch_size \(2\) must be a multiple of the device count \(4\)$"):
         st.StudySpec(batch_size=2).validate()
+    # In a job of 2 processes x 2 devices a batch is split over all 4 (every process's devices).
+    monkeypatch.setattr(st.jax, "process_count", lambda: 2)
+    monkeypatch.setattr(st.jax, "local_device_count", lambda: 2)
+    with pytest.raises(ValueError, match=r"device count \(4 = 2 processes x 2\)"):
+        st.StudySpec(batch_size=6).validate()
+    st.StudySpec(batch_size=8).validate()
 
 
 def test_mismatched_spec_touches_nothing(reference):
