@@ -58,8 +58,9 @@ Failures are bounded in time and, where Python sees them, one line that names th
   with ``EXIT_STATUS`` (a watchdog: JAX's own timeout aborts the process with a stack trace);
 * agreement: right after joining, the processes compare the study record (spec, EpisodeConfig,
   chunk, and the world fingerprints: each map's YAML and image SHA-256, so that one path holding
-  other files on another host is found), the package versions (and a hash of sb2g_jax's source files), the platform and the local
-  device count; any difference raises in every process, naming the processes that differ from
+  other files on another host is found), the package versions (and a hash of sb2g_jax's source
+  files), the platform and the local device count; any difference raises in every process, naming
+  the processes that differ from
   process 0 and the first differing field;
 * each sync point (gather, barrier, broadcast) waits at most ``sync_timeout``, then raises naming
   the processes that did not arrive (a watchdog stops a call that outlives its timeout);
@@ -558,5 +559,5 @@ class Local(Cluster):
         return {}
 
 
-__all__ = ["DistributedConfig", "DistributedError", "Cluster", "Local", "initialize", "current", "cluster_env_detected",
-           "watchdog", "versions", "source_hash", "disagreement", "EXIT_STATUS"]
+__all__ = ["DistributedConfig", "DistributedError", "Cluster", "Local", "initialize", "current",
+           "cluster_env_detected", "watchdog", "versions", "source_hash", "disagreement", "EXIT_STATUS"]

@@ -173,8 +173,9 @@ class StudySpec:
 
         Allowed: ``methods`` distinct names of ``episode.METHODS``; ``worlds`` "office" or existing
         map YAML files; ``episodes`` and ``batch_size`` ints >= 1 (``batch_size`` a multiple of the
-        device count, every process's devices in a multi-process job); ``duration`` a number in (0, ``MAX_DURATION``] s; ``seed`` an int in
-        [0, ``MAX_SEED``]; ``mix_methods`` a bool. Ints must be ints (not bools or floats).
+        device count: every process's devices in a multi-process job); ``duration`` a number in
+        (0, ``MAX_DURATION``] s; ``seed`` an int in [0, ``MAX_SEED``]; ``mix_methods`` a bool. Ints
+        must be ints (not bools or floats).
         """
         def is_int(v):
             return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
@@ -869,9 +870,9 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
         replaced; a folder with a checkpoints/ folder but no spec.json is refused even then).
       memory_limit: bytes a batch may take (default ``MEMORY_FRACTION`` of the device's memory).
       cluster: a ``distributed.Cluster`` (``distributed.initialize``) to run the study as one of several
-        processes, each calling ``run_study`` with the same arguments; default ``distributed.current()``
-        (``None`` in a single process). Process 0 checks and writes ``out_dir`` and reports progress;
-        every process returns the summary.
+        processes, each calling ``run_study`` with the same arguments; default ``distributed.current()``,
+        or a job of one (``distributed.Local``) in a single process. Process 0 checks and writes
+        ``out_dir`` and reports progress; every process returns the summary.
 
     Raises:
       SpecError: a setting is invalid, a world cannot be built or leaves no room to move, or a batch
