@@ -236,27 +236,27 @@ def test_two_processes_match_one(runs):
     assert len(lines1) == 2, lines1
 
 
-def test_different_spec_fails_in_bounded_time_with_one_line(runs):
-    root, launched = runs
-    for pid, r in enumerate(launched["mismatch"]):
+def _assert_disagree(pair, *needles):
+    """Both processes of ``pair`` exit with ``EXIT_STATUS`` in bounded time, each with one error line
+    saying that the processes disagree, holding ``needles``."""
+    for pid, r in enumerate(pair):
         assert r.rc == dist.EXIT_STATUS and r.seconds < FAIL_WITHIN_S, str(r)
         lines = _error_lines(r)
         assert len(lines) == 1, str(r)
-        assert lines[0].startswith(f"sb2g study: error: process {pid} of 2: the processes disagree"), lines
-        assert "duration" in lines[0] and "process 1 has 3.0" in lines[0], lines
+        assert lines[0].startswith(f"sb2g study: error: process {pid} of 2: the processes disagree ("), lines
+        assert all(n in lines[0] for n in needles), (needles, lines)
+
+
+def test_different_spec_fails_in_bounded_time_with_one_line(runs):
+    root, launched = runs
+    _assert_disagree(launched["mismatch"], "duration", "process 1 has 3.0")
     assert not (root / "mismatch").exists()  # checked before anything is written
 
 
 def test_different_map_files_under_the_same_path_fail_the_agreement(runs):
     """The world fingerprints (the map files' SHA-256) are part of what the processes compare."""
     root, launched = runs
-    for pid, r in enumerate(launched["other map"]):
-        assert r.rc == dist.EXIT_STATUS and r.seconds < FAIL_WITHIN_S, str(r)
-        lines = _error_lines(r)
-        assert len(lines) == 1, str(r)
-        assert lines[0].startswith(f"sb2g study: error: process {pid} of 2: the processes disagree (study.worlds "
-                                   "differs"), lines
-        assert "image_sha256" in lines[0] and "map files" in lines[0], lines
+    _assert_disagree(launched["other map"], "(study.worlds differs", "image_sha256", "map files")
     assert not (root / "other_map").exists()
 
 
