@@ -82,10 +82,20 @@ print(f"{cluster.label}: finished", flush=True)
 """ % HEARTBEAT_S
 
 
+_PORTS = set()  # the coordinator ports handed out so far
+
+
 def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A free port on 127.0.0.1 that no other job of this module got: the OS may hand a closed port out
+    again, and two jobs on one port become one job (seen once: a 2-device process of one pair and a
+    1-device process of another joined as "3 = 2 processes x 2" devices)."""
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in _PORTS:
+            _PORTS.add(port)
+            return port
 
 
 def _env(devices: int) -> dict:
