@@ -6,8 +6,11 @@ Modules: ``config`` (parameter pytrees), ``grid`` (occupancy grids, segment trav
 ``entropy`` (expected entropy of a plan), ``bnb`` (branch-and-bound planner), ``active_search``
 (the receding-horizon search policy), ``navigation`` (grid planning and following),
 ``calibrate`` / ``collect`` (fitting the observation model to detection logs), ``graph`` (the
-SB2G graph: behaviours, belief-set edges), ``behaviors`` (coverage, search, inspection, stairs),
-``episode`` (Algorithm 1 closed loop in the simulator, the four methods), ``study`` (batched,
+SB2G graph machinery: behaviours, their memories, belief-set edges), ``behaviors`` (search,
+inspection, stairs, and the behaviours' contract), ``coverage`` (the coverage behaviour),
+``sb2g_graph`` (the SB2G graph of every method), ``agent`` (the robot's stages of a decision),
+``referee`` (scoring against the truth), ``batching`` (an expensive step only where a batch
+needs it), ``episode`` (Algorithm 1 closed loop in the simulator, the four methods), ``study`` (batched,
 checkpointed, device-sharded Monte Carlo studies), ``checks`` (input checks at the entry points).
 
 Submodules and the names below load on first use (PEP 562): ``import sb2g_jax`` alone does not
@@ -20,9 +23,9 @@ import importlib
 
 __version__ = "0.1.0"
 
-_SUBMODULES = ("active_search", "behaviors", "belief", "bnb", "calibrate", "checks", "collect", "compile_cache",
-               "config", "entropy", "episode", "graph", "grid", "mapping", "navigation", "observation", "sim",
-               "study", "world")
+_SUBMODULES = ("active_search", "agent", "batching", "behaviors", "belief", "bnb", "calibrate", "checks", "collect", "compile_cache",
+               "config", "coverage", "entropy", "episode", "graph", "grid", "mapping", "navigation", "observation",
+               "referee", "sb2g_graph", "sim", "study", "world")
 _NAMES = {  # exported name -> the submodule that defines it
     "PlannerConfig": "config", "SensorParams": "config", "TransitionThresholds": "config", "CLASS_NAMES": "config",
     "FIRE_EXTINGUISHER": "config", "DOOR": "config", "STAIRS": "config", "OTHER": "config",
@@ -47,8 +50,8 @@ def __dir__():
 
 
 __all__ = [
-    "active_search", "behaviors", "belief", "bnb", "calibrate", "checks", "episode", "graph", "collect", "config",
-    "entropy", "grid", "mapping", "navigation", "observation", "sim", "study", "world",
+    "active_search", "agent", "batching", "behaviors", "belief", "bnb", "calibrate", "checks", "episode", "graph",
+    "collect", "config", "coverage", "entropy", "grid", "referee", "sb2g_graph", "mapping", "navigation", "observation", "sim", "study", "world",
     "PlannerConfig", "SearchResult",
     "Belief", "Detections", "ObjectBelief", "RobotBelief", "SensorParams", "TransitionThresholds",
     "OccupancyGrid", "CLASS_NAMES", "FIRE_EXTINGUISHER", "DOOR", "STAIRS", "OTHER", "NUM_CLASSES",

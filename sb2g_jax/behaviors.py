@@ -1,12 +1,15 @@
-"""SB2G behaviours: geometric coverage, active semantic search, inspection, stair climbing.
+"""SB2G behaviours: active semantic search, inspection, stair climbing, and the contract all behaviours share.
 
 Paper sections IV-B and IV-C. A behaviour's policy maps the decision ``Context`` to a ``Plan``
 (what to do for the next decision period, ``EpisodeConfig.decision_dt``): navigate to a goal
 set on the robot's own map, apply a body-frame velocity directly, climb a staircase, or stand.
-The expensive kernels a decision needs (the frontier goal, the branch-and-bound plan of the
-target) are computed once per decision by the episode and handed to every policy in
-``Context.extra`` (``DecisionData``): under ``vmap`` a ``lax.switch`` evaluates every branch, so
-computing them inside the branches would pay for each of them on every robot.
+What every behaviour of an episode reads is ``Context.extra``, an ``AgentView`` (the robot's map
+of its floor, the method's settings, the planner's result); what a behaviour keeps from one
+decision to the next is its own ``graph.Memory`` (the inspection's hold timer, the floor a climb
+started on; coverage's goal and visited cells in ``coverage``). The expensive kernels are
+computed once per decision by the episode, not inside the policies: under ``vmap`` a
+``lax.switch`` evaluates every branch, so computing them inside the branches would pay for each
+of them on every robot.
 
 Stand-off poses: an extinguisher is inspected from ``standoff_fe`` in front of it (its yaw is
 the wall normal), facing it; a door from ``standoff_door`` along its normal (either side); a
@@ -16,7 +19,7 @@ staircase is climbed from its believed bottom pose, facing its believed climbing
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import chex
 import jax
@@ -25,7 +28,7 @@ import jax.numpy as jnp
 from sb2g_jax import belief as bel
 from sb2g_jax import navigation as nav
 from sb2g_jax.config import DOOR, FIRE_EXTINGUISHER, STAIRS
-from sb2g_jax.graph import Behavior, Context
+from sb2g_jax.graph import Behavior, Context, Memory
 from sb2g_jax.grid import OccupancyGrid, world_to_cell
 from sb2g_jax.observation import wrap_angle
 
@@ -88,26 +91,55 @@ class BehaviorParams:
     approach_speed: float = 0.4  # m/s cap of the APPROACH controller
 
 
-class DecisionData(NamedTuple):
-    """Per-decision data shared by all behaviour policies (computed once by the episode)."""
+class SearchPlan(NamedTuple):
+    """The planner's answer for the active behaviour's target (zeros / False where none was asked for)."""
+
+    velocity: chex.Array  # [3] first primitive of the branch-and-bound plan
+    feasible: chex.Array  # [] bool
+    gain: chex.Array  # [] expected entropy reduction of the plan over the horizon (nats)
+
+
+class AgentView(NamedTuple):
+    """``Context.extra`` of an episode: what every behaviour and edge may read at a decision."""
 
     grid: OccupancyGrid  # the robot's map of its floor
-    passable: chex.Array  # [H, W] bool
-    frontier_goal: chex.Array  # [H, W] bool approach cells of the nearest frontier
-    has_frontier: chex.Array  # [] bool
-    # The branch-and-bound plan on the target, made only where a search node's target is not yet
-    # certain (B^l's class and position conditions); elsewhere zeros / False / 0.
-    search_velocity: chex.Array  # [3] first primitive of the plan
-    search_feasible: chex.Array  # [] bool
-    search_gain: chex.Array  # [] expected entropy reduction of the plan over the horizon (nats)
-    goal_reachable: chex.Array  # [] bool the active behaviour's goal was reachable at the last decision
-    at_goal_time: chex.Array  # [] s the robot has stood at its inspection goal
-    floor_at_start: chex.Array  # [] int32 floor when the active behaviour started
+    passable: chex.Array  # [H, W] bool where goals may lie (the body fits; unknown counts as free)
+    known_passable: chex.Array  # [H, W] bool passable on the known map (coverage's reach)
+    path_passable: chex.Array  # [H, W] bool where paths may run (passable, plus escape cells around the robot)
+    fmap: Any  # mapping.MapState of the robot's floor (log-odds and camera coverage)
+    cell0: chex.Array  # [2] int32 the robot's cell (possibly off the grid)
+    cell: chex.Array  # [2] int32 the same, clipped to the grid
+    floor_z: chex.Array  # [] m height of the robot's floor (floor index x floor height)
     climbing: chex.Array  # [] bool
-    floor_z: chex.Array = 0.0  # [] m height of the robot's floor (floor index x floor height)
+    goal_reachable: chex.Array  # [] bool the active behaviour's goal was reachable at the last decision
+    flags: Any  # the method's traced settings (episode.MethodFlags)
+    plan: SearchPlan  # the planner's answer (Behavior.wants_plan), this decision
 
 
-def _plan(grid_shape, mode, goal=None, goal_yaw=jnp.nan, velocity=None, stair=-1, point=None) -> Plan:
+class MemoryShape(NamedTuple):
+    """The static sizes a behaviour's ``Memory.init`` may allocate for."""
+
+    num_floors: int
+    height: int
+    width: int
+
+
+class Outcome(NamedTuple):
+    """What one decision did, for ``Memory.update`` (the robot's own estimates, not the truth)."""
+
+    plan: "Plan"  # the active behaviour's plan
+    field: chex.Array  # [H, W] cells: distance field to the plan's goal cells
+    goal_xy: chex.Array  # [2] centroid of the navigation goal (nan when the plan does not navigate)
+    cell: chex.Array  # [2] int32 the robot's cell at the decision (clipped)
+    end_cell: chex.Array  # [2] int32 its cell after the decision (clipped, on the decision's grid)
+    start_pose: chex.Array  # [4] pose estimate at the decision
+    end_pose: chex.Array  # [4] after it
+    on_floor: chex.Array  # [] bool the decision ended on its floor, not climbing
+    dt: float  # s, the decision period
+
+
+def plan_of(grid_shape, mode, goal=None, goal_yaw=jnp.nan, velocity=None, stair=-1, point=None) -> Plan:
+    """A ``Plan`` of ``mode`` on a grid of ``grid_shape`` (H, W); fields not given are empty."""
     h, w = grid_shape
     return Plan(mode=jnp.int32(mode), goal=jnp.zeros((h, w), bool) if goal is None else goal,
                 goal_yaw=jnp.asarray(goal_yaw, jnp.float32),
@@ -145,8 +177,20 @@ def _bearing(ctx: Context, target) -> chex.Array:
     return jnp.arctan2(d[1], d[0])
 
 
-def _standoff(ctx: Context, target, standoff_m, params: BehaviorParams):
-    data: DecisionData = ctx.extra
+class Hold(NamedTuple):
+    """An inspection behaviour's memory."""
+
+    time: chex.Array  # [] s the robot has stood at its stand-off since the behaviour started
+
+
+class StartFloor(NamedTuple):
+    """The stair behaviour's memory."""
+
+    floor: chex.Array  # [] int32 the floor the behaviour started on
+
+
+def _standoff(ctx: Context[AgentView], target, standoff_m, params: BehaviorParams):
+    data = ctx.extra
     t = jnp.maximum(target, 0)
     o = ctx.objects
     goal, yaw = nav.standoff_goal(data.grid, o.mean[t, :2], o.yaw[t], standoff_m, passable=data.passable,
@@ -170,9 +214,9 @@ def _near_goal(grid: OccupancyGrid, goal: chex.Array, pose: chex.Array, cells: i
     return jax.lax.reduce_window(goal.astype(jnp.int32), 0, jax.lax.max, (k, k), (1, 1), "SAME")[r, c] > 0
 
 
-def at_standoff(ctx: Context, target, standoff_m, params: BehaviorParams) -> chex.Array:
+def at_standoff(ctx: Context[AgentView], target, standoff_m, params: BehaviorParams) -> chex.Array:
     """Whether the robot stands in (or next to) its stand-off goal cell, facing the object's believed position."""
-    data: DecisionData = ctx.extra
+    data = ctx.extra
     goal, _ = _standoff(ctx, target, standoff_m, params)
     near = _near_goal(data.grid, goal, ctx.robot_pose, params.near_goal_cells)
     # Facing the object itself (its bearing from where the robot stands, not the goal cell's yaw).
@@ -181,16 +225,6 @@ def at_standoff(ctx: Context, target, standoff_m, params: BehaviorParams) -> che
 
 
 # ---------------------------------------------------------------------------------------------
-
-
-def coverage(params: BehaviorParams = BehaviorParams()) -> Behavior:
-    """Geometric coverage: go to the nearest frontier of the robot's map (stand when none is left)."""
-    def policy(ctx: Context, target, key):
-        del target, key
-        data: DecisionData = ctx.extra
-        return _plan(data.grid.data.shape, jnp.where(data.has_frontier, NAVIGATE, IDLE), goal=data.frontier_goal)
-
-    return Behavior(name="coverage", policy=policy, done=lambda ctx, target: jnp.zeros((), bool))
 
 
 def active_search(label: int, params: BehaviorParams = BehaviorParams()) -> Behavior:
@@ -203,9 +237,9 @@ def active_search(label: int, params: BehaviorParams = BehaviorParams()) -> Beha
     """
     standoff = {FIRE_EXTINGUISHER: params.standoff_fe, DOOR: params.standoff_door}.get(label, 0.0)
 
-    def policy(ctx: Context, target, key):
+    def policy(ctx: Context[AgentView], target, key):
         del key
-        data: DecisionData = ctx.extra
+        data = ctx.extra
         t = jnp.maximum(target, 0)
         o = ctx.objects
         th = ctx.thresholds
@@ -215,12 +249,17 @@ def active_search(label: int, params: BehaviorParams = BehaviorParams()) -> Beha
             yaw = o.yaw[t]
         else:
             goal, yaw = _standoff(ctx, target, standoff, params)
-        go_near = (certain | ~data.search_feasible | (data.search_gain < params.min_gain)) & jnp.any(goal)
-        nav_plan = _plan(goal.shape, NAVIGATE, goal=goal, goal_yaw=yaw)
-        vel_plan = _plan(goal.shape, VELOCITY, velocity=data.search_velocity)
+        go_near = (certain | ~data.plan.feasible | (data.plan.gain < params.min_gain)) & jnp.any(goal)
+        nav_plan = plan_of(goal.shape, NAVIGATE, goal=goal, goal_yaw=yaw)
+        vel_plan = plan_of(goal.shape, VELOCITY, velocity=data.plan.velocity)
         return jax.tree.map(lambda a, b: jnp.where(go_near, a, b), nav_plan, vel_plan)
 
-    return Behavior(name=f"search_{_NAMES[label]}", policy=policy, done=lambda ctx, target: jnp.zeros((), bool))
+    def wants_plan(ctx: Context[AgentView], target):
+        # Plans only while the target's class or position is uncertain; a certain one is walked to.
+        return (target >= 0) & ~target_certain(ctx.objects, jnp.maximum(target, 0), label, ctx.thresholds)
+
+    return Behavior(name=f"search_{_NAMES[label]}", policy=policy, done=lambda ctx, target: jnp.zeros((), bool),
+                    label=label, wants_plan=wants_plan)
 
 
 def inspection(label: int, params: BehaviorParams = BehaviorParams()) -> Behavior:
@@ -228,23 +267,33 @@ def inspection(label: int, params: BehaviorParams = BehaviorParams()) -> Behavio
 
     Done after ``inspect_hold`` s at the stand-off with the class still confirmed; a target that
     turns out to be no such object, or whose stand-off has no path, is left to the graph's edges.
+    Its memory is the hold timer (``Hold``): reset on entry, advanced by the decision period at
+    every decision the robot starts at the stand-off facing the object.
     """
     standoff = params.standoff_fe if label == FIRE_EXTINGUISHER else params.standoff_door
+    name = f"inspect_{_NAMES[label]}"
 
-    def policy(ctx: Context, target, key):
+    def hold_update(state: Hold, ctx: Context[AgentView], target, outcome: Outcome, active):
+        standing = active & at_standoff(ctx, target, standoff, params)
+        return Hold(time=jnp.where(standing, state.time + outcome.dt, state.time))
+
+    memory = Memory(init=lambda shape: Hold(time=jnp.zeros(())), enter=lambda state, ctx: Hold(time=jnp.zeros(())),
+                    update=hold_update)
+
+    def policy(ctx: Context[AgentView], target, key):
         del key
-        data: DecisionData = ctx.extra
+        data = ctx.extra
         goal, _ = _standoff(ctx, target, standoff, params)
         # Turn to the object from where the robot stands (what ``at_standoff`` tests), not to the
         # stand-off's nominal yaw: from a goal cell off the nominal one the two differ by more than
         # ``yaw_tol``, and the robot stood facing past the object until the episode ended (seen:
         # 210 s in 2 of 20 episodes).
         yaw = _bearing(ctx, target)
-        nav_plan = _plan(goal.shape, NAVIGATE, goal=goal, goal_yaw=yaw)
+        nav_plan = plan_of(goal.shape, NAVIGATE, goal=goal, goal_yaw=yaw)
         # Next to the goal cells (where ``at_standoff`` already accepts it), hold the position and
         # turn: path following turns to the goal yaw only once inside a goal cell, and a robot held
         # off a goal cell by a wall pushed towards it facing away for 250 s.
-        hold = _plan(goal.shape, APPROACH, goal=goal, goal_yaw=yaw, point=ctx.robot_pose[:2])
+        hold = plan_of(goal.shape, APPROACH, goal=goal, goal_yaw=yaw, point=ctx.robot_pose[:2])
         near = _near_goal(data.grid, goal, ctx.robot_pose, params.near_goal_cells) & jnp.any(goal)
         return jax.tree.map(lambda a, b: jnp.where(near, a, b), hold, nav_plan)
 
@@ -252,12 +301,11 @@ def inspection(label: int, params: BehaviorParams = BehaviorParams()) -> Behavio
         # Measured after holding the stand-off with the class confirmed (p > behavior_prob): while
         # the robot stands facing a doubtful target its detections (or misses) settle the class,
         # and the graph's reject edge (B^a) or unreachable edge ends the behaviour instead.
-        data: DecisionData = ctx.extra
         t = jnp.maximum(target, 0)
         confirmed = ctx.objects.class_probs[t, label] > ctx.thresholds.behavior_prob
-        return (data.at_goal_time >= params.inspect_hold) & confirmed
+        return (ctx.memory[name].time >= params.inspect_hold) & confirmed
 
-    return Behavior(name=f"inspect_{_NAMES[label]}", policy=policy, done=done)
+    return Behavior(name=name, policy=policy, done=done, label=label, inspects=label, memory=memory)
 
 
 def _nearest_cell(grid: OccupancyGrid, passable: chex.Array, xy: chex.Array) -> chex.Array:
@@ -312,9 +360,9 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
     once aligned, while the belief stays within ``stair_std_hysteresis`` times those precisions;
     outside that band the robot returns to the viewpoint.
     """
-    def policy(ctx: Context, target, key):
+    def policy(ctx: Context[AgentView], target, key):
         del key
-        data: DecisionData = ctx.extra
+        data = ctx.extra
         t = jnp.maximum(target, 0)
         o = ctx.objects
         yaw = o.yaw[t]
@@ -334,29 +382,31 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
         precise = strict | (started & (pos_std < params.stair_pos_std * slack) & (yaw_std < params.stair_yaw_std * slack))
         near = to_bottom <= params.stair_view + 0.5
         aligned = stair_aligned(ctx, target, params)
-        nav_plan = _plan(view.shape, NAVIGATE, goal=view, goal_yaw=yaw)
+        nav_plan = plan_of(view.shape, NAVIGATE, goal=view, goal_yaw=yaw)
         # Near the viewpoint (arriving, or backing off from the final approach) walk to it facing the
         # staircase: the detections that refine the belief need it in view.
-        hold_plan = _plan(view.shape, APPROACH, goal=view, goal_yaw=yaw, point=view_centre)
+        hold_plan = plan_of(view.shape, APPROACH, goal=view, goal_yaw=yaw, point=view_centre)
         to_view = jnp.linalg.norm(ctx.robot_pose[:2] - view_centre)
         nav_plan = jax.tree.map(lambda a, b: jnp.where(to_view <= params.stair_view_hold, a, b), hold_plan, nav_plan)
-        approach_plan = _plan(view.shape, APPROACH, goal_yaw=yaw, point=o.mean[t, :2])
-        climb_plan = _plan(view.shape, CLIMB, stair=target)
+        approach_plan = plan_of(view.shape, APPROACH, goal_yaw=yaw, point=o.mean[t, :2])
+        climb_plan = plan_of(view.shape, CLIMB, stair=target)
         plan = jax.tree.map(lambda a, b: jnp.where(precise & near, a, b), approach_plan, nav_plan)
         # Aligned implies started, so ``precise`` is the band here: a climb from a pose error above
         # the simulator's tolerance is catastrophic, and a looser belief sends the robot back to
         # the viewpoint (``precise`` is false, the navigation plan) rather than holding the bottom.
         return jax.tree.map(lambda a, b: jnp.where((aligned & precise) | data.climbing, a, b), climb_plan, plan)
 
-    def done(ctx: Context, target):
-        data: DecisionData = ctx.extra
-        return (ctx.floor != data.floor_at_start) & ~data.climbing
+    def done(ctx: Context[AgentView], target):
+        return (ctx.floor != ctx.memory["climb_stairs"].floor) & ~ctx.extra.climbing
 
-    return Behavior(name="climb_stairs", policy=policy, done=done)
+    # Memory: the floor the behaviour started on (done once the robot stands on another).
+    memory = Memory(init=lambda shape: StartFloor(floor=jnp.int32(0)), enter=lambda state, ctx: StartFloor(floor=ctx.floor))
+    return Behavior(name="climb_stairs", policy=policy, done=done, label=STAIRS, memory=memory)
 
 
 _NAMES = {FIRE_EXTINGUISHER: "fe", DOOR: "door", STAIRS: "stairs"}
 
-__all__ = ["IDLE", "NAVIGATE", "VELOCITY", "CLIMB", "APPROACH", "Plan", "approach_velocity", "BehaviorParams", "DecisionData",
-           "target_certain", "mask_centre", "coverage",
+__all__ = ["IDLE", "NAVIGATE", "VELOCITY", "CLIMB", "APPROACH", "Plan", "plan_of", "approach_velocity", "BehaviorParams",
+           "SearchPlan", "AgentView", "MemoryShape", "Outcome", "Hold", "StartFloor", "target_certain", "mask_centre",
+           
            "active_search", "inspection", "stair_climbing", "at_standoff", "stair_aligned"]

@@ -102,16 +102,15 @@ node_budget`` (checked before each batch; the beam's expansions count too).
 from __future__ import annotations
 
 import functools
-import math
 from typing import NamedTuple, Optional
 
 import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.custom_batching import custom_vmap
 
 from sb2g_jax import checks, entropy
+from sb2g_jax.batching import where_needed
 from sb2g_jax.config import PlannerConfig, SensorParams
 from sb2g_jax.grid import OccupancyGrid, segment_free
 from sb2g_jax.observation import wrap_angle
@@ -551,10 +550,10 @@ def search_where(need, mean, cov, class_probs, robot_pose, grid, params: SensorP
     that plans for every element; instead the elements whose ``need`` holds are gathered, in
     order, into sub-batches of ``ceil(fraction * B)`` (``fraction`` in (0, 1], static), each
     planned by one vmapped ``search``, as many sub-batches as needed (a ``while_loop``, none when
-    no element needs a plan), and the results scattered back. Each element's result is that of
-    its own ``search`` call, whatever the rest of the batch holds (up to XLA's float
-    reassociation across batch shapes); ``fraction`` only trades the size of a sub-batch against
-    their number.
+    no element needs a plan), and the results scattered back (``batching.where_needed``). Each
+    element's result is that of its own ``search`` call, whatever the rest of the batch holds (up
+    to XLA's float reassociation across batch shapes); ``fraction`` only trades the size of a
+    sub-batch against their number.
     """
     if not 0 < fraction <= 1:
         raise ValueError(f"search_where: fraction must be in (0, 1], got {fraction!r}")
@@ -567,39 +566,11 @@ def _search_where_fn(config: PlannerConfig, fraction: float, no_grid: bool):
     def plan(mean, cov, class_probs, robot_pose, grid, params, key):
         return search(mean, cov, class_probs, robot_pose, None if no_grid else grid, params, config, key)
 
-    @custom_vmap
-    def masked(need, mean, cov, class_probs, robot_pose, grid, params, key):
-        return jax.lax.cond(need, lambda: plan(mean, cov, class_probs, robot_pose, grid, params, key),
-                            lambda: no_plan(robot_pose, config))
+    def none(mean, cov, class_probs, robot_pose, grid, params, key):
+        del mean, cov, class_probs, grid, params, key
+        return no_plan(robot_pose, config)
 
-    @masked.def_vmap
-    def rule(axis_size, in_batched, need, *args):
-        need_batched, *args_batched = in_batched
-        axes = [jax.tree.map(lambda b: 0 if b else None, ab) for ab in args_batched]
-        pose_axis = axes[3]  # robot_pose: a single array
-        none_planned = jax.vmap(lambda p: no_plan(p, config), in_axes=(pose_axis,), axis_size=axis_size)(args[3])
-        if not need_batched:  # one answer for the whole batch
-            out = jax.lax.cond(need, lambda: jax.vmap(plan, in_axes=tuple(axes), axis_size=axis_size)(*args),
-                               lambda: none_planned)
-            return out, jax.tree.map(lambda _: True, out)
-        cap = max(1, min(axis_size, math.ceil(fraction * axis_size)))
-        order = jnp.argsort(~need, stable=True).astype(jnp.int32)  # the needing elements first, in order
-        count = jnp.sum(need.astype(jnp.int32))
-
-        def body(carry):
-            start, acc = carry
-            pos = start + jnp.arange(cap, dtype=jnp.int32)
-            idx = order[jnp.minimum(pos, axis_size - 1)]
-            sub = [jax.tree.map(lambda x, b: x[idx] if b else x, a, ab) for a, ab in zip(args, args_batched)]
-            out = jax.vmap(plan, in_axes=tuple(axes))(*sub)
-            dest = jnp.where(pos < count, idx, axis_size)  # past the needing ones: dropped
-            acc = jax.tree.map(lambda a, o: a.at[dest].set(o, mode="drop"), acc, out)
-            return start + cap, acc
-
-        _, out = jax.lax.while_loop(lambda c: c[0] < count, body, (jnp.int32(0), none_planned))
-        return out, jax.tree.map(lambda _: True, out)
-
-    return masked
+    return where_needed(plan, none, fraction=fraction)
 
 
 __all__ = [

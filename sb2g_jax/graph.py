@@ -15,12 +15,18 @@ functions (STYLE.md: extension through typed callables):
 A condition is a predicate on the belief (and the robot's own map and pose in ``ctx``), never on
 elapsed time. Users add nodes, classes and edges by building their own ``Graph`` from these
 records; no library code changes.
+
+A behaviour may own state (``Memory``): initialised by the behaviour, prepared at every decision
+(its precomputed inputs, e.g. coverage's goal), reset when the graph enters its node and updated
+at the end of every decision; the episode carries the states of all behaviours by name
+(``init_memory``, ``prepare``, ``enter``, ``update``) and hands them to edges and behaviours in
+``Context.memory`` / ``Context.inputs``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, Generic, Mapping, NamedTuple, Sequence, TypeVar
 
 import chex
 import jax
@@ -31,9 +37,18 @@ from sb2g_jax.config import INSPECTED, REJECTED, TO_INSPECT, TransitionThreshold
 
 NO_TARGET = -1
 
+D = TypeVar("D")  # the episode's per-decision data for behaviours (e.g. ``agent.AgentView``)
+S = TypeVar("S")  # a behaviour's own state
 
-class Context(NamedTuple):
-    """What edges and behaviours see at a decision (one robot)."""
+
+class Context(NamedTuple, Generic[D]):
+    """What edges and behaviours see at a decision (one robot).
+
+    ``extra`` is the episode's data for this decision (its type ``D`` is the episode's choice, the
+    same for every behaviour: the robot's map of its floor, the method's settings, the planner's
+    result); ``memory`` and ``inputs`` hold, by behaviour name, the state each behaviour with a
+    ``Memory`` owns and the inputs its ``prepare`` computed at this decision.
+    """
 
     objects: bel.ObjectBelief  # the object slots
     robot_pose: chex.Array  # [4] the robot's pose estimate
@@ -41,7 +56,9 @@ class Context(NamedTuple):
     floor_covered: chex.Array  # [] bool camera coverage of known free space >= threshold, or no frontier left
     behavior_done: chex.Array  # [] bool the active behaviour reports completion
     thresholds: TransitionThresholds
-    extra: Any = None  # behaviour-specific data (maps, memories); opaque to the graph
+    extra: D = None  # the episode's data for behaviours; opaque to the graph
+    memory: Mapping[str, Any] | None = None  # behaviour name -> the state it owns
+    inputs: Mapping[str, Any] | None = None  # behaviour name -> what its Memory.prepare computed
 
 
 class EdgeResult(NamedTuple):
@@ -64,16 +81,49 @@ class Edge:
 
 
 @dataclasses.dataclass(frozen=True)
+class Memory(Generic[S]):
+    """The state a behaviour owns, and how the behaviour keeps it.
+
+    * ``init(shape) -> S``: the initial state (``shape``: the episode's sizes, e.g.
+      ``agent.MemoryShape``; fixed shapes, so the state is a pytree of arrays).
+    * ``prepare(state, ctx) -> (state, inputs)``: at every decision, before the transition, whether
+      the node is active or not (edges of other nodes may read the inputs); ``inputs`` land in
+      ``ctx.inputs[name]``.
+    * ``enter(state, ctx) -> state``: the graph has just entered this behaviour's node (a reset).
+    * ``update(state, ctx, target, outcome, active) -> state``: at the end of every decision;
+      ``outcome`` is the episode's record of what the decision did (e.g. ``agent.Outcome``),
+      ``active`` (``[]`` bool) whether this node was the one that acted.
+    Any hook may be ``None`` (no change).
+    """
+
+    init: Callable[[Any], S]
+    prepare: Callable[[S, Context], tuple[S, Any]] | None = None
+    enter: Callable[[S, Context], S] | None = None
+    update: Callable[[S, Context, chex.Array, Any, chex.Array], S] | None = None
+
+
+@dataclasses.dataclass(frozen=True)
 class Behavior:
     """A node: a name, a policy ``pi(ctx, target, key) -> output`` and a completion test.
 
     ``policy``'s output type is the episode's choice (it must be the same pytree structure for every
     behaviour of a graph, since ``lax.switch`` selects among them).
+
+    Optional: ``label``, the object class the behaviour works on (``-1``: none; a target it gives up
+    is rejected as that class); ``inspects``, the class whose object the behaviour reads when it
+    completes (``-1``: it reads nothing; the referee scores the reading); ``memory``, the state it
+    owns (``Memory``); ``wants_plan(ctx, target) -> [] bool``, whether it asks the episode's planner
+    (branch and bound on the target's belief) for a plan at this decision, which the planner makes
+    only for the robots that ask (``batching.where_needed``).
     """
 
     name: str
     policy: Callable[[Context, chex.Array, chex.PRNGKey], Any]
     done: Callable[[Context, chex.Array], chex.Array]
+    label: int = -1
+    inspects: int = -1
+    memory: Memory | None = None
+    wants_plan: Callable[[Context, chex.Array], chex.Array] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,6 +155,16 @@ class Graph:
 
     def out_edges(self, name: str) -> tuple[Edge, ...]:
         return tuple(e for e in self.edges if e.source == name)
+
+    @property
+    def labels(self) -> tuple[int, ...]:
+        """Each node's ``Behavior.label``, in node order."""
+        return tuple(b.label for b in self.behaviors)
+
+    @property
+    def inspected_labels(self) -> tuple[int, ...]:
+        """Each node's ``Behavior.inspects``, in node order."""
+        return tuple(b.inspects for b in self.behaviors)
 
 
 def transition(graph: Graph, node: chex.Array, target: chex.Array, ctx: Context):
@@ -153,6 +213,82 @@ def done(graph: Graph, node: chex.Array, target: chex.Array, ctx: Context) -> ch
     """The active behaviour's completion test."""
     branches = [lambda op, b=b: jnp.asarray(b.done(op[0], op[1]), bool) for b in graph.behaviors]
     return jax.lax.switch(node, branches, (ctx, target))
+
+
+def wants_plan(graph: Graph, node: chex.Array, target: chex.Array, ctx: Context) -> chex.Array:
+    """``[]`` bool: the active behaviour asks for a plan (``Behavior.wants_plan``; ``False`` without one)."""
+    def branch(b):
+        if b.wants_plan is None:
+            return lambda op: jnp.zeros((), bool)
+        return lambda op: jnp.asarray(b.wants_plan(op[0], op[1]), bool)
+    return jax.lax.switch(node, [branch(b) for b in graph.behaviors], (ctx, target))
+
+
+# ---------------------------------------------------------------------------------------------
+# Behaviour memories (the states behaviours own).
+
+
+def _with_memory(graph: Graph):
+    return [(i, b) for i, b in enumerate(graph.behaviors) if b.memory is not None]
+
+
+def init_memory(graph: Graph, shape) -> dict[str, Any]:
+    """Every behaviour's initial state, by name (behaviours without a ``Memory`` have none)."""
+    return {b.name: b.memory.init(shape) for _, b in _with_memory(graph)}
+
+
+def prepare(graph: Graph, memory: Mapping[str, Any], ctx: Context) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``Memory.prepare`` of every behaviour: ``(memory, inputs)`` by name."""
+    memory, inputs = dict(memory), {}
+    for _, b in _with_memory(graph):
+        if b.memory.prepare is not None:
+            memory[b.name], inputs[b.name] = b.memory.prepare(memory[b.name], ctx)
+    return memory, inputs
+
+
+def enter(graph: Graph, memory: Mapping[str, Any], old_node, new_node, ctx: Context) -> dict[str, Any]:
+    """``Memory.enter`` of the node the transition entered (``new_node != old_node``), the rest unchanged."""
+    memory = dict(memory)
+    for i, b in _with_memory(graph):
+        if b.memory.enter is not None:
+            entered = (new_node == i) & (old_node != i)
+            new = b.memory.enter(memory[b.name], ctx)
+            memory[b.name] = jax.tree.map(lambda a, c: jnp.where(entered, a, c), new, memory[b.name])
+    return memory
+
+
+def update(graph: Graph, memory: Mapping[str, Any], node, target, ctx: Context, outcome) -> dict[str, Any]:
+    """``Memory.update`` of every behaviour at the end of a decision (``active``: ``node`` is its own)."""
+    memory = dict(memory)
+    for i, b in _with_memory(graph):
+        if b.memory.update is not None:
+            memory[b.name] = b.memory.update(memory[b.name], ctx, target, outcome, node == i)
+    return memory
+
+
+# ---------------------------------------------------------------------------------------------
+# Edge combinators: conditions built from conditions.
+
+
+def also(cond: Condition, pred: Callable[[Context], chex.Array]) -> Condition:
+    """``cond`` that fires only where ``pred(ctx)`` (a ``[]`` bool) holds too."""
+    def wrapped(ctx: Context, target):
+        res = cond(ctx, target)
+        return res._replace(fire=res.fire & pred(ctx))
+    return wrapped
+
+
+def when_floor_covered(cond: Condition) -> Condition:
+    """``cond`` that fires only once the robot's floor counts as covered (``Context.floor_covered``)."""
+    return also(cond, lambda ctx: ctx.floor_covered)
+
+
+def restrict_slots(cond: Condition, keep: Callable[[Context], chex.Array]) -> Condition:
+    """``cond`` evaluated on the slots where ``keep(ctx)`` (``[N]`` bool) holds only (the rest inactive)."""
+    def wrapped(ctx: Context, target):
+        o = ctx.objects
+        return cond(ctx._replace(objects=o.replace(active=o.active & keep(ctx))), target)
+    return wrapped
 
 
 # ---------------------------------------------------------------------------------------------
@@ -267,7 +403,8 @@ def sequence(edges: Sequence[Edge]) -> tuple[Edge, ...]:
 
 
 __all__ = [
-    "NO_TARGET", "Context", "EdgeResult", "Edge", "Behavior", "Graph", "transition", "policy", "done",
+    "NO_TARGET", "Context", "EdgeResult", "Edge", "Memory", "Behavior", "Graph", "transition", "policy", "done",
+    "wants_plan", "init_memory", "prepare", "enter", "update", "also", "when_floor_covered", "restrict_slots",
     "enters_search_set", "enters_behavior_set", "enters_search_set_for_inspection", "target_in_behavior_set",
     "target_in_reject_set", "target_lost", "behavior_done", "set_status", "mark_rejected", "mark_inspected",
     "sequence",

@@ -11,6 +11,7 @@ from sb2g_jax import behaviors as beh
 from sb2g_jax import belief as bel
 from sb2g_jax import episode as ep
 from sb2g_jax import graph as gr
+from sb2g_jax import referee
 from sb2g_jax import world
 from sb2g_jax.config import INSPECTED, OTHER, REJECTED, SensorParams, TransitionThresholds
 from sb2g_jax.grid import empty_grid
@@ -22,13 +23,15 @@ H, W = 16, 16
 
 
 def _data(**kw):
+    """An ``AgentView`` on an open 16 x 16 grid (flags: sb2g's unless given)."""
     grid = empty_grid(H, W, resolution=0.5, origin=(-4.0, -4.0))
-    base = dict(grid=grid, passable=jnp.ones((H, W), bool), frontier_goal=jnp.zeros((H, W), bool),
-                has_frontier=jnp.ones((), bool), search_velocity=jnp.zeros(3), search_feasible=jnp.ones((), bool),
-                search_gain=jnp.ones(()), goal_reachable=jnp.ones((), bool), at_goal_time=jnp.zeros(()),
-                floor_at_start=jnp.int32(0), climbing=jnp.zeros((), bool))
+    base = dict(grid=grid, passable=jnp.ones((H, W), bool), known_passable=jnp.ones((H, W), bool),
+                path_passable=jnp.ones((H, W), bool), fmap=None, cell0=jnp.zeros(2, jnp.int32),
+                cell=jnp.zeros(2, jnp.int32), floor_z=jnp.float32(0.0), climbing=jnp.zeros((), bool),
+                goal_reachable=jnp.ones((), bool), flags=ep.method_flags("sb2g"),
+                plan=beh.SearchPlan(velocity=jnp.zeros(3), feasible=jnp.ones((), bool), gain=jnp.ones(())))
     base.update(kw)
-    return beh.DecisionData(**base)
+    return beh.AgentView(**base)
 
 
 def _objects(p_fe, std=0.2, mean=(1.0, 0.0, 0.5)):
@@ -41,7 +44,7 @@ def _objects(p_fe, std=0.2, mean=(1.0, 0.0, 0.5)):
 def _ctx(objects, flags="sb2g", covered=False, done=False, data=None):
     return gr.Context(objects=objects, robot_pose=jnp.zeros(4), floor=jnp.int32(0),
                       floor_covered=jnp.asarray(covered), behavior_done=jnp.asarray(done), thresholds=TH,
-                      extra=ep._Extra(_data() if data is None else data, ep.method_flags(flags)))
+                      extra=(_data() if data is None else data)._replace(flags=ep.method_flags(flags)))
 
 
 TRANSITION = jax.jit(lambda node, target, ctx: gr.transition(GRAPH, node, target, ctx))
@@ -192,7 +195,7 @@ def test_arrival_marks_the_staircase_end_the_robot_came_by():
 
 
 def test_a_staircase_read_at_its_top_end_is_that_staircase():
-    """``_truth_check``: a stair slot on the floor above at a staircase's top is that staircase."""
+    """``referee.truth_check``: a stair slot on the floor above at a staircase's top is that staircase."""
     from sb2g_jax.config import STAIRS
     w = world.office(jax.random.PRNGKey(0))
     i = int(np.flatnonzero((np.asarray(w.obj_class) == STAIRS) & np.asarray(w.obj_mask))[0])
@@ -203,14 +206,14 @@ def test_a_staircase_read_at_its_top_end_is_that_staircase():
                     inspect_path=jnp.full(w.obj_pos.shape[0], jnp.inf), false_inspections=jnp.int32(0),
                     closest=jnp.full(w.obj_pos.shape[0], 5.0), path_length=jnp.float32(0.0),
                     failed=jnp.zeros((), bool))
-    m = ep._truth_check(w, m0, o, jnp.int32(0), STAIRS, jnp.int32(1), jnp.bool_(True), 12.0, 1.0)
+    m = referee.truth_check(w, m0, o, jnp.int32(0), STAIRS, jnp.int32(1), jnp.bool_(True), 12.0, 1.0)
     assert bool(m.inspected[i]) and int(m.inspected.sum()) == 1 and int(m.false_inspections) == 0
-    m = ep._truth_check(w, m0, o, jnp.int32(0), STAIRS, jnp.int32(0), jnp.bool_(True), 12.0, 1.0)
+    m = referee.truth_check(w, m0, o, jnp.int32(0), STAIRS, jnp.int32(0), jnp.bool_(True), 12.0, 1.0)
     assert int(m.inspected.sum()) == 0 and int(m.false_inspections) == 1  # not on the bottom floor
 
 
 def test_inspection_reads_what_stands_in_front_of_the_robot_despite_odometry_drift():
-    """``_truth_check(frame=...)``: the slot is placed relative to the robot's true pose."""
+    """``referee.truth_check(frame=...)``: the slot is placed relative to the robot's true pose."""
     w = world.office(jax.random.PRNGKey(0))
     i = int(np.flatnonzero((np.asarray(w.obj_class) == 0) & np.asarray(w.obj_mask))[0])
     obj = np.asarray(w.obj_pos[i])
@@ -227,9 +230,9 @@ def test_inspection_reads_what_stands_in_front_of_the_robot_despite_odometry_dri
                     false_inspections=jnp.int32(0), closest=jnp.full(n, 5.0), path_length=jnp.float32(0.0),
                     failed=jnp.zeros((), bool))
     args = (w, m0, o, jnp.int32(0), 0, jnp.int32(int(w.obj_floor[i])), jnp.bool_(True), 30.0, 1.0)
-    m = ep._truth_check(*args, frame=(odom, true))
+    m = referee.truth_check(*args, frame=(odom, true))
     assert bool(m.inspected[i]) and int(m.false_inspections) == 0
-    m = ep._truth_check(*args)  # the drifted odometry-frame mean is 3.6 m off the truth
+    m = referee.truth_check(*args)  # the drifted odometry-frame mean is 3.6 m off the truth
     assert not bool(m.inspected[i]) and int(m.false_inspections) == 1
 
 
@@ -264,7 +267,7 @@ def test_stair_approach_continues_once_started_and_ignores_the_height():
                         class_probs=o.class_probs.at[0].set(jnp.array([0.0, 0.0, 1.0, 0.0])))
         return gr.Context(objects=obj, robot_pose=jnp.array([robot_x, 0.0, 0.0, 0.0]), floor=jnp.int32(0),
                           floor_covered=jnp.asarray(True), behavior_done=jnp.asarray(False), thresholds=TH,
-                          extra=ep._Extra(_data(), ep.method_flags("sb2g")))
+                          extra=_data()._replace(flags=ep.method_flags("sb2g")))
 
     view_x = 2.0 - params.stair_view
 
@@ -333,7 +336,7 @@ def test_stair_climb_starts_within_the_precision_band_and_backs_off_outside_it()
                         class_probs=o.class_probs.at[0].set(jnp.array([0.0, 0.0, 1.0, 0.0])))
         ctx = gr.Context(objects=obj, robot_pose=jnp.array([2.0, 0.0, 0.0, 0.0]), floor=jnp.int32(0),
                          floor_covered=jnp.asarray(True), behavior_done=jnp.asarray(False), thresholds=TH,
-                         extra=ep._Extra(_data(), ep.method_flags("sb2g")))
+                         extra=_data()._replace(flags=ep.method_flags("sb2g")))
         return int(policy(ctx, jnp.int32(0), jax.random.PRNGKey(0)).mode)
 
     assert mode(0.5 * params.stair_pos_std) == beh.CLIMB
@@ -384,11 +387,11 @@ def test_stair_viewpoint_the_robot_does_not_fit_falls_back_to_the_nearest_passab
     passable = jnp.ones((H, W), bool).at[6:11, 8:11].set(False)
     ctx = gr.Context(objects=obj, robot_pose=jnp.array([-3.0, 3.0, 0.0, 0.0]), floor=jnp.int32(0),
                      floor_covered=jnp.asarray(True), behavior_done=jnp.asarray(False), thresholds=TH,
-                     extra=ep._Extra(_data(passable=passable), ep.method_flags("sb2g")))
+                     extra=_data(passable=passable)._replace(flags=ep.method_flags("sb2g")))
     plan = policy(ctx, jnp.int32(0), jax.random.PRNGKey(0))
     assert int(plan.mode) == beh.NAVIGATE
     assert np.argwhere(np.asarray(plan.goal)).tolist() == [[8, 7]]
-    open_plan = policy(ctx._replace(extra=ep._Extra(_data(), ep.method_flags("sb2g"))), jnp.int32(0), jax.random.PRNGKey(0))
+    open_plan = policy(ctx._replace(extra=_data()._replace(flags=ep.method_flags("sb2g"))), jnp.int32(0), jax.random.PRNGKey(0))
     assert np.argwhere(np.asarray(open_plan.goal)).tolist() == [[8, 9]]  # the viewpoint itself when it fits
 
 
@@ -426,7 +429,7 @@ def test_a_finished_climb_marks_the_staircase_inspected_on_the_floor_it_arrived_
     o = o.replace(active=o.active.at[0].set(True), mean=o.mean.at[0].set(jnp.array([2.0, 0.0, 0.05])),
                   cov=o.cov.at[0].set(0.01 * jnp.eye(3)), class_probs=o.class_probs.at[0].set(jnp.array([0.0, 0.0, 0.99, 0.01])))
     climb = jnp.int32(IDX["climb_stairs"])
-    above = _data(floor_z=jnp.float32(5.0), floor_at_start=jnp.int32(0))
+    above = _data(floor_z=jnp.float32(5.0))
     ctx = _ctx(o, covered=True, done=True, data=above)._replace(floor=jnp.int32(1))
     node, target, objects = TRANSITION(climb, jnp.int32(0), ctx)
     assert int(node) == IDX["coverage"] and int(target) == -1
