@@ -1,16 +1,16 @@
-"""Where a decision's time goes: ``episode.decide`` with one part replaced by a no-op at a time.
+"""Where a decision's time goes: ``episode.decide`` with one stage replaced by a no-op at a time.
 
 A batch of default offices (episodes cycling through sb2g, coverage_inspect, coverage, flags per
 episode as in a ``--mix-methods`` study) is warmed up for ``--warmup`` decisions, then each variant
 is compiled and timed on ``--decisions`` decisions from that same state (best of ``--repeats``).
-Variants (a variant's trajectories are of course not the real ones; only its cost matters):
+Variants replace a stage of the decision (``episode.Stages``, passed to ``decide``; no library
+code is patched). A variant's trajectories are of course not the real ones; only its cost matters:
 
-* ``base``: the real decision;
-* ``nosearch``: ``bnb.search`` returns at once (the active-search planner);
-* ``df1``: ``navigation.distance_field`` stops after one sweep (the grid planner);
-* ``noupdate``: ``belief.update`` returns its input (the belief update tau);
-* ``nomap``: ``mapping.update_occupancy`` and ``update_coverage`` return their input;
-* ``nosense``: ``sim.step`` never casts rays (``sense=False``).
+* ``base``: the real decision (``episode.STAGES``);
+* ``nosearch``: the ``plan`` stage returns the empty plan (no branch and bound);
+* ``noupdate``: ``perceive`` without ``agent.update_belief`` (the belief update tau);
+* ``nomap``: ``perceive`` without ``agent.update_maps`` (occupancy and camera coverage);
+* ``nosense``: the ``step`` stage never casts rays (``sim.step(sense=False)``).
 
 The table gives ms per decision of the whole batch and the ratio to ``base`` of the same run.
 
@@ -22,41 +22,41 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import time
 
 import jax
-import jax.numpy as jnp
 
-from sb2g_jax import belief as bel
-from sb2g_jax import bnb, mapping, sim, study, world
+from sb2g_jax import agent, sim, study, world
 from sb2g_jax import episode as ep
-from sb2g_jax import navigation as nav
 
-VARIANTS = ("base", "nosearch", "df1", "noupdate", "nomap", "nosense")
+VARIANTS = ("base", "nosearch", "noupdate", "nomap", "nosense")
 
 
-def _patch(variant: str, orig: dict) -> None:
-    """Installs ``variant``'s replacement (after restoring every original)."""
-    bnb.search, nav.distance_field, bel.update = orig["search"], orig["df"], orig["update"]
-    mapping.update_occupancy, mapping.update_coverage, sim.step = orig["occ"], orig["cov"], orig["step"]
+def _perceive_without(part: str):
+    """``agent.perceive`` without its belief (``part="belief"``) or map (``"maps"``) update."""
+    def perceive(b, maps, sensor, odom_cov, *, sense_step, **kw):
+        b, maps_ = agent.perceive(b, maps, sensor, odom_cov, sense_step=False, **kw)  # the pose part
+        if not sense_step:
+            return b, maps_
+        if part == "belief":
+            return b, agent.update_maps(maps, sensor, **kw)
+        return agent.update_belief(b, sensor, maps, **kw), maps
+    return perceive
+
+
+def stages(variant: str) -> ep.Stages:
+    """The ``episode.Stages`` of ``variant``."""
     if variant == "nosearch":
-        def no_search(mean, cov, class_probs, pose, grid, params, config, key):
-            h = config.horizon
-            return bnb.SearchResult(indices=jnp.zeros(h, jnp.int32), poses=jnp.zeros((h, 4)),
-                                    value=jnp.float32(0.0), lower_bound=jnp.float32(0.0),
-                                    nodes_expanded=jnp.int32(0), optimal=jnp.ones((), bool),
-                                    feasible=jnp.ones((), bool))
-        bnb.search = no_search
-    elif variant == "df1":
-        nav.distance_field = lambda passable, goals, *, max_iters: orig["df"](passable, goals, max_iters=1)
-    elif variant == "noupdate":
-        bel.update = lambda belief, *args, **kwargs: belief
-    elif variant == "nomap":
-        mapping.update_occupancy = lambda m, *args, **kwargs: m
-        mapping.update_coverage = lambda m, *args, **kwargs: m
-    elif variant == "nosense":
-        sim.step = lambda *args, **kwargs: orig["step"](*args, **{**kwargs, "sense": False})
+        return dataclasses.replace(ep.STAGES, plan=lambda graph, node, target, ctx, *args: ctx.extra.plan)
+    if variant == "noupdate":
+        return dataclasses.replace(ep.STAGES, perceive=_perceive_without("belief"))
+    if variant == "nomap":
+        return dataclasses.replace(ep.STAGES, perceive=_perceive_without("maps"))
+    if variant == "nosense":
+        return dataclasses.replace(ep.STAGES, step=lambda *a, **k: sim.step(*a, **{**k, "sense": False}))
+    return ep.STAGES
 
 
 def main() -> None:
@@ -79,32 +79,27 @@ def main() -> None:
     methods = ("sb2g", "coverage_inspect", "coverage")
     flags = study.stack_flags([methods[i % len(methods)] for i in range(b)])
 
-    def decisions(n):
+    def decisions(n, st=ep.STAGES):
         def run(w, s, f):
-            return jax.lax.scan(lambda s, _: (ep.decide(w, s, flags=f, config=cfg)[0], None), s, None, length=n)[0]
+            return jax.lax.scan(lambda s, _: (ep.decide(w, s, flags=f, config=cfg, stages=st)[0], None), s, None,
+                                length=n)[0]
         return jax.jit(jax.vmap(run))
 
     states = jax.jit(jax.vmap(lambda w, k, f: ep.init_episode(w, k, f, cfg)))(worlds, keys, flags)
     states = jax.block_until_ready(decisions(args.warmup)(worlds, states, flags))
-    orig = dict(search=bnb.search, df=nav.distance_field, update=bel.update, occ=mapping.update_occupancy,
-                cov=mapping.update_coverage, step=sim.step)
     rows = []
-    try:
-        for v in variants:
-            _patch(v, orig)
-            fn = decisions(args.decisions)
+    for v in variants:
+        fn = decisions(args.decisions, stages(v))
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(worlds, states, flags))
+        compile_s = time.perf_counter() - t0
+        best = float("inf")
+        for _ in range(args.repeats):
             t0 = time.perf_counter()
             jax.block_until_ready(fn(worlds, states, flags))
-            compile_s = time.perf_counter() - t0
-            best = float("inf")
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(fn(worlds, states, flags))
-                best = min(best, time.perf_counter() - t0)
-            rows.append((v, compile_s, best / args.decisions * 1e3))
-            print(f"  {v:9s} compile+run {compile_s:6.1f} s, {rows[-1][2]:8.1f} ms per decision", flush=True)
-    finally:
-        _patch("base", orig)
+            best = min(best, time.perf_counter() - t0)
+        rows.append((v, compile_s, best / args.decisions * 1e3))
+        print(f"  {v:9s} compile+run {compile_s:6.1f} s, {rows[-1][2]:8.1f} ms per decision", flush=True)
     base = dict((r[0], r[2]) for r in rows)["base"]
     dev = jax.devices()[0]
     print(f"\n## profile_decide — {dev.device_kind} ({dev.platform}), {datetime.date.today()}, jax {jax.__version__}")

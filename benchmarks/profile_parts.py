@@ -1,8 +1,8 @@
 """What each part of a decision costs at a given batch: the parts timed alone on warm episode states.
 
 A batch of default offices runs ``--warmup`` decisions of one method (flags shared by the batch,
-as in a ``sb2g study`` batch), then each part of ``episode.decide`` is jitted under ``vmap`` on
-those states and timed (best of ``--repeats``): the whole decision, one distance field, the
+as in a ``sb2g study`` batch), then each part of ``episode.decide`` (its stage functions in
+``agent``, called as the decision calls them) is jitted under ``vmap`` on those states and timed (best of ``--repeats``): the whole decision, one distance field, the
 search planner on the current target, one simulator step with and without sensing, the belief
 update on that step's detections, and the two map updates. Parts timed alone miss the fusion
 across part boundaries, so their sum need not equal the decision; what they show is which part
@@ -24,12 +24,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sb2g_jax import belief as bel
-from sb2g_jax import bnb, mapping, sim, world
+from sb2g_jax import agent, bnb, sim, world
 from sb2g_jax import episode as ep
 from sb2g_jax import navigation as nav
 from sb2g_jax.config import SensorParams
-from sb2g_jax.grid import world_to_cell
 
 
 def _best_time(fn, args, repeats):
@@ -68,18 +66,17 @@ def main() -> None:
     states = jax.block_until_ready(jax.jit(jax.vmap(warm))(worlds, keys))
     print(f"warm-up ({args.warmup} decisions, compile included): {time.perf_counter() - t0:.1f} s", flush=True)
 
-    def floor_grid(w, s):
+    def view(w, s):
+        # The decision's own view stage (agent.view): the robot's floor map and where it may go.
         pose = s.belief.robot.mean
-        f = jnp.clip(jnp.floor(pose[2] / w.floor_height + 1e-3).astype(jnp.int32), 0, w.occupancy.shape[0] - 1)
-        fmap = jax.tree.map(lambda x: x[f], s.maps)
-        return fmap, mapping.occupancy_grid(fmap), pose
+        floor = agent.floor_index(pose[2], w.floor_height, w.occupancy.shape[0])
+        return agent.view(s.maps, pose, floor, floor_height=w.floor_height, climbing=s.sim.climbing,
+                          goal_reachable=s.goal_reachable, flags=flags, config=cfg)
 
     def passable_and_seed(w, s):
-        _, grid, pose = floor_grid(w, s)
-        passable = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells)
-        cell = jnp.clip(world_to_cell(grid, pose[:2]), 0, jnp.array(grid.data.shape) - 1)
-        seed = jnp.zeros(grid.data.shape, bool).at[cell[0], cell[1]].set(True)
-        return passable.at[cell[0], cell[1]].set(True), seed
+        v = view(w, s)
+        seed = jnp.zeros(v.grid.data.shape, bool).at[v.cell[0], v.cell[1]].set(True)
+        return v.known_passable, seed
 
     def sweeps(passable, seed):
         # The while loop's trip count: rerun with growing caps until the field stops changing.
@@ -92,10 +89,10 @@ def main() -> None:
     passable, seeds = jax.jit(jax.vmap(passable_and_seed))(worlds, states)
 
     def search(w, s):
-        _, grid, pose = floor_grid(w, s)
+        v = view(w, s)
         o = s.belief.objects
         t = jnp.maximum(s.target, 0)
-        return bnb.search(o.mean[t], o.cov[t], o.class_probs[t], pose, grid, params, cfg.planner,
+        return bnb.search(o.mean[t], o.cov[t], o.class_probs[t], s.belief.robot.mean, v.grid, params, cfg.planner,
                           s.key).nodes_expanded
 
     def step(w, s, sense):
@@ -104,21 +101,13 @@ def main() -> None:
 
     _, sensor = jax.jit(jax.vmap(lambda w, s: step(w, s, True)))(worlds, states)
 
-    def update(w, s, sensor):
-        fmap, grid, _ = floor_grid(w, s)
-        return bel.update(s.belief, sensor.detections, params, grid, association=cfg.association,
-                          floor_height=w.floor_height, recycle_prob=cfg.recycle_prob)
+    kw = dict(flags=flags, belief_params=params, config=cfg)
 
-    lidar_samples = int(np.ceil(cfg.sim.lidar_range / (0.25 / 2))) + 1
-    cov_samples = int(np.ceil(cfg.coverage_range / (0.25 / 2))) + 1
+    def update(w, s, sensor):  # the perceive stage's belief part
+        return agent.update_belief(s.belief, sensor, s.maps, floor_height=w.floor_height, **kw)
 
-    def maps(w, s, sensor):
-        fmap, _, _ = floor_grid(w, s)
-        scan = mapping.LidarScan(pose=sensor.odom_pose, angles=sensor.lidar_angles, ranges=sensor.lidar_ranges,
-                                 hit=sensor.lidar_hit)
-        fm = mapping.update_occupancy(fmap, scan, max_range=cfg.sim.lidar_range, num_samples=lidar_samples)
-        return mapping.update_coverage(fm, sensor.odom_pose, params, coverage_range=cfg.coverage_range,
-                                       num_rays_per_camera=cfg.coverage_rays, num_samples=cov_samples)
+    def maps(w, s, sensor):  # the perceive stage's map part
+        return agent.update_maps(s.maps, sensor, floor_height=w.floor_height, **kw)
 
     parts = [
         ("decide (whole decision)", jax.jit(jax.vmap(lambda w, s: ep.decide(w, s, flags=flags, config=cfg)[0])),

@@ -126,37 +126,31 @@ def command(plan_: beh.Plan, field, v: beh.AgentView, pose, i, config) -> sim.Co
     return sim.Control(velocity=velocity, climb=(plan_.mode == beh.CLIMB) & (i == 0), stair=jnp.int32(-1))
 
 
-def perceive(b: bel.Belief, maps: mapping.MapState, sensor, odom_cov_at_decision, *, flags, belief_params,
-             floor_height, config, sense_step: bool):
-    """The robot's belief and maps after one control step's sensor output: ``(belief, maps)``.
+def update_belief(b: bel.Belief, sensor, maps: mapping.MapState, *, flags, belief_params, floor_height,
+                  config) -> bel.Belief:
+    """The object belief after a sensing step's detections (``belief.update`` on the floor's map).
 
-    The robot's pose belief is the odometry with the drift since the decision started (objects are
-    believed in the odometry frame and moved to the present by ``drift_growth`` at the end of
-    every decision); on a sensing step (static ``sense_step``) the detections update the object
-    belief and the LIDAR and cameras the floor's map.
+    Only a camera frame actually taken is evidence, missed detections included (no frame between
+    sensing steps, none while climbing); the oracle's belief does not change, and it ignores
+    clutter (detections of no object).
     """
     cfg = config
-    # What a detection's robot-pose uncertainty adds (belief.update's R + J P J^T) is the
-    # odometry's drift since the decision started, not since the episode started: that one
-    # double-counts the drift, reaches square metres after a few hundred seconds, and then no
-    # staircase got known to the 0.1 m its climb needs (robots stood up to 150 s at a staircase's
-    # viewpoint).
-    drift = jnp.diag(jnp.maximum(jnp.diag(sensor.odom_cov - odom_cov_at_decision), 0.0))
-    b = b.replace(robot=bel.RobotBelief(mean=sensor.odom_pose, cov=drift))
-    if not sense_step:
-        return b, maps
-    lidar_samples = int(np.ceil(cfg.sim.lidar_range / (cfg.cell_size / 2))) + 1  # every cell a ray crosses
-    cov_samples = int(np.ceil(cfg.coverage_range / (cfg.cell_size / 2))) + 1
     dets = sensor.detections
     dets = dets.replace(mask=dets.mask & ~(flags.oracle & (dets.object_id < 0)))
-    f_now = floor_index(sensor.odom_pose[2], floor_height, maps.log_odds.shape[0])
-    fm = floor_map(maps, f_now)
+    fm = floor_map(maps, floor_index(sensor.odom_pose[2], floor_height, maps.log_odds.shape[0]))
     b_new = bel.update(b, dets, belief_params, mapping.occupancy_grid(fm), association=cfg.association,
                        floor_height=floor_height, recycle_prob=cfg.recycle_prob)
-    # Only a camera frame actually taken is evidence, missed detections included (no frame
-    # between sensing steps, none while climbing); the oracle's belief does not change.
     take = sensor.sensed & ~sensor.climbing & ~sensor.failed & ~flags.oracle
-    b = jax.tree.map(lambda old, new: jnp.where(take, new, old), b, b_new)
+    return jax.tree.map(lambda old, new: jnp.where(take, new, old), b, b_new)
+
+
+def update_maps(maps: mapping.MapState, sensor, *, flags, belief_params, floor_height, config) -> mapping.MapState:
+    """The floor's occupancy (LIDAR) and camera coverage maps after a sensing step."""
+    cfg = config
+    lidar_samples = int(np.ceil(cfg.sim.lidar_range / (cfg.cell_size / 2))) + 1  # every cell a ray crosses
+    cov_samples = int(np.ceil(cfg.coverage_range / (cfg.cell_size / 2))) + 1
+    f_now = floor_index(sensor.odom_pose[2], floor_height, maps.log_odds.shape[0])
+    fm = floor_map(maps, f_now)
     scan = mapping.LidarScan(pose=sensor.odom_pose, angles=sensor.lidar_angles, ranges=sensor.lidar_ranges,
                              hit=sensor.lidar_hit)
     fm_new = mapping.update_occupancy(fm, scan, max_range=cfg.sim.lidar_range, num_samples=lidar_samples)
@@ -167,7 +161,29 @@ def perceive(b: bel.Belief, maps: mapping.MapState, sensor, odom_cov_at_decision
     # grazing a wall corner mark the free cell beyond it occupied (half a cell past the hit), and
     # such phantom cells closed a corridor behind an oracle on a real floor plan.
     fm_new = fm_new.replace(log_odds=jnp.where(flags.oracle, fm.log_odds, fm_new.log_odds))
-    return b, set_floor_map(maps, f_now, fm_new)
+    return set_floor_map(maps, f_now, fm_new)
+
+
+def perceive(b: bel.Belief, maps: mapping.MapState, sensor, odom_cov_at_decision, *, flags, belief_params,
+             floor_height, config, sense_step: bool):
+    """The robot's belief and maps after one control step's sensor output: ``(belief, maps)``.
+
+    The robot's pose belief is the odometry with the drift since the decision started (objects are
+    believed in the odometry frame and moved to the present by ``drift_growth`` at the end of
+    every decision); on a sensing step (static ``sense_step``) the detections update the object
+    belief (``update_belief``) and the LIDAR and cameras the floor's maps (``update_maps``).
+    """
+    # What a detection's robot-pose uncertainty adds (belief.update's R + J P J^T) is the
+    # odometry's drift since the decision started, not since the episode started: that one
+    # double-counts the drift, reaches square metres after a few hundred seconds, and then no
+    # staircase got known to the 0.1 m its climb needs (robots stood up to 150 s at a staircase's
+    # viewpoint).
+    drift = jnp.diag(jnp.maximum(jnp.diag(sensor.odom_cov - odom_cov_at_decision), 0.0))
+    b = b.replace(robot=bel.RobotBelief(mean=sensor.odom_pose, cov=drift))
+    if not sense_step:
+        return b, maps
+    kw = dict(flags=flags, belief_params=belief_params, floor_height=floor_height, config=config)
+    return update_belief(b, sensor, maps, **kw), update_maps(maps, sensor, **kw)
 
 
 def track(b: bel.Belief, before: bel.Belief, target, rejections, sim_before, sim_after, *, floor_height,
@@ -339,6 +355,7 @@ def drift_growth(objects: bel.ObjectBelief, robot_pose: chex.Array, d_odom_cov: 
     return objects.replace(cov=objects.cov + grow, yaw_var=objects.yaw_var + jnp.where(objects.active, q_yaw, 0.0))
 
 
-__all__ = ["floor_index", "floor_map", "set_floor_map", "view", "plan", "command", "perceive", "track", "Progress",
+__all__ = ["floor_index", "floor_map", "set_floor_map", "view", "plan", "command", "update_belief", "update_maps",
+           "perceive", "track", "Progress",
            "init_progress", "monitor", "on_the_way", "mark_arrival", "reopen_rejected", "traversal_allowed",
            "drift_growth"]

@@ -177,13 +177,25 @@ def _load_sensor(path):
 
 def _methods(text: str) -> tuple:
     _quiet_mjx_import()
-    from sb2g_jax import episode as ep
+    from sb2g_jax import methods as registry
 
     methods = tuple(m.strip() for m in text.split(","))
-    bad = [m for m in methods if m not in ep.METHODS]
+    known = registry.names()
+    bad = [m for m in methods if m not in known]
     if bad or not methods or len(set(methods)) != len(methods):
-        raise _UsageError(f"--methods must be distinct names from {','.join(ep.METHODS)}, got {text!r}")
+        raise _UsageError(f"--methods must be distinct names from {','.join(known)}, got {text!r}")
     return methods
+
+
+def _import_modules(modules) -> None:
+    """``--import``: the user's modules, where their own methods are registered (``methods.register``)."""
+    import importlib
+
+    for name in modules or ():
+        try:
+            importlib.import_module(name)
+        except Exception as err:  # any failure of the user's module is a one-line usage error
+            raise _UsageError(f"--import {name}: {type(err).__name__}: {err}") from err
 
 
 def _quiet_mjx_import() -> None:
@@ -513,6 +525,7 @@ def _study_spec(args: argparse.Namespace):
     from sb2g_jax import episode as ep
     from sb2g_jax import study
 
+    _import_modules(getattr(args, "imports", None))
     methods = _names(values.get("methods", ",".join(ep.METHODS)))
     worlds = tuple(_resolve_world(w, names["worlds"]) for w in _names(values.get("world", "office")))
     episodes = values.get("episodes", 20)
@@ -665,7 +678,12 @@ def build_parser() -> argparse.ArgumentParser:
                     "files: they are identified by their contents, not their paths) is refused. Example, the "
                     "paper's comparison: sb2g study --methods sb2g,coverage_inspect,coverage --episodes 5 "
                     "--duration 700 --out runs/paper")
-    st.add_argument("--methods", default=None, help="comma list of sb2g,coverage,coverage_inspect,oracle (default all)")
+    st.add_argument("--methods", default=None,
+                    help="comma list of registered methods: sb2g,coverage,coverage_inspect,oracle (default all four) "
+                         "and your own (see --import)")
+    st.add_argument("--import", dest="imports", action="append", default=None, metavar="MODULE",
+                    help="import this Python module first (repeatable), e.g. one that registers your own methods "
+                         "with sb2g_jax.methods.register")
     st.add_argument("--episodes", type=int, default=None, help="episodes per method, >= 1 (default 20)")
     st.add_argument("--duration", type=float, default=None,
                     help=f"seconds per episode, in (0, {_MAX_DURATION:g}] (default 700)")

@@ -35,7 +35,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import chex
 import jax
@@ -57,7 +57,7 @@ from sb2g_jax.observation import wrap_angle
 from sb2g_jax.referee import CLOSEST_CAP, Metrics, Trace, interest_mask
 from sb2g_jax.sb2g_graph import NODES, build_graph
 
-METHODS = ("sb2g", "coverage", "coverage_inspect", "oracle")
+METHODS = ("sb2g", "coverage", "coverage_inspect", "oracle")  # the built-in methods (methods.BUILTIN)
 
 
 # The stair traversal rule's defaults (DESIGN section 7): a staircase is taken once the floor's
@@ -89,23 +89,19 @@ class MethodFlags:
 
 def method_flags(method: str, *, traverse_coverage: float = TRAVERSE_COVERAGE,
                  traverse_frontier: float = TRAVERSE_FRONTIER) -> MethodFlags:
-    """The flags of a method name in ``METHODS``, with a stair traversal rule (``MethodFlags``).
+    """The flags of a registered method (``methods.names()``: the built-in ``METHODS`` and users'
+    own), with a stair traversal rule (``MethodFlags``).
 
     Raises ``ValueError`` for an unknown method, ``traverse_coverage`` outside [0, 1] or a negative
     or NaN ``traverse_frontier``.
     """
-    table = {"sb2g": (1, 1, 0, 0, 0), "coverage": (0, 0, 0, 1, 0), "coverage_inspect": (0, 1, 0, 0, 0),
-             "oracle": (0, 1, 1, 0, 1)}
-    if method not in table:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    from sb2g_jax import methods  # the registry imports this module
+    flags = methods.get(method).flags
     if not 0.0 <= float(traverse_coverage) <= 1.0:
         raise ValueError(f"traverse_coverage must be in [0, 1], got {traverse_coverage}")
     if not float(traverse_frontier) >= 0.0:
         raise ValueError(f"traverse_frontier must be >= 0 m (inf: off), got {traverse_frontier}")
-    flags = {k: jnp.asarray(bool(v)) for k, v in zip(("search", "inspect", "unconfirmed", "on_the_way", "oracle"),
-                                                     table[method])}
-    return MethodFlags(**flags, traverse_coverage=jnp.float32(traverse_coverage),
-                       traverse_frontier=jnp.float32(traverse_frontier))
+    return flags.replace(traverse_coverage=jnp.float32(traverse_coverage), traverse_frontier=jnp.float32(traverse_frontier))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -274,6 +270,23 @@ def config_for(config: EpisodeConfig, world) -> EpisodeConfig:
 # Episode state.
 
 
+@dataclasses.dataclass(frozen=True)
+class Stages:
+    """The stage functions ``decide`` calls (static): replace one to time the decision without it,
+    or to try another implementation, without editing the library
+    (``dataclasses.replace(STAGES, plan=my_plan)``). Signatures as in ``agent`` / ``sim``."""
+
+    view: Callable = agent.view
+    plan: Callable = agent.plan
+    command: Callable = agent.command
+    step: Callable = sim.step
+    perceive: Callable = agent.perceive
+    track: Callable = agent.track
+
+
+STAGES = Stages()
+
+
 class EpisodeState(NamedTuple):
     sim: sim.SimState
     belief: bel.Belief
@@ -322,8 +335,9 @@ def _oracle_belief(world, b: bel.Belief, num_slots: int) -> bel.Belief:
     return b.replace(objects=o)
 
 
-def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig) -> EpisodeState:
-    """The episode's initial state. Consumes ``key``."""
+def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig, graph: Callable = build_graph) -> EpisodeState:
+    """The episode's initial state (``graph``: the method's graph builder, whose behaviours'
+    memories it initialises). Consumes ``key``."""
     k_sim, k_ep = jax.random.split(key)
     s = sim.reset(world, k_sim, config=config.sim)
     b0 = bel.init_belief(config.num_slots, s.odom_pose)
@@ -334,7 +348,7 @@ def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig) -> Episo
                              origin=jnp.broadcast_to(world.origin, (f, 2)))
     truth = jnp.where(world.occupancy == 1, mapping.L_MAX, mapping.L_MIN)
     maps = blank.replace(log_odds=jnp.where(flags.oracle, truth, blank.log_odds))
-    memory = gr.init_memory(build_graph(config), beh.MemoryShape(num_floors=f, height=h, width=w))
+    memory = gr.init_memory(graph(config), beh.MemoryShape(num_floors=f, height=h, width=w))
     return EpisodeState(sim=s, belief=b, maps=maps, node=jnp.int32(0), target=jnp.int32(gr.NO_TARGET),
                         goal_reachable=jnp.ones((), bool), progress=agent.init_progress(), memory=memory,
                         rejections=jnp.zeros(b.objects.class_probs.shape, jnp.int32),
@@ -366,7 +380,7 @@ def _check_episode_inputs(world, flags, params, belief_params, thresholds, confi
 
 def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None = None,
                 belief_params: SensorParams | None = None, thresholds: TransitionThresholds | None = None,
-                config: EpisodeConfig = EpisodeConfig()):
+                config: EpisodeConfig = EpisodeConfig(), stages: Stages = STAGES, graph: Callable = build_graph):
     """Runs one episode (Algorithm 1) and returns ``(final EpisodeState, Trace)``. Consumes ``key``.
 
     Args:
@@ -378,6 +392,9 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
         coverage), e.g. one fitted by ``calibrate``; default ``params``.
       thresholds: the belief-set thresholds (default Table I).
       config: static episode settings.
+      stages: the stage functions (``Stages``; default the library's).
+      graph: ``graph(config) -> graph.Graph``, the method's behaviours and edges (``methods.Method.graph``;
+        default the SB2G graph of the built-in methods).
 
     Equivalent to ``init_episode`` followed by ``config.num_decisions`` calls of ``decide`` (a
     ``lax.scan``); call those two directly to run an episode in chunks (e.g. to report progress).
@@ -389,15 +406,15 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
       thresholds out of range.
     """
     _check_episode_inputs(world, flags, params, belief_params, thresholds, config)
-    state = init_episode(world, key, flags, config)
+    state = init_episode(world, key, flags, config, graph)
     step = functools.partial(decide, world, flags=flags, params=params, belief_params=belief_params,
-                             thresholds=thresholds, config=config)
+                             thresholds=thresholds, config=config, stages=stages, graph=graph)
     return jax.lax.scan(lambda s, _: step(s), state, None, length=config.num_decisions)
 
 
 def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorParams | None = None,
            belief_params: SensorParams | None = None, thresholds: TransitionThresholds | None = None,
-           config: EpisodeConfig = EpisodeConfig()):
+           config: EpisodeConfig = EpisodeConfig(), stages: Stages = STAGES, graph: Callable = build_graph):
     """One decision period of Algorithm 1: the stages of the module docstring, in order.
 
     Returns ``(next EpisodeState, Trace record of this decision)`` (the record's fields without the
@@ -412,17 +429,17 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     belief_params = params if belief_params is None else belief_params
     thresholds = TransitionThresholds.default() if thresholds is None else thresholds
     with jax.default_matmul_precision("highest"):
-        return _decide(world, state, flags, params, belief_params, thresholds, config)
+        return _decide(world, state, flags, params, belief_params, thresholds, config, stages, graph(config))
 
 
-def _decide(world, state: EpisodeState, flags, params, belief_params, thresholds, cfg: EpisodeConfig):
-    graph = build_graph(cfg)
+def _decide(world, state: EpisodeState, flags, params, belief_params, thresholds, cfg: EpisodeConfig, st: Stages,
+            graph: gr.Graph):
     fh, num_floors = world.floor_height, world.occupancy.shape[0]
     key, k_plan, k_pol = jax.random.split(state.key, 3)
     pose, o = state.belief.robot.mean, state.belief.objects
     floor = agent.floor_index(pose[2], fh, num_floors)
     with jax.named_scope("view"):
-        v = agent.view(state.maps, pose, floor, floor_height=fh, climbing=state.sim.climbing,
+        v = st.view(state.maps, pose, floor, floor_height=fh, climbing=state.sim.climbing,
                        goal_reachable=state.goal_reachable, flags=flags, config=cfg)
     ctx = gr.Context(objects=o, robot_pose=pose, floor=floor, floor_covered=jnp.zeros((), bool),
                      behavior_done=jnp.zeros((), bool), thresholds=thresholds, extra=v)
@@ -451,15 +468,16 @@ def _decide(world, state: EpisodeState, flags, params, belief_params, thresholds
         memory = gr.enter(graph, memory, state.node, node, ctx)
         ctx = ctx._replace(objects=objects, memory=memory)
     with jax.named_scope("plan"):
-        ctx = ctx._replace(extra=v._replace(plan=agent.plan(graph, node, target, ctx, belief_params, cfg, k_plan)))
+        ctx = ctx._replace(extra=v._replace(plan=st.plan(graph, node, target, ctx, belief_params, cfg, k_plan)))
     with jax.named_scope("policy"):
         plan = gr.policy(graph, node, target, ctx, k_pol)
         field = nav.distance_field(v.path_passable, plan.goal, max_iters=cfg.nav_iters)
         goal_reachable = (plan.mode != beh.NAVIGATE) | jnp.isfinite(field[v.cell[0], v.cell[1]])
     with jax.named_scope("simulate"):
-        s, b, maps, metrics = _simulate(world, state, belief, metrics, plan, field, v, flags, params, belief_params, cfg)
+        s, b, maps, metrics = _simulate(world, state, belief, metrics, plan, field, v, flags, params, belief_params, cfg,
+                                        st)
     with jax.named_scope("track"):
-        b, new_target, rejections, f_end = agent.track(b, belief, target, rejections, state.sim, s, floor_height=fh,
+        b, new_target, rejections, f_end = st.track(b, belief, target, rejections, state.sim, s, floor_height=fh,
                                                        num_floors=num_floors, config=cfg)
         metrics = referee.climbs(metrics, s)
     with jax.named_scope("memory"):
@@ -477,17 +495,17 @@ def _decide(world, state: EpisodeState, flags, params, belief_params, thresholds
 
 
 def _simulate(world, state: EpisodeState, belief, metrics, plan, field, v: beh.AgentView, flags, params, belief_params,
-              cfg: EpisodeConfig):
+              cfg: EpisodeConfig, st: Stages):
     """The decision's ``decision_steps`` control steps: ``(sim, belief, maps, metrics)`` after them."""
     fh = world.floor_height
 
     def inner(carry, i, sense_step: bool):
         s, b, maps, m = carry
-        control = agent.command(plan, field, v, b.robot.mean, i, cfg)
+        control = st.command(plan, field, v, b.robot.mean, i, cfg)
         true_before = sim.true_pose(s)
-        s, sensor = sim.step(world, s, control, params=params, config=cfg.sim,
+        s, sensor = st.step(world, s, control, params=params, config=cfg.sim,
                              odom_noise_scale=jnp.where(flags.oracle, 0.0, 1.0), sense=sense_step)
-        b, maps = agent.perceive(b, maps, sensor, state.sim.odom_cov, flags=flags, belief_params=belief_params,
+        b, maps = st.perceive(b, maps, sensor, state.sim.odom_cov, flags=flags, belief_params=belief_params,
                                  floor_height=fh, config=cfg, sense_step=sense_step)
         return s, b, maps, referee.step(world, m, true_before, sensor)
 
@@ -510,6 +528,6 @@ def _simulate(world, state: EpisodeState, belief, metrics, plan, field, v: beh.A
 
 
 __all__ = ["METHODS", "MethodFlags", "method_flags", "TRAVERSE_COVERAGE", "TRAVERSE_FRONTIER", "traversal_allowed",
-           "EpisodeConfig", "config_for", "NODES", "build_graph", "Metrics", "EpisodeState", "Trace", "interest_mask",
+           "EpisodeConfig", "config_for", "Stages", "STAGES", "NODES", "build_graph", "Metrics", "EpisodeState", "Trace", "interest_mask",
            "init_episode", "run_episode", "decide", "mark_arrival", "drift_growth", "reopen_rejected",
            "coverage_exclusion", "drop_blocked_goal", "no_motion", "goal_progress", "CLOSEST_CAP"]

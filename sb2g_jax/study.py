@@ -98,6 +98,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from sb2g_jax import compile_cache
 from sb2g_jax.outputs import check_writable
 from sb2g_jax import episode as ep
+from sb2g_jax import methods as registry
 from sb2g_jax.config import CLASS_NAMES, OTHER
 from sb2g_jax import world as wd
 
@@ -150,7 +151,7 @@ class NotEmptyError(ValueError):
 class StudySpec:
     """What a study runs. JSON-serialisable (``to_json`` / ``from_json``)."""
 
-    methods: tuple = ep.METHODS  # method names (episode.METHODS)
+    methods: tuple = ep.METHODS  # registered method names (methods.names(): the built-in four and users' own)
     worlds: tuple = (OFFICE,)  # "office" or ROS map yaml paths; episode i uses worlds[i % len(worlds)]
     episodes: int = 20  # episodes per method
     duration: float = 700.0  # s per episode
@@ -166,7 +167,8 @@ class StudySpec:
     def validate(self) -> "StudySpec":
         """Checks every setting; returns ``self``. Raises ``SpecError`` (a ``ValueError``) naming the field.
 
-        Allowed: ``methods`` distinct names of ``episode.METHODS``; ``worlds`` "office" or existing
+        Allowed: ``methods`` distinct registered names (``methods.names()``; with ``mix_methods``, of
+        methods sharing one graph builder); ``worlds`` "office" or existing
         map YAML files; ``episodes`` and ``batch_size`` ints >= 1 (``batch_size`` a multiple of the
         local device count); ``duration`` a number in (0, ``MAX_DURATION``] s; ``seed`` an int in
         [0, ``MAX_SEED``]; ``mix_methods`` a bool. Ints must be ints (not bools or floats).
@@ -176,11 +178,16 @@ class StudySpec:
 
         if not self.methods:
             raise SpecError("methods", "must name at least one method")
+        known = registry.names()
         for m in self.methods:
-            if m not in ep.METHODS:
-                raise SpecError("methods", f"{m!r} is not one of {', '.join(ep.METHODS)}")
+            if m not in known:
+                raise SpecError("methods", f"{m!r} is not one of {', '.join(known)} (register your own with "
+                                "sb2g_jax.methods.register)")
         if len(set(self.methods)) != len(self.methods):
             raise SpecError("methods", f"has duplicates: {', '.join(self.methods)}")
+        if self.mix_methods and len({registry.get(m).graph for m in self.methods}) > 1:
+            raise SpecError("mix_methods", "needs methods with one graph builder (a batch runs one compiled "
+                            f"graph); {', '.join(self.methods)} have several")
         if not self.worlds:
             raise SpecError("worlds", "must name at least one world")
         for w in self.worlds:
@@ -541,8 +548,8 @@ def chunking(num_decisions: int, chunk: int = CHUNK_DECISIONS) -> tuple[int, int
 
 
 @functools.lru_cache(maxsize=8)
-def _programs(config: ep.EpisodeConfig, length: int):
-    """The jitted ``(init, chunk)`` batch functions of one EpisodeConfig and chunk length.
+def _programs(config: ep.EpisodeConfig, length: int, graph=ep.build_graph):
+    """The jitted ``(init, chunk)`` batch functions of one EpisodeConfig, chunk length and graph builder.
 
     Neither reads ``config.duration`` (only ``num_decisions`` does, and the host loop of ``run_batch``
     handles that), so callers pass a config whose duration is normalised: studies of any duration then
@@ -553,7 +560,7 @@ def _programs(config: ep.EpisodeConfig, length: int):
         return 0 if jnp.ndim(flags.search) else None
 
     def init(worlds, keys, flags):
-        states = jax.vmap(lambda w, k, f: ep.init_episode(w, k, f, config),
+        states = jax.vmap(lambda w, k, f: ep.init_episode(w, k, f, config, graph),
                           in_axes=(0, 0, flag_axis(flags)))(worlds, keys, flags)
         # Strong types (init_episode has weakly typed constants; the chunk's outputs are strong), so
         # that the first and the later chunks hit one compilation.
@@ -562,7 +569,7 @@ def _programs(config: ep.EpisodeConfig, length: int):
     def chunk(worlds, states, flags, valid):
         def one(world, state, f):
             def body(s, i):
-                new, rec = ep.decide(world, s, flags=f, config=config)
+                new, rec = ep.decide(world, s, flags=f, config=config, graph=graph)
                 # Decisions past the episode's end (the last chunk's padding) leave the state as it is.
                 s = jax.tree.map(lambda a, b: jnp.where(i < valid, a, b), new, s)
                 return s, {k: getattr(rec, k) for k in TRACE_FIELDS}
@@ -573,7 +580,7 @@ def _programs(config: ep.EpisodeConfig, length: int):
 
 
 def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, chunk: int = CHUNK_DECISIONS,
-              on_chunk: Callable[[int, int], None] | None = None):
+              on_chunk: Callable[[int, int], None] | None = None, graph: Callable = ep.build_graph):
     """Runs a batch of episodes in chunks of decisions; returns ``(final Metrics, trace)`` as numpy.
 
     Equal to ``jax.vmap(run_episode)(worlds, keys, flags)`` (the same ``init_episode`` and ``decide``
@@ -589,6 +596,7 @@ def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, 
         work only some methods need, such as the search planner, is then skipped by the others).
       chunk: decisions per compiled call (the chunk length is ``chunking(num_decisions, chunk)[0]``).
       on_chunk: called as ``on_chunk(decisions_done, num_decisions)`` after each chunk.
+      graph: the methods' graph builder (``methods.Method.graph``; one for the whole batch).
 
     Returns:
       ``Metrics`` of the final states (numpy, leading axis ``B``) and a dict of the per-decision
@@ -596,7 +604,7 @@ def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, 
     """
     total = config.num_decisions
     length, count = chunking(total, chunk)
-    init, step = _programs(dataclasses.replace(config, duration=1.0), length)
+    init, step = _programs(dataclasses.replace(config, duration=1.0), length, graph)
     # Every chunk gets its state with the batch's sharding (that of ``keys``), so that the one
     # compiled chunk program serves them all (a jit is specialised on its inputs' shardings).
     place = functools.partial(jax.device_put, device=keys.sharding) if isinstance(keys, jax.Array) else (
@@ -907,7 +915,8 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
                      f"simulated s x {len(items)} episodes, wall {_clock(now - t0)}, ETA {_clock(eta)}",
                      done=done == num)
 
-            metrics, trace = run_batch(config, w_b, k_b, f_b, chunk=chunk, on_chunk=report)
+            metrics, trace = run_batch(config, w_b, k_b, f_b, chunk=chunk, on_chunk=report,
+                                       graph=registry.get(padded[0][0]).graph)
             r = _reduce(metrics, trace, interest[idx], obj_class[idx])
             for j, (m, i) in enumerate(items):
                 for key, v in r.items():
