@@ -53,7 +53,14 @@ class Plan(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class BehaviorParams:
-    """Static behaviour settings."""
+    """Behaviour settings: a pytree whose float fields are traced leaves and whose cell counts
+    (``standoff_window``, ``near_goal_cells``: array sizes) are static.
+
+    Passed as ``run_episode(..., behavior=...)`` or ``study.run_study(..., behavior=...)`` a record
+    of floats (or of ``[B]`` arrays under ``vmap``, one value per episode) is traced, so a sweep over
+    a stand-off distance or a tolerance runs in one compiled program; inside an ``EpisodeConfig``
+    (its default, a static setting) the values are compile-time constants.
+    """
 
     standoff_fe: float = 1.5  # m in front of an extinguisher
     standoff_door: float = 1.5  # m in front of a door
@@ -89,6 +96,38 @@ class BehaviorParams:
     stair_view_hold: float = 1.0
     approach_gain: float = 2.0  # 1/s, proportional gain of the APPROACH controller
     approach_speed: float = 0.4  # m/s cap of the APPROACH controller
+
+    def validate(self) -> "BehaviorParams":
+        """Raises ``ValueError`` naming the field when a (concrete) value is out of range; returns ``self``.
+
+        Every float must be finite and >= 0 (``> 0`` for the stand-offs, ``inspect_hold``, the
+        tolerances and the controller's gain and speed); the cell counts ints >= 1 (``near_goal_cells``
+        >= 0). Arrays (one value per episode) are checked element-wise.
+        """
+        import numpy as np  # noqa: PLC0415 (validation of concrete values only)
+        positive = {"standoff_fe", "standoff_door", "inspect_hold", "arrive_tol", "yaw_tol", "stair_pos_tol",
+                    "stair_yaw_tol", "stair_pos_std", "stair_yaw_std", "approach_gain", "approach_speed"}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name in _BEHAVIOR_STATIC:
+                lo = 0 if f.name == "near_goal_cells" else 1
+                if not (isinstance(v, int) and not isinstance(v, bool) and v >= lo):
+                    raise ValueError(f"BehaviorParams.{f.name} must be an int >= {lo} (cells), got {v!r}")
+                continue
+            a = np.asarray(v, dtype=np.float64)
+            ok = np.isfinite(a) & ((a > 0) if f.name in positive else (a >= 0))
+            if not np.all(ok):
+                raise ValueError(f"BehaviorParams.{f.name} must be finite and {'> 0' if f.name in positive else '>= 0'}, "
+                                 f"got {v!r}")
+        if not np.all(np.asarray(self.stair_std_hysteresis) >= 1):
+            raise ValueError(f"BehaviorParams.stair_std_hysteresis must be >= 1, got {self.stair_std_hysteresis!r}")
+        return self
+
+
+_BEHAVIOR_STATIC = ("standoff_window", "near_goal_cells")
+jax.tree_util.register_dataclass(
+    BehaviorParams, data_fields=[f.name for f in dataclasses.fields(BehaviorParams) if f.name not in _BEHAVIOR_STATIC],
+    meta_fields=list(_BEHAVIOR_STATIC))
 
 
 class SearchPlan(NamedTuple):

@@ -551,6 +551,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
     out = pathlib.Path(args.out)
     _check_out_folder(out)
     spec, names = _study_spec(args)  # the flags first, then the folder
+    sensor = _load_sensor(args.sensor) if args.sensor is not None else None
     _check_study_out(out, args.force)
     _enable_cache(args)
     from sb2g_jax import compile_cache, study
@@ -559,7 +560,8 @@ def _cmd_study(args: argparse.Namespace) -> int:
     line = study.ProgressLine()
     t0, clock = time.perf_counter(), compile_cache.CompileClock()
     try:
-        summary = study.run_study(spec, out, progress=lambda s: line(s, done=True), live=line, force=args.force)
+        summary = study.run_study(spec, out, progress=lambda s: line(s, done=True), live=line, force=args.force,
+                                  sensor=sensor)
     except study.SpecError as err:
         raise _UsageError(_spec_message(err, names)) from err
     except study.DifferentStudyError as err:
@@ -681,6 +683,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--methods", default=None,
                     help="comma list of registered methods: sb2g,coverage,coverage_inspect,oracle (default all four) "
                          "and your own (see --import)")
+    st.add_argument("--sensor", default=None, metavar="FIT.json",
+                    help="the detector's sensor model for every episode (a SensorParams JSON, e.g. the fit "
+                         "sb2g calibrate writes): simulated and believed (default DESIGN's)")
     st.add_argument("--import", dest="imports", action="append", default=None, metavar="MODULE",
                     help="import this Python module first (repeatable), e.g. one that registers your own methods "
                          "with sb2g_jax.methods.register")

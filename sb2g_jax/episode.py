@@ -355,7 +355,7 @@ def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig, graph: C
                         metrics=referee.init_metrics(world), key=k_ep)
 
 
-def _check_episode_inputs(world, flags, params, belief_params, thresholds, config) -> None:
+def _check_episode_inputs(world, flags, params, belief_params, thresholds, config, behavior=None) -> None:
     where = "episode.run_episode"
     if not isinstance(config, EpisodeConfig):
         raise TypeError(f"{where}: config must be an EpisodeConfig, got {type(config).__name__}")
@@ -376,11 +376,24 @@ def _check_episode_inputs(world, flags, params, belief_params, thresholds, confi
             thresholds.validate()
         except ValueError as err:
             raise ValueError(f"{where}: thresholds: {err}") from None
+    if behavior is not None:
+        if not isinstance(behavior, beh.BehaviorParams):
+            raise TypeError(f"{where}: behavior must be BehaviorParams, got {type(behavior).__name__}")
+        for name in ("standoff_window", "near_goal_cells"):
+            if getattr(behavior, name) != getattr(config.behavior, name):
+                raise ValueError(f"{where}: behavior.{name} ({getattr(behavior, name)}) must equal "
+                                 f"config.behavior.{name} ({getattr(config.behavior, name)}): cell counts are static")
+        if not checks.is_traced(behavior):
+            try:
+                behavior.validate()
+            except ValueError as err:
+                raise ValueError(f"{where}: behavior: {err}") from None
 
 
 def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None = None,
                 belief_params: SensorParams | None = None, thresholds: TransitionThresholds | None = None,
-                config: EpisodeConfig = EpisodeConfig(), stages: Stages = STAGES, graph: Callable = build_graph):
+                config: EpisodeConfig = EpisodeConfig(), stages: Stages = STAGES, graph: Callable = build_graph,
+                behavior: beh.BehaviorParams | None = None):
     """Runs one episode (Algorithm 1) and returns ``(final EpisodeState, Trace)``. Consumes ``key``.
 
     Args:
@@ -395,6 +408,9 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
       stages: the stage functions (``Stages``; default the library's).
       graph: ``graph(config) -> graph.Graph``, the method's behaviours and edges (``methods.Method.graph``;
         default the SB2G graph of the built-in methods).
+      behavior: traced behaviour settings replacing ``config.behavior`` (``BehaviorParams``: its
+        floats traced, e.g. one stand-off distance per episode of a vmapped sweep, compiled once;
+        its cell counts must equal ``config.behavior``'s); default ``config.behavior`` as constants.
 
     Equivalent to ``init_episode`` followed by ``config.num_decisions`` calls of ``decide`` (a
     ``lax.scan``); call those two directly to run an episode in chunks (e.g. to report progress).
@@ -405,16 +421,17 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
       over a stacked World for a batch), ``flags`` not ``MethodFlags``, or concrete sensor models or
       thresholds out of range.
     """
-    _check_episode_inputs(world, flags, params, belief_params, thresholds, config)
+    _check_episode_inputs(world, flags, params, belief_params, thresholds, config, behavior)
     state = init_episode(world, key, flags, config, graph)
     step = functools.partial(decide, world, flags=flags, params=params, belief_params=belief_params,
-                             thresholds=thresholds, config=config, stages=stages, graph=graph)
+                             thresholds=thresholds, config=config, stages=stages, graph=graph, behavior=behavior)
     return jax.lax.scan(lambda s, _: step(s), state, None, length=config.num_decisions)
 
 
 def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorParams | None = None,
            belief_params: SensorParams | None = None, thresholds: TransitionThresholds | None = None,
-           config: EpisodeConfig = EpisodeConfig(), stages: Stages = STAGES, graph: Callable = build_graph):
+           config: EpisodeConfig = EpisodeConfig(), stages: Stages = STAGES, graph: Callable = build_graph,
+           behavior: beh.BehaviorParams | None = None):
     """One decision period of Algorithm 1: the stages of the module docstring, in order.
 
     Returns ``(next EpisodeState, Trace record of this decision)`` (the record's fields without the
@@ -428,6 +445,8 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     params = SensorParams.default() if params is None else params
     belief_params = params if belief_params is None else belief_params
     thresholds = TransitionThresholds.default() if thresholds is None else thresholds
+    if behavior is not None:  # traced settings in place of the config's constants
+        config = dataclasses.replace(config, behavior=behavior)
     with jax.default_matmul_precision("highest"):
         return _decide(world, state, flags, params, belief_params, thresholds, config, stages, graph(config))
 
@@ -457,7 +476,7 @@ def _decide(world, state: EpisodeState, flags, params, belief_params, thresholds
                                               thresholds, cfg.max_rejections)
         objects, passing = agent.on_the_way(objects, pose, floor, thresholds, flags.on_the_way)
     with jax.named_scope("referee"):
-        reach = max(cfg.behavior.standoff_fe, cfg.behavior.standoff_door) + 1.0
+        reach = jnp.maximum(cfg.behavior.standoff_fe, cfg.behavior.standoff_door) + 1.0
         metrics = referee.inspection(world, state.metrics, o, state.target, jnp.asarray(graph.inspected_labels)[state.node],
                                      floor, done_now & (node != state.node), state.sim.time, state.sim, pose,
                                      tolerance=cfg.inspect_tolerance, reach=reach)

@@ -87,7 +87,7 @@ import os
 import pathlib
 import sys
 import time
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -99,7 +99,9 @@ from sb2g_jax import compile_cache
 from sb2g_jax.outputs import check_writable
 from sb2g_jax import episode as ep
 from sb2g_jax import methods as registry
-from sb2g_jax.config import CLASS_NAMES, OTHER
+from sb2g_jax import behaviors as beh
+from sb2g_jax import checks
+from sb2g_jax.config import CLASS_NAMES, OTHER, SensorParams, TransitionThresholds
 from sb2g_jax import world as wd
 
 OFFICE = "office"
@@ -358,6 +360,10 @@ def _record_differences(old: dict, new: dict) -> list[tuple[str, str]]:
     if old.get("episode_config") != new["episode_config"]:
         diffs.append(("episode_config", "the episode settings (EpisodeConfig) differ from the folder's study "
                                         "(other settings, or another sb2g_jax version)"))
+    if old.get("parameters") != new.get("parameters"):
+        diffs.append(("parameters", "the traced settings (sensor model, thresholds, behaviour settings: "
+                                    "run_study's sensor / belief_sensor / thresholds / behavior, sb2g study --sensor) "
+                                    "differ from the folder's study"))
     return diffs + _world_differences(spec["worlds"], old.get("worlds"), new["spec"]["worlds"], new.get("worlds"))
 
 
@@ -547,9 +553,72 @@ def chunking(num_decisions: int, chunk: int = CHUNK_DECISIONS) -> tuple[int, int
     return -(-num_decisions // count), count
 
 
+class StudyParams(NamedTuple):
+    """The traced settings of a study's episodes: shared by all, or one value per episode (sweeps,
+    domain randomisation). A field ``None`` is the episode's default, compiled in as a constant
+    (``SensorParams.default()``, ``sensor`` for the belief, Table I, ``EpisodeConfig.behavior``)."""
+
+    sensor: SensorParams | None = None  # the simulated detector (episode.run_episode's params)
+    belief_sensor: SensorParams | None = None  # the model the robot believes in (belief_params)
+    thresholds: TransitionThresholds | None = None
+    behavior: beh.BehaviorParams | None = None
+
+
+def study_params(spec: StudySpec, *, sensor=None, belief_sensor=None, thresholds=None, behavior=None):
+    """``(StudyParams, axes)``: the given settings (``None`` where not given: the default), and per
+    field ``0`` where it holds one value per episode (every leaf with a leading axis of ``spec.episodes``, the same for
+    every method) or ``None`` where it is shared. Concrete values are validated (each episode's).
+
+    Raises ``SpecError`` naming the field for a wrong type, shape or value.
+    """
+    params = StudyParams(sensor=sensor, belief_sensor=belief_sensor, thresholds=thresholds, behavior=behavior)
+    refs = StudyParams(sensor=SensorParams.default(), belief_sensor=SensorParams.default(),
+                       thresholds=TransitionThresholds.default(), behavior=beh.BehaviorParams())
+    axes = []
+    for name, value, ref in zip(StudyParams._fields, params, refs):
+        if value is None:
+            axes.append(None)
+            continue
+        if type(value) is not type(ref):
+            raise SpecError(name, f"must be {type(ref).__name__}, got {type(value).__name__}")
+        if jax.tree.structure(value) != jax.tree.structure(ref):
+            raise SpecError(name, "has another structure than the default (other fields or cell counts)")
+        extra = {np.ndim(v) - np.ndim(r) for v, r in zip(jax.tree.leaves(value), jax.tree.leaves(ref))}
+        lead = {np.shape(v)[0] for v, r in zip(jax.tree.leaves(value), jax.tree.leaves(ref)) if np.ndim(v) > np.ndim(r)}
+        if extra == {0}:
+            axes.append(None)
+        elif extra == {1} and lead == {spec.episodes}:
+            axes.append(0)
+        else:
+            raise SpecError(name, f"leaves must all have the default's shapes (shared) or all a leading axis of "
+                            f"{spec.episodes} episodes (one value per episode)")
+        for i in range(spec.episodes if axes[-1] == 0 else 1):
+            one = value if axes[-1] is None else jax.tree.map(lambda x, i=i: np.asarray(x)[i], value)
+            try:
+                if isinstance(ref, SensorParams):
+                    checks.sensor_params(f"study {name}", one)
+                else:
+                    one.validate()
+            except ValueError as err:
+                raise SpecError(name, f"episode {i}: {err}" if axes[-1] == 0 else str(err)) from None
+    return params, tuple(axes)
+
+
+def _params_fingerprint(params: StudyParams) -> str:
+    """SHA-256 of the settings' values (spec.json, so that a resumed study runs with the same ones)."""
+    h = hashlib.sha256()
+    for name, value in zip(StudyParams._fields, params):
+        h.update(name.encode())
+        for leaf in jax.tree.leaves(value):
+            a = np.ascontiguousarray(np.asarray(leaf, np.float64))
+            h.update(str(a.shape).encode() + a.tobytes())
+    return h.hexdigest()
+
+
 @functools.lru_cache(maxsize=8)
-def _programs(config: ep.EpisodeConfig, length: int, graph=ep.build_graph):
-    """The jitted ``(init, chunk)`` batch functions of one EpisodeConfig, chunk length and graph builder.
+def _programs(config: ep.EpisodeConfig, length: int, graph=ep.build_graph, axes=(None, None, None, None)):
+    """The jitted ``(init, chunk)`` batch functions of one EpisodeConfig, chunk length, graph builder
+    and ``StudyParams`` batch axes (``study_params``; the settings' values are traced).
 
     Neither reads ``config.duration`` (only ``num_decisions`` does, and the host loop of ``run_batch``
     handles that), so callers pass a config whose duration is normalised: studies of any duration then
@@ -566,21 +635,23 @@ def _programs(config: ep.EpisodeConfig, length: int, graph=ep.build_graph):
         # that the first and the later chunks hit one compilation.
         return jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), states)
 
-    def chunk(worlds, states, flags, valid):
-        def one(world, state, f):
+    def chunk(worlds, states, flags, valid, params):
+        def one(world, state, f, p):
             def body(s, i):
-                new, rec = ep.decide(world, s, flags=f, config=config, graph=graph)
+                new, rec = ep.decide(world, s, flags=f, params=p.sensor, belief_params=p.belief_sensor,
+                                     thresholds=p.thresholds, config=config, graph=graph, behavior=p.behavior)
                 # Decisions past the episode's end (the last chunk's padding) leave the state as it is.
                 s = jax.tree.map(lambda a, b: jnp.where(i < valid, a, b), new, s)
                 return s, {k: getattr(rec, k) for k in TRACE_FIELDS}
             return jax.lax.scan(body, state, jnp.arange(length))
-        return jax.vmap(one, in_axes=(0, 0, flag_axis(flags)))(worlds, states, flags)
+        return jax.vmap(one, in_axes=(0, 0, flag_axis(flags), StudyParams(*axes)))(worlds, states, flags, params)
 
     return jax.jit(init), jax.jit(chunk)
 
 
 def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, chunk: int = CHUNK_DECISIONS,
-              on_chunk: Callable[[int, int], None] | None = None, graph: Callable = ep.build_graph):
+              on_chunk: Callable[[int, int], None] | None = None, graph: Callable = ep.build_graph,
+              params: StudyParams | None = None, axes: tuple = (None, None, None, None)):
     """Runs a batch of episodes in chunks of decisions; returns ``(final Metrics, trace)`` as numpy.
 
     Equal to ``jax.vmap(run_episode)(worlds, keys, flags)`` (the same ``init_episode`` and ``decide``
@@ -597,6 +668,8 @@ def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, 
       chunk: decisions per compiled call (the chunk length is ``chunking(num_decisions, chunk)[0]``).
       on_chunk: called as ``on_chunk(decisions_done, num_decisions)`` after each chunk.
       graph: the methods' graph builder (``methods.Method.graph``; one for the whole batch).
+      params: the traced settings (``StudyParams``; default the defaults), with ``axes`` per field:
+        ``0`` where the field holds one value per episode of the batch (leading axis ``B``).
 
     Returns:
       ``Metrics`` of the final states (numpy, leading axis ``B``) and a dict of the per-decision
@@ -604,7 +677,8 @@ def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, 
     """
     total = config.num_decisions
     length, count = chunking(total, chunk)
-    init, step = _programs(dataclasses.replace(config, duration=1.0), length, graph)
+    init, step = _programs(dataclasses.replace(config, duration=1.0), length, graph, tuple(axes))
+    params = StudyParams() if params is None else params
     # Every chunk gets its state with the batch's sharding (that of ``keys``), so that the one
     # compiled chunk program serves them all (a jit is specialised on its inputs' shardings).
     place = functools.partial(jax.device_put, device=keys.sharding) if isinstance(keys, jax.Array) else (
@@ -613,7 +687,7 @@ def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, 
     parts = []
     for c in range(count):
         valid = min(length, total - c * length)
-        states, rec = step(worlds, states, flags, jnp.int32(valid))
+        states, rec = step(worlds, states, flags, jnp.int32(valid), params)
         states = place(states)
         parts.append({k: np.asarray(v)[:, :valid] for k, v in jax.device_get(rec).items()})
         if on_chunk is not None:
@@ -810,7 +884,9 @@ def load_results(out_dir) -> dict:
 
 def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | None = print,
               config: ep.EpisodeConfig | None = None, live: Callable[..., None] | None = None,
-              chunk: int = CHUNK_DECISIONS, force: bool = False, memory_limit: int | None = None) -> dict:
+              chunk: int = CHUNK_DECISIONS, force: bool = False, memory_limit: int | None = None,
+              sensor: SensorParams | None = None, belief_sensor: SensorParams | None = None,
+              thresholds: TransitionThresholds | None = None, behavior: beh.BehaviorParams | None = None) -> dict:
     """Runs (or resumes) a study and writes its outputs to ``out_dir``; returns the summary dict.
 
     Everything is checked before anything is written: the spec, the episode settings, the worlds
@@ -833,6 +909,12 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
       force: write into a non-empty folder that holds no study (its files of the study's names are
         replaced; a folder with a checkpoints/ folder but no spec.json is refused even then).
       memory_limit: bytes a batch may take (default ``MEMORY_FRACTION`` of the device's memory).
+      sensor, belief_sensor, thresholds, behavior: the traced settings of the episodes
+        (``study_params``): the simulated detector (e.g. one fitted by ``sb2g calibrate``), the model
+        the robot believes in (default ``sensor``), the belief-set thresholds and the behaviour
+        settings (default ``config.behavior``); each shared by all episodes or with a leading axis of
+        ``spec.episodes`` (one value per episode, the same for every method: a sweep runs in one
+        compiled program). Given ones are fingerprinted in spec.json.
 
     Raises:
       SpecError: a setting is invalid, a world cannot be built or leaves no room to move, or a batch
@@ -843,7 +925,11 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
     config = dataclasses.replace(config or ep.EpisodeConfig(), duration=float(spec.duration)).validate()
     chunking(config.num_decisions, chunk)  # validates chunk
     out = pathlib.Path(out_dir)
+    params, axes = study_params(spec, sensor=sensor, belief_sensor=belief_sensor, thresholds=thresholds,
+                                behavior=behavior)
     record = _spec_record(spec, config)
+    if any(v is not None for v in (sensor, belief_sensor, thresholds, behavior)):
+        record["parameters"] = _params_fingerprint(params)
     check_resume(out, record)  # before building worlds: a refusal costs nothing
     worlds = _build_worlds(spec)
     # Cell-based settings fitted to the worlds' resolution (the 0.25 m office keeps its config); the
@@ -915,8 +1001,11 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
                      f"simulated s x {len(items)} episodes, wall {_clock(now - t0)}, ETA {_clock(eta)}",
                      done=done == num)
 
+            p_b = StudyParams(*[v if a is None else jax.device_put(jax.tree.map(lambda x: jnp.asarray(x)[idx], v),
+                                                                    sharding)
+                                for v, a in zip(params, axes)])
             metrics, trace = run_batch(config, w_b, k_b, f_b, chunk=chunk, on_chunk=report,
-                                       graph=registry.get(padded[0][0]).graph)
+                                       graph=registry.get(padded[0][0]).graph, params=p_b, axes=axes)
             r = _reduce(metrics, trace, interest[idx], obj_class[idx])
             for j, (m, i) in enumerate(items):
                 for key, v in r.items():
@@ -941,6 +1030,6 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
 
 __all__ = ["StudySpec", "SpecError", "DifferentStudyError", "NotEmptyError", "world_fingerprint", "check_reachable",
            "check_resume", "check_memory", "memory_plan", "episode_bytes", "results_bytes", "output_bytes", "available_memory",
-           "check_writable", "MAX_DURATION", "MAX_SEED", "MIN_REACHABLE_AREA", "MEMORY_FRACTION", "run_study", "run_batch", "stack_flags", "batch_sharding", "batch_put", "chunking", "load_results", "ProgressLine",
+           "check_writable", "MAX_DURATION", "MAX_SEED", "MIN_REACHABLE_AREA", "MEMORY_FRACTION", "run_study", "run_batch", "StudyParams", "study_params", "stack_flags", "batch_sharding", "batch_put", "chunking", "load_results", "ProgressLine",
            "maybe_initialize_distributed", "study_worlds", "episode_keys", "summarize", "timeseries", "details",
            "TRACED_EPISODES", "CHUNK_DECISIONS"]
