@@ -14,12 +14,12 @@ Steps:
    the true constants moved by a fixed amount, so the optimiser must find them; ``default`` starts
    at ``SensorParams.default()`` as ``sb2g calibrate`` does); printed: fit time, log-likelihood of
    the fit and of the truth, fitted vs true main constants with standard errors;
-4. the sb2g method on ``--episodes`` default offices of ``--duration`` s, twice, with the same
-   worlds and episode keys as ``sb2g study --seed S`` (``study.study_worlds`` /
-   ``study.episode_keys``): once with the robot's belief using the true parameters, once the fitted
-   ones. The simulated detector always uses the TRUE parameters (``run_episode(..., params=true,
-   belief_params=...)``). Both conditions run the same ahead-of-time compiled
-   ``jit(vmap(run_episode))`` (parameters are traced arguments), so only one compilation happens;
+4. the sb2g method on ``--episodes`` default offices of ``--duration`` s, twice, as the library's
+   study (``study.run_study``, the worlds and episode keys of ``sb2g study --seed S``; folders
+   ``study_true`` and ``study_fitted`` under ``--out``): once with the robot's belief using the true
+   parameters, once the fitted ones. The simulated detector always uses the TRUE parameters
+   (``run_study(..., sensor=true, belief_sensor=...)``). The models are traced arguments of the
+   study's compiled programs, so the second condition reuses the first one's compilation;
 5. a markdown table per condition (inspected mean and 95% half-width, false inspections, path
    length, failures, wall time), the difference of means with the verdict
    ``|diff| < CI half-width of the true-params run``, and the paired 95% interval of the per-episode
@@ -40,6 +40,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import csv
 import datetime
 import inspect
 import json
@@ -47,6 +48,7 @@ import math
 import pathlib
 import shlex
 import sys
+import tempfile
 import time
 
 import jax
@@ -177,33 +179,6 @@ def supports_belief_params() -> bool:
     return "belief_params" in inspect.signature(ep.run_episode).parameters
 
 
-def reduce_batch(final, worlds) -> dict:
-    """Per-episode summaries (inside jit), so only small arrays leave the device."""
-    interest = jax.vmap(ep.interest_mask)(worlds)
-    m = final.metrics
-    o = final.belief.objects
-    count = jnp.sum(m.inspected & interest, -1)
-    total = jnp.sum(interest, -1)
-    t_all = jnp.max(jnp.where(interest, m.inspect_time, -jnp.inf), -1)
-    return {"inspected": count.astype(jnp.float32), "objects": total.astype(jnp.float32),
-            "time_to_all": jnp.where(count == total, t_all, jnp.nan).astype(jnp.float32),
-            "path_length": m.path_length.astype(jnp.float32),
-            "false_inspections": m.false_inspections.astype(jnp.float32),
-            "failures": m.failed.astype(jnp.float32),
-            # A fingerprint of the final object belief: differs between the conditions as soon as
-            # belief_params reaches the belief update (a check that the keyword is not ignored).
-            "belief_fingerprint": jnp.sum(jnp.where(o.active[..., None], o.class_probs, 0.0), (-1, -2))
-            + jnp.sum(jnp.where(o.active[..., None], o.cov.reshape(o.cov.shape[:-2] + (-1,)), 0.0), (-1, -2))}
-
-
-def make_batch(config: ep.EpisodeConfig):
-    def batch(worlds, keys, flags, true_params, belief_params):
-        final, _ = jax.vmap(lambda w, k: ep.run_episode(w, k, flags, params=true_params, belief_params=belief_params,
-                                                        config=config))(worlds, keys)
-        return reduce_batch(final, worlds)
-    return jax.jit(batch)
-
-
 def ci95(x) -> tuple[float, float]:
     x = np.asarray(x, np.float64)
     half = 1.96 * x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else math.nan
@@ -331,32 +306,30 @@ def main(argv=None) -> int:
     if args.fit_only:
         return 0
 
-    # (4) The study, twice, same worlds and keys, one compilation.
+    # (4) The study, twice, same worlds and keys, one compilation: sb2g's own study (run_study) with
+    # the true detector and the robot believing in the true or the fitted model.
     spec = study.StudySpec(methods=(METHOD,), episodes=args.episodes, duration=float(args.duration), seed=args.seed,
                            batch_size=args.episodes)
     say(f"\n## 3. Study: {METHOD} on {args.episodes} offices x {args.duration:.0f} s "
-        f"(worlds and keys of sb2g study --seed {args.seed}); detector always uses the true parameters")
-    t0 = time.perf_counter()
-    worlds = study.study_worlds(spec)
-    keys = study.episode_keys(spec)
-    flags = ep.method_flags(METHOD)
+        f"(study.run_study, worlds and keys of sb2g study --seed {args.seed}); detector always uses the true parameters")
     if jax.tree_util.tree_structure(true) != jax.tree_util.tree_structure(fitted) or any(
             a.shape != b.shape or a.dtype != b.dtype
             for a, b in zip(jax.tree_util.tree_leaves(true), jax.tree_util.tree_leaves(fitted))):
         raise SystemExit("study_calibrated: error: fitted and true SensorParams differ in structure, shape or dtype")
-    t_worlds = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    compiled = make_batch(args.config).lower(worlds, keys, flags, true, true).compile()
-    t_compile = time.perf_counter() - t0
-    say(f"worlds built in {t_worlds:.1f} s; compiled once in {t_compile:.1f} s (shared by both conditions)")
-    rows = []
+    root = out_dir if out_dir is not None else pathlib.Path(tempfile.mkdtemp(prefix="study_calibrated_"))
+    rows, t_compile = [], float("nan")
     for name, belief in (("true params", true), ("fitted params", fitted)):
+        folder = root / ("study_true" if belief is true else "study_fitted")
         t0 = time.perf_counter()
-        r = jax.device_get(jax.block_until_ready(compiled(worlds, keys, flags, true, belief)))
+        study.run_study(spec, folder, progress=None, config=args.config, sensor=true, belief_sensor=belief)
         wall = time.perf_counter() - t0
-        r = {k: np.asarray(v, np.float64) for k, v in r.items()}
+        with open(folder / "episodes.csv") as f:
+            recs = list(csv.DictReader(f))
+        r = {k: np.array([float(x[k]) if x[k] != "" else np.nan for x in recs], np.float64)
+             for k in ("inspected", "objects", "time_to_all", "path_length", "false_inspections", "failures")}
         rows.append((name, r, wall))
-        say(f"  {name}: {wall:.1f} s")
+        t_compile = wall if np.isnan(t_compile) else t_compile - wall  # the first run compiled, the second reused
+        say(f"  {name}: {wall:.1f} s ({folder})")
 
     # (5) Tables and verdict.
     objects = rows[0][1]["objects"].mean()
@@ -383,14 +356,16 @@ def main(argv=None) -> int:
     say(f"paired difference (same worlds and keys): {paired_mean:+.2f} ± {paired_half:.2f} (95%), "
         f"contains 0: {'yes' if abs(paired_mean) <= paired_half else 'no'}; "
         f"episodes with a different count: {int((a != b).sum())}/{args.episodes}")
-    moved = int((rows[0][1]["belief_fingerprint"] != rows[1][1]["belief_fingerprint"]).sum())
-    say(f"final object belief differs between the conditions in {moved}/{args.episodes} episodes"
-        + ("" if moved else " (none: check that run_episode passes belief_params to the belief update)"))
+    moved = int(sum(np.any(r0 != r1) for r0, r1 in zip(
+        np.stack([rows[0][1][k] for k in ("inspected", "path_length")], -1),
+        np.stack([rows[1][1][k] for k in ("inspected", "path_length")], -1))))
+    say(f"results (inspected, path) differ between the conditions in {moved}/{args.episodes} episodes"
+        + ("" if moved else " (none: the belief's model may not reach the belief update)"))
     if out_dir is not None:
         doc = {"command": command, "device": dev.device_kind, "date": datetime.date.today().isoformat(),
                "frames": args.frames, "episodes": args.episodes, "duration": args.duration, "seed": args.seed,
                "init": args.init, "fit_seconds": t_fit, "log_likelihood_fit": result.log_likelihood,
-               "log_likelihood_true": ll_true, "compile_seconds": t_compile, "summary": summary,
+               "log_likelihood_true": ll_true, "first_minus_second_run_seconds": t_compile, "summary": summary,
                "difference_of_means": diff, "verdict_diff_below_true_ci": bool(verdict),
                "paired_difference": {"mean": paired_mean, "ci95": paired_half},
                "episodes_detail": {name: {k: v.tolist() for k, v in r.items()} for name, r, _ in rows}}
