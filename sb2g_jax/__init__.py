@@ -2,7 +2,8 @@
 
 Modules: ``config`` (parameter pytrees), ``grid`` (occupancy grids, segment traversal),
 ``observation`` (the detection model), ``belief`` (beliefs and the update tau), ``world``
-(floor plans and objects), ``sim`` (the MJX simulator), ``mapping`` (occupancy and coverage),
+(floor plans and objects; by job in ``world_pytree``, ``raster``, ``world_reach``, ``world_objects``,
+``world_office``, ``ros_map``, ``world_from_map``), ``sim`` (the MJX simulator), ``mapping`` (occupancy and coverage),
 ``entropy`` (expected entropy of a plan), ``bnb`` (branch-and-bound planner), ``active_search``
 (the receding-horizon search policy), ``navigation`` (grid planning and following),
 ``calibrate`` / ``collect`` (fitting the observation model to detection logs), ``graph`` (the
@@ -21,8 +22,9 @@ import importlib
 __version__ = "0.1.0"
 
 _SUBMODULES = ("active_search", "behaviors", "belief", "bnb", "calibrate", "checks", "collect", "compile_cache",
-               "config", "entropy", "episode", "graph", "grid", "mapping", "navigation", "observation", "sim",
-               "study", "world")
+               "config", "entropy", "episode", "graph", "grid", "mapping", "navigation", "observation", "raster",
+               "ros_map", "sim", "study", "world", "world_from_map", "world_objects", "world_office", "world_pytree",
+               "world_reach")
 _NAMES = {  # exported name -> the submodule that defines it
     "PlannerConfig": "config", "SensorParams": "config", "TransitionThresholds": "config", "CLASS_NAMES": "config",
     "FIRE_EXTINGUISHER": "config", "DOOR": "config", "STAIRS": "config", "OTHER": "config",

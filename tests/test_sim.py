@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from sb2g_jax import grid as gridlib
-from sb2g_jax import mapping, sim, world
+from sb2g_jax import mapping, raster, sim, world
 from sb2g_jax.config import NUM_CLASSES, SensorParams
 
 CONFIG = sim.SimConfig()
@@ -36,7 +36,7 @@ def _like(template: world.World, occupancy: np.ndarray, start_pose) -> world.Wor
     boxes = np.zeros(template.wall_boxes.shape, np.float32)
     mask = np.zeros(template.wall_mask.shape, bool)
     for f in range(occupancy.shape[0]):
-        b = world._boxes_to_world(world.wall_boxes_cells(occupancy[f] == 1), res, origin)
+        b = raster.boxes_to_world(world.wall_boxes_cells(occupancy[f] == 1), res, origin)
         boxes[f, :len(b)] = b
         mask[f, :len(b)] = True
     return template.replace(occupancy=jnp.asarray(occupancy, jnp.int8), wall_boxes=jnp.asarray(boxes),

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from sb2g_jax import raster
 from sb2g_jax import world as W
 from sb2g_jax.config import DOOR, FIRE_EXTINGUISHER, OTHER, STAIRS
 
@@ -576,7 +577,7 @@ def test_one_plan_per_floor(tmp_path):
     occ = np.asarray(w.occupancy)
     assert not np.array_equal(occ[0], occ[1])  # the floors are their own plans
     # The upper room has no dividing wall: the lower floor's wall at (7.0, 5.0) m is free upstairs.
-    r, c = W._cell_of((7.0, 5.0), float(w.resolution), np.asarray(w.origin))
+    r, c = raster.cell_of((7.0, 5.0), float(w.resolution), np.asarray(w.origin))
     assert occ[0, r, c] == 1 or occ[0, r, c - 1] == 1 or occ[0, r, c + 1] == 1
     assert occ[1, r, c] == 0
     _, ok = W.reachability(w)
@@ -584,7 +585,7 @@ def test_one_plan_per_floor(tmp_path):
     # Each staircase's rectangle is free on both floors.
     for i in np.nonzero(np.asarray(w.obj_class) == STAIRS)[0]:
         for xy in (np.asarray(w.obj_pos[i, :2]), np.asarray(w.stair_top[i, :2])):
-            rr, cc = W._cell_of(xy, float(w.resolution), np.asarray(w.origin))
+            rr, cc = raster.cell_of(xy, float(w.resolution), np.asarray(w.origin))
             assert occ[0, rr, cc] == 0 and occ[1, rr, cc] == 0
     with pytest.raises(ValueError, match="2 floor plans given but num_floors=3"):
         W.from_ros_map([lower, upper], jax.random.key(0), num_floors=3)
@@ -630,3 +631,18 @@ def test_study_duration_scales_with_reachable_area(office_world, tmp_path):
     reach, _ = W.reachability(wh)
     ratio = float(np.asarray(reach).sum()) * float(wh.resolution) ** 2 / W.OFFICE_REACHABLE_M2
     assert 1.5 < ratio < 2.5 and W.study_duration(wh) == math.ceil(700.0 * ratio)
+
+
+def test_facade_re_exports_every_generator_constant():
+    """``world`` is the public face of the world modules; study fingerprints record its upper-case
+    constants as the generators' parameters, so each public constant of a world module must be there
+    with the same value (a constant left out would change worlds without changing the fingerprint)."""
+    import importlib
+
+    for name in ("world_pytree", "world_reach", "world_objects", "world_office", "world_from_map"):
+        mod = importlib.import_module(f"sb2g_jax.{name}")
+        for k, v in vars(mod).items():
+            if k.isupper() and not k.startswith("_") and isinstance(v, (int, float, tuple)):
+                assert getattr(W, k, None) == v, f"world.{k} (from {name})"
+    for k in W.__all__:
+        assert hasattr(W, k), k
