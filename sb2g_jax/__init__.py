@@ -1,15 +1,17 @@
 """sb2g_jax: the Semantic Belief Behavior Graph (SB2G) in JAX.
 
 Modules: ``config`` (parameter pytrees), ``grid`` (occupancy grids, segment traversal),
-``observation`` (the detection model), ``belief`` (beliefs and the update tau), ``world``
-(floor plans and objects; by job in ``world_pytree``, ``raster``, ``world_reach``, ``world_objects``,
-``world_office``, ``ros_map``, ``world_from_map``), ``sim`` (the MJX simulator), ``mapping`` (occupancy and coverage),
-``entropy`` (expected entropy of a plan), ``bnb`` (branch-and-bound planner), ``active_search``
-(the receding-horizon search policy), ``navigation`` (grid planning and following),
-``calibrate`` / ``collect`` (fitting the observation model to detection logs), ``graph`` (the
-SB2G graph: behaviours, belief-set edges), ``behaviors`` (coverage, search, inspection, stairs),
-``episode`` (Algorithm 1 closed loop in the simulator, the four methods), ``study`` (batched,
-checkpointed, device-sharded Monte Carlo studies), ``checks`` (input checks at the entry points).
+``observation`` (the detection model), ``belief`` (beliefs and the update tau), ``world`` (floor
+plans and objects; by job in ``world_pytree``, ``raster``, ``world_reach``, ``world_objects``,
+``world_office``, ``ros_map``, ``world_from_map``), ``sim`` (the MJX simulator), ``mapping``
+(occupancy and coverage), ``entropy`` (expected entropy of a plan), ``bnb`` (branch-and-bound
+planner), ``active_search`` (the receding-horizon search policy), ``navigation`` (grid planning and
+following), ``calibrate`` / ``collect`` (fitting the observation model to detection logs; by job in
+``calib_log``, ``calib_sim``, ``calib_likelihood``, ``calib_fit``, ``calib_plot``, ``sensor_io``),
+``graph`` (the SB2G graph: behaviours, belief-set edges), ``behaviors`` (coverage, search,
+inspection, stairs), ``episode`` (Algorithm 1 closed loop in the simulator, the four methods),
+``study`` (batched, checkpointed, device-sharded Monte Carlo studies), ``checks`` (input checks at
+the entry points).
 
 Submodules and the names below load on first use (PEP 562): ``import sb2g_jax`` alone does not
 import JAX, MuJoCo or orbax, so the ``sb2g`` command answers ``--help``, ``--version`` and a bad
@@ -21,9 +23,10 @@ import importlib
 
 __version__ = "0.1.0"
 
-_SUBMODULES = ("active_search", "behaviors", "belief", "bnb", "calibrate", "checks", "collect", "compile_cache",
-               "config", "entropy", "episode", "graph", "grid", "mapping", "navigation", "observation", "raster",
-               "ros_map", "sim", "study", "world", "world_from_map", "world_objects", "world_office", "world_pytree",
+_SUBMODULES = ("active_search", "behaviors", "belief", "bnb", "calib_fit", "calib_likelihood", "calib_log",
+               "calib_plot", "calib_sim", "calibrate", "checks", "collect", "compile_cache", "config", "entropy",
+               "episode", "graph", "grid", "mapping", "navigation", "observation", "raster", "ros_map", "sensor_io",
+               "sim", "study", "world", "world_from_map", "world_objects", "world_office", "world_pytree",
                "world_reach")
 _NAMES = {  # exported name -> the submodule that defines it
     "PlannerConfig": "config", "SensorParams": "config", "TransitionThresholds": "config", "CLASS_NAMES": "config",
