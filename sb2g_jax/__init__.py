@@ -33,7 +33,7 @@ _NAMES = {  # exported name -> the submodule that defines it
     "FIRE_EXTINGUISHER": "config", "DOOR": "config", "STAIRS": "config", "OTHER": "config",
     "NUM_CLASSES": "config", "TO_INSPECT": "config", "INSPECTED": "config", "REJECTED": "config",
     "SearchResult": "bnb", "OccupancyGrid": "grid",
-    "Belief": "belief", "Detections": "belief", "ObjectBelief": "belief", "RobotBelief": "belief",
+    "Belief": "belief", "Detections": "observation", "ObjectBelief": "belief", "RobotBelief": "belief",
 }
 
 

@@ -139,8 +139,8 @@ def observe_and_update(mean, cov, class_probs, robot_pose, true_pos, true_class,
     d_mean, d_cov, d_probs = belief_lib.detection_update(mean, cov, class_probs, robot_pose, det.pos, det.label,
                                                          det.score, params)
     m_probs = belief_lib.miss_update(mean, class_probs, robot_pose, params, grid)
-    return (jnp.where(det.detected, d_mean, mean), jnp.where(det.detected, d_cov, cov),
-            jnp.where(det.detected, d_probs, m_probs), det.detected)
+    return (jnp.where(det.mask, d_mean, mean), jnp.where(det.mask, d_cov, cov),
+            jnp.where(det.mask, d_probs, m_probs), det.mask)
 
 
 def run_active_search(mean, cov, class_probs, robot_pose, true_pos, true_class, label,

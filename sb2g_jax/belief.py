@@ -52,8 +52,9 @@ from sb2g_jax import checks
 from sb2g_jax import observation as obs
 from sb2g_jax.config import INSPECTED, OTHER, TO_INSPECT, SensorParams, TransitionThresholds
 from sb2g_jax.grid import OccupancyGrid
+# The detection type lives in observation; belief re-exports it (belief.Detections is the same class).
+from sb2g_jax.observation import NO_SOURCE, Detections, empty_detections  # noqa: F401
 
-NO_SOURCE = -1  # source_id of a slot opened by a detection of unknown origin
 CHI2_3DOF_99 = 11.344866730144373  # chi-square 99% quantile, 3 degrees of freedom
 DEFAULT_FLOOR_HEIGHT = 5.0  # metres floor to floor (DESIGN section 8)
 ASSOCIATIONS = ("gated", "known")
@@ -96,18 +97,6 @@ class Belief:
     dropped: chex.Array  # [] int32 detections dropped because every slot was in use
 
 
-@chex.dataclass(frozen=True)
-class Detections:
-    """One frame of padded detections (the format the simulator emits). ``M`` is static."""
-
-    pos: chex.Array  # [M, 3] measured position, world frame
-    yaw: chex.Array  # [M] measured yaw, world frame
-    label: chex.Array  # [M] int32 detected class
-    score: chex.Array  # [M] detection score in [0, 1]
-    mask: chex.Array  # [M] bool: real detection (False = padding)
-    object_id: chex.Array  # [M] int32 simulator id of the source, -1 for clutter / unknown
-
-
 def init_objects(num_slots: int, num_classes: int = 4) -> ObjectBelief:
     """Empty object slots (all inactive)."""
     n, l = int(num_slots), int(num_classes)
@@ -130,13 +119,6 @@ def init_belief(num_slots: int, robot_pose, robot_cov=None, num_classes: int = 4
     chex.assert_shape(cov, (4, 4))
     return Belief(robot=RobotBelief(mean=pose, cov=cov), objects=init_objects(num_slots, num_classes),
                   dropped=jnp.zeros((), jnp.int32))
-
-
-def empty_detections(max_detections: int) -> Detections:
-    """A frame with no detections (all padding)."""
-    m = int(max_detections)
-    return Detections(pos=jnp.zeros((m, 3)), yaw=jnp.zeros(m), label=jnp.zeros(m, jnp.int32),
-                      score=jnp.zeros(m), mask=jnp.zeros(m, bool), object_id=jnp.full(m, -1, jnp.int32))
 
 
 # --------------------------------------------------------------------------------------------
@@ -335,7 +317,7 @@ def floor_index(z: chex.Array, floor_height) -> chex.Array:
 
 def _validate_detections(detections: Detections, num_classes: int) -> None:
     if not isinstance(detections, Detections):
-        raise TypeError(f"detections must be a sb2g_jax.belief.Detections, got {type(detections).__name__}")
+        raise TypeError(f"detections must be a sb2g_jax.observation.Detections, got {type(detections).__name__}")
     pos = detections.pos
     if pos.ndim != 2 or pos.shape[-1] != 3:
         raise ValueError(f"Detections.pos must have shape (M, 3), got {tuple(pos.shape)}")

@@ -42,7 +42,7 @@ def sample_log(key: chex.PRNGKey, params: SensorParams, robot_pose: chex.Array, 
     cone = jax.vmap(lambda x, y: obs.geometry(params, x, y).in_cone)(robot_pose, obj_pos)
     view = cone if in_fov is None else jnp.asarray(in_fov, bool)
     return {"robot_pose": robot_pose, "obj_pos": obj_pos, "obj_yaw": obj_yaw,
-            "obj_class": jnp.asarray(obj_class, jnp.int32), "in_fov": view, "detected": det.detected & view,
+            "obj_class": jnp.asarray(obj_class, jnp.int32), "in_fov": view, "detected": det.mask & view,
             "det_pos": det.pos, "det_yaw": det.yaw, "label": det.label, "score": det.score}
 
 

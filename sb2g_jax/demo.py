@@ -127,11 +127,10 @@ def _walk(params, grid, key, num_steps: int):
         pose, k = inputs
         keys = jax.random.split(k, objects.shape[0])
         det = jax.vmap(lambda kk, y, c: obs.sample_detection(kk, params, pose, y, 0.0, c, grid))(keys, objects, classes)
-        frame = bel.Detections(pos=det.pos, yaw=det.yaw, label=det.label, score=det.score, mask=det.detected,
-                               object_id=jnp.full(det.label.shape, -1, jnp.int32))
+        frame = det  # the sampled detections, vmapped over objects, are a frame (object_id unknown)
         b = b.replace(robot=b.robot.replace(mean=pose))
         b = bel.update(b, frame, params, grid)
-        return b, (det.detected, det.label, b.objects.class_probs, b.objects.active)
+        return b, (det.mask, det.label, b.objects.class_probs, b.objects.active)
 
     b0 = bel.init_belief(4, poses[0])
     return jax.lax.scan(step, b0, (poses, jax.random.split(key, num_steps)))

@@ -143,27 +143,44 @@ def score_likelihood(params: SensorParams, robot_pose: chex.Array, obj_pos: chex
     return jnp.exp(score_log_likelihood(params, d, z_score))
 
 
-@chex.dataclass(frozen=True)
-class Detection:
-    """One sampled observation ``z = (z_p, z_q, z_l, z_s)`` and whether it happened."""
+# object_id of a detection whose source is unknown (clutter, or not known to the caller).
+NO_SOURCE = -1
 
-    detected: chex.Array  # [] bool
-    pos: chex.Array  # [3] measured position (world frame)
-    yaw: chex.Array  # [] measured yaw (world frame), wrapped
-    label: chex.Array  # [] int32 detected class
-    score: chex.Array  # [] detection score in [0, 1]
+
+@chex.dataclass(frozen=True)
+class Detections:
+    """Detections ``z = (z_p, z_q, z_l, z_s)``: one (all fields unbatched) or a padded frame of ``M``.
+
+    The one detection type: ``sample_detection`` returns one, the simulator emits frames of them and
+    ``belief.update`` consumes frames. ``M`` is static; ``mask`` marks real entries.
+    """
+
+    pos: chex.Array  # [..., 3] measured position, world frame
+    yaw: chex.Array  # [...] measured yaw, world frame, wrapped
+    label: chex.Array  # [...] int32 detected class
+    score: chex.Array  # [...] detection score in [0, 1]
+    mask: chex.Array  # [...] bool: a real detection (False: padding, or not detected)
+    object_id: chex.Array  # [...] int32 simulator id of the source, NO_SOURCE for clutter / unknown
+
+
+def empty_detections(max_detections: int) -> Detections:
+    """A frame of ``max_detections`` entries, all padding."""
+    m = int(max_detections)
+    return Detections(pos=jnp.zeros((m, 3)), yaw=jnp.zeros(m), label=jnp.zeros(m, jnp.int32),
+                      score=jnp.zeros(m), mask=jnp.zeros(m, bool), object_id=jnp.full(m, NO_SOURCE, jnp.int32))
 
 
 def sample_detection(key: chex.PRNGKey, params: SensorParams, robot_pose: chex.Array,
                      obj_pos: chex.Array, obj_yaw: chex.Array, obj_class,
-                     grid: Optional[OccupancyGrid] = None) -> Detection:
+                     grid: Optional[OccupancyGrid] = None) -> Detections:
     """Samples a detection of a true object from the observation model. Consumes ``key``.
 
     The object is detected with the gated ``p_d``; the label is drawn from the confusion row of
     the true class; position and yaw get Gaussian noise with the standard deviations of the
     *detected* label at the true geometry; the score is drawn around ``mu_s[true class](d)`` and
-    clipped to ``[0, 1]``. Fields other than ``detected`` are filled even when not detected (so
-    the output has a fixed shape); mask them with ``detected``.
+    clipped to ``[0, 1]``. ``mask`` says whether it was detected; the other fields are filled even
+    when not (so the output has a fixed shape). ``object_id`` is ``NO_SOURCE``: the caller knows
+    the object. ``vmap`` over objects gives a frame.
     """
     k_det, k_lab, k_pos, k_yaw, k_score = jax.random.split(key, 5)
     geo = geometry(params, robot_pose, obj_pos)
@@ -176,11 +193,12 @@ def sample_detection(key: chex.PRNGKey, params: SensorParams, robot_pose: chex.A
     yaw = wrap_angle(obj_yaw + sigma_q * jax.random.normal(k_yaw, (), dtype=obj_pos.dtype))
     mu = score_mean(params, geo.distance)[obj_class]
     score = jnp.clip(mu + params.score_sigma * jax.random.normal(k_score, (), dtype=obj_pos.dtype), 0.0, 1.0)
-    return Detection(detected=detected, pos=pos, yaw=yaw, label=label, score=score)
+    return Detections(pos=pos, yaw=yaw, label=label, score=score, mask=detected,
+                      object_id=jnp.full((), NO_SOURCE, jnp.int32))
 
 
 __all__ = [
-    "Geometry", "Detection", "wrap_angle", "geometry", "in_fov", "detection_probability_ungated",
+    "Geometry", "Detections", "NO_SOURCE", "empty_detections", "wrap_angle", "geometry", "in_fov", "detection_probability_ungated",
     "detection_probabilities", "detection_probability", "noise_std", "position_covariance",
     "yaw_variance", "class_likelihood", "score_mean", "score_log_likelihood", "score_likelihood",
     "sample_detection",

@@ -46,7 +46,7 @@ from both of its ends: from its bottom floor as the stair object (its position, 
 direction) and from the floor above as its top end (``stair_top``'s position at that floor's
 height, yaw the direction *down* the stairs, class ``STAIRS``), so a robot can find a staircase
 to descend as it finds one to climb. Detections are reported in the world frame *through the
-odometry estimate* (what a robot's detector would report), in the ``belief.Detections`` format
+odometry estimate* (what a robot's detector would report), in the ``observation.Detections`` format
 with ``object_id`` the world's object index ``i`` for an object, ``O + i`` for the top end of
 staircase ``i`` (``O`` = ``obj_pos.shape[0]``) and ``-1`` for clutter; ``M = 2 O + max_clutter``.
 
@@ -70,9 +70,8 @@ import mujoco
 from mujoco import mjx
 
 from sb2g_jax import observation as obs
-from sb2g_jax.belief import Detections, empty_detections
 from sb2g_jax.config import OTHER, STAIRS, SensorParams
-from sb2g_jax.observation import wrap_angle
+from sb2g_jax.observation import Detections, empty_detections, wrap_angle
 
 PARK_DEPTH = -1000.0  # z (m) of unused wall boxes
 
@@ -455,7 +454,7 @@ def _detect_objects(key, m, d, world, pose, floor, params, config: SimConfig):
         hit, _ = mjx.ray(m, d, cam, vec / jnp.maximum(dist_cam, 1e-6))
         clear = (hit < 0) | (hit >= dist_cam - config.los_margin)
         det = obs.sample_detection(k, params, pose, y, yaw, cls)
-        return det.replace(detected=det.detected & clear & on_floor & geo.in_cone)
+        return det.replace(mask=det.mask & clear & on_floor & geo.in_cone)
 
     on_floor = world.obj_mask & (world.obj_floor == floor)
     # Top ends of the staircases, seen from the floor above their bottom.
@@ -570,7 +569,7 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
     floor = floor_of(world, pose1)
     floor_base = floor * world.floor_height
     num_obj = world.obj_pos.shape[-2]
-    ids = jnp.concatenate([jnp.arange(2 * num_obj, dtype=jnp.int32), jnp.full(config.max_clutter, -1, jnp.int32)])
+    ids = jnp.concatenate([jnp.arange(2 * num_obj, dtype=jnp.int32), jnp.full(config.max_clutter, obs.NO_SOURCE, jnp.int32)])
     if not sense:
         angles = lidar_angles(config)
         ranges = jnp.full(angles.shape, config.lidar_range, jnp.float32)
@@ -590,7 +589,7 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
             detections = Detections(
                 pos=pos, yaw=yaw, label=jnp.concatenate([det.label, c_label]),
                 score=jnp.concatenate([det.score, c_score]),
-                mask=jnp.concatenate([det.detected, c_on]) & sensed & ~climbing & ~failed,
+                mask=jnp.concatenate([det.mask, c_on]) & sensed & ~climbing & ~failed,
                 object_id=ids)
 
     new_state = state.replace(

@@ -33,7 +33,7 @@ def frame(poses, labels, scores=None, object_ids=None, yaws=None, m=MAX_DET):
 def _sample_frame(key, pose, objects, classes):
     keys = jax.random.split(key, objects.shape[0])
     det = jax.vmap(lambda kk, y, c: obs.sample_detection(kk, PARAMS, pose, y, 0.0, c))(keys, objects, classes)
-    return bel.Detections(pos=det.pos, yaw=det.yaw, label=det.label, score=det.score, mask=det.detected,
+    return bel.Detections(pos=det.pos, yaw=det.yaw, label=det.label, score=det.score, mask=det.mask,
                           object_id=jnp.arange(objects.shape[0], dtype=jnp.int32))
 
 

@@ -402,7 +402,7 @@ def test_sample_detection_statistics():
 
     f = jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, None, None, None)), in_axes=(0, 0, 0, 0)))
     det = f(keys, jnp.asarray(poses, jnp.float32), jnp.asarray(objs, jnp.float32), jnp.asarray(classes, jnp.int32))
-    detected = np.asarray(det.detected)
+    detected = np.asarray(det.mask)
     pos = np.asarray(det.pos, np.float64)
     yaw = np.asarray(det.yaw, np.float64)
     label = np.asarray(det.label)
