@@ -51,6 +51,7 @@ import numpy as np
 from sb2g_jax import checks
 from sb2g_jax import observation as obs
 from sb2g_jax.config import INSPECTED, OTHER, TO_INSPECT, SensorParams, TransitionThresholds
+from sb2g_jax.floors import floor_index  # noqa: F401 (belief.floor_index: the one rule)
 from sb2g_jax.grid import OccupancyGrid
 # The detection type lives in observation; belief re-exports it (belief.Detections is the same class).
 from sb2g_jax.observation import NO_SOURCE, Detections, empty_detections  # noqa: F401
@@ -310,11 +311,6 @@ def predict_robot(robot: RobotBelief, control: chex.Array, dt, process_std: chex
 # The full update tau.
 
 
-def floor_index(z: chex.Array, floor_height) -> chex.Array:
-    """Floor number ``floor(z / floor_height)`` (int32)."""
-    return jnp.floor(z / floor_height).astype(jnp.int32)
-
-
 def _validate_detections(detections: Detections, num_classes: int) -> None:
     if not isinstance(detections, Detections):
         raise TypeError(f"detections must be a sb2g_jax.observation.Detections, got {type(detections).__name__}")
@@ -393,7 +389,7 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
         raise ValueError(f"class_prior must have shape ({num_classes},), got {prior.shape}")
 
     robot = belief.robot
-    robot_floor = floor_index(robot.mean[2], floor_height)
+    robot_floor = floor_index(jnp.asarray(robot.mean[2]), floor_height)
     known = association == "known"
 
     def one_detection(carry: _ScanCarry, det):

@@ -38,14 +38,11 @@ from typing import Mapping
 import numpy as np
 
 from sb2g_jax.config import FIRE_EXTINGUISHER, DOOR, STAIRS, TransitionThresholds
+from sb2g_jax.floors import floor_index
 
 REJECTED = 2
 CAUSES = ("floor_not_reached", "never_seen", "lost", "rejected", "unconfirmed", "uncertain", "not_reached")
 INTEREST = (FIRE_EXTINGUISHER, DOOR, STAIRS)
-
-
-def _floor_of(z, floor_height):
-    return np.floor(np.asarray(z, np.float64) / floor_height + 1e-6).astype(np.int64)
 
 
 def progress_events(time, pose, inspected, closest_sum, *, floor_height: float, closer_m: float = 0.25,
@@ -66,7 +63,7 @@ def progress_events(time, pose, inspected, closest_sum, *, floor_height: float, 
     best = np.minimum.accumulate(closest_sum, axis=1)
     prev_best = np.concatenate([np.full((e, 1), np.inf), best[:, :-1]], axis=1)
     events = (inspected > prev_count) | (closest_sum < prev_best - closer_m)
-    floor = _floor_of(pose[..., 2], floor_height)
+    floor = floor_index(pose[..., 2], floor_height)
     xy = pose[..., :2]
     for i in range(e):
         # Pairwise distances to every earlier pose (D <= a few thousand decisions per episode).
@@ -137,13 +134,13 @@ def miss_causes(saved: Mapping[str, np.ndarray], *, thresholds: TransitionThresh
     pose = np.asarray(saved["trace_pose"], np.float64)
     out = []
     for e in range(want.shape[0]):
-        floors_visited = set(_floor_of(pose[e, :, 2], floor_height).tolist())
+        floors_visited = set(floor_index(pose[e, :, 2], floor_height).tolist())
         rows = []
         for o in np.nonzero(want[e])[0]:
             pos = np.asarray(saved["world_obj_pos"][e, o], np.float64)
             cls = int(saved["world_obj_class"][e, o])
             fl = int(saved["world_obj_floor"][e, o])
-            on_floor = _floor_of(pose[e, :, 2], floor_height) == fl
+            on_floor = floor_index(pose[e, :, 2], floor_height) == fl
             if "closest" in saved:
                 closest = float(saved["closest"][e, o])
             else:

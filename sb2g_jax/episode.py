@@ -69,6 +69,7 @@ from sb2g_jax import navigation as nav
 from sb2g_jax.grid import FREE, OCCUPIED, world_to_cell
 from sb2g_jax.config import (DOOR, FIRE_EXTINGUISHER, INSPECTED, NUM_CLASSES, OTHER, REJECTED, STAIRS, TO_INSPECT, PlannerConfig,
                              SensorParams, TransitionThresholds)
+from sb2g_jax.floors import floor_index
 from sb2g_jax.observation import wrap_angle
 
 METHODS = ("sb2g", "coverage", "coverage_inspect", "oracle")
@@ -491,7 +492,7 @@ def interest_mask(world) -> chex.Array:
 
 
 def _floor(pose, floor_height):
-    return jnp.floor(pose[2] / floor_height + 1e-3).astype(jnp.int32)
+    return floor_index(pose[2], floor_height)
 
 
 def _floor_map(maps: mapping.MapState, f) -> mapping.MapState:

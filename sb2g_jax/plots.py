@@ -34,6 +34,8 @@ from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from sb2g_jax.floors import floor_index
+
 FIGURES = ("paths", "progress", "objects")
 FORMATS = ("png", "svg")
 REQUIRED = ("spec.json", "summary.json", "timeseries.npz", "details.npz")
@@ -142,10 +144,6 @@ def _figure(width: float, height: float, data: StudyData, extra: str = "") -> Fi
 
 
 # ------------------------------------------------------------------------------------------ paths
-
-
-def _floor_of(z, floor_height):
-    return np.floor(np.asarray(z) / float(floor_height) + 1e-3).astype(int)
 
 
 def _object_marker(ax, xy, cls: int, inspected: bool, *, size=10.0):
@@ -281,7 +279,7 @@ def paths_figure(data: StudyData, episode: int = 0) -> Figure:
         node = d[f"{m}/node"][episode]
         inspected = np.isfinite(d[f"{m}/inspect_time"][episode][: obj_mask.shape[0]])
         xy = np.concatenate([start[None, :2], pose[:, :2]])
-        fl = _floor_of(np.concatenate([start[None, 2], pose[:, 2]]), fh)
+        fl = floor_index(np.concatenate([start[None, 2], pose[:, 2]]), fh)
         real = obj_mask & (obj_cls != 3)
         count, total = int(np.sum(inspected & real)), int(np.sum(real))
         for c, f in enumerate(floors):

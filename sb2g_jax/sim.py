@@ -71,6 +71,7 @@ from mujoco import mjx
 
 from sb2g_jax import observation as obs
 from sb2g_jax.config import OTHER, STAIRS, SensorParams
+from sb2g_jax.floors import floor_index
 from sb2g_jax.observation import Detections, empty_detections, wrap_angle
 
 PARK_DEPTH = -1000.0  # z (m) of unused wall boxes
@@ -321,7 +322,7 @@ def true_pose(state: SimState) -> chex.Array:
 
 def floor_of(world, pose: chex.Array) -> chex.Array:
     """Floor index of a pose (int32)."""
-    return jnp.floor(pose[2] / world.floor_height + 1e-3).astype(jnp.int32)
+    return floor_index(pose[2], world.floor_height)
 
 
 def reset(world, key: chex.PRNGKey, *, config: SimConfig = SimConfig()) -> SimState:
