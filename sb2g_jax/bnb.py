@@ -115,6 +115,7 @@ from sb2g_jax import checks, entropy
 from sb2g_jax.config import PlannerConfig, SensorParams
 from sb2g_jax.grid import OccupancyGrid, segment_free
 from sb2g_jax.observation import wrap_angle
+from sb2g_jax.robot import velocity_bounds
 
 NO_PRIMITIVE = -1  # sentinel index in paths and in the indices of an infeasible result
 # Relative slack subtracted from every lower bound: float32 rounding of the objective (a few
@@ -147,8 +148,7 @@ class SearchResult:
 
 def motion_primitives(key: chex.PRNGKey, config: PlannerConfig) -> chex.Array:
     """``n`` body-frame controls ``(vx, vy, wz)`` uniform in the velocity box. ``[n, 3]``. Consumes ``key``."""
-    lo = jnp.array([-config.max_backward_speed, -config.max_lateral_speed, -config.max_yaw_rate], jnp.float32)
-    hi = jnp.array([config.max_forward_speed, config.max_lateral_speed, config.max_yaw_rate], jnp.float32)
+    lo, hi = velocity_bounds(config)
     prims = lo + jax.random.uniform(key, (config.num_primitives, 3)) * (hi - lo)
     if config.include_stop:
         prims = prims.at[0].set(0.0)

@@ -17,6 +17,8 @@ import chex
 import jax.numpy as jnp
 import numpy as np
 
+from sb2g_jax.robot import ROBOT, RobotModel, limits_of
+
 # Semantic classes (DESIGN.md section 3).
 FIRE_EXTINGUISHER = 0
 DOOR = 1
@@ -215,9 +217,10 @@ class PlannerConfig:
     """Static settings of the active-search planner (DESIGN.md section 5; ``sb2g_jax.bnb``).
 
     Every field is a plain Python value, so a config is hashable and is passed to ``jax.jit`` as a
-    static argument (changing it recompiles). Velocity limits default to a Spot-like legged robot
-    with lateral motion: forward up to 1.0 m/s, backward 0.5 m/s, sideways 0.5 m/s, turning
-    1.0 rad/s. Primitives ``(vx, vy, wz)`` are drawn uniformly from this box (primitive 0 is
+    static argument (changing it recompiles). Velocity limits default to the robot model's
+    (``robot.ROBOT``, a Spot-like legged robot with lateral motion: forward up to 1.0 m/s, backward
+    0.5 m/s, sideways 0.5 m/s, turning 1.0 rad/s); ``PlannerConfig.for_robot(robot)`` takes them
+    from another. Primitives ``(vx, vy, wz)`` are drawn uniformly from this box (primitive 0 is
     "stand still" when ``include_stop``).
     """
 
@@ -225,10 +228,10 @@ class PlannerConfig:
     dt: float = 1.0  # seconds each primitive is held
     num_primitives: int = 20  # n: branching factor (same primitives at every node)
     num_samples: int = 32  # K: CRN outcome samples of the objective
-    max_forward_speed: float = 1.0  # vx <= this (m/s)
-    max_backward_speed: float = 0.5  # vx >= -this (m/s)
-    max_lateral_speed: float = 0.5  # |vy| <= this (m/s)
-    max_yaw_rate: float = 1.0  # |wz| <= this (rad/s)
+    max_forward_speed: float = ROBOT.max_forward_speed  # vx <= this (m/s)
+    max_backward_speed: float = ROBOT.max_backward_speed  # vx >= -this (m/s)
+    max_lateral_speed: float = ROBOT.max_lateral_speed  # |vy| <= this (m/s)
+    max_yaw_rate: float = ROBOT.max_yaw_rate  # |wz| <= this (rad/s)
     include_stop: bool = True  # primitive 0 is (0, 0, 0)
     w_pose: float = 1.0  # weight of the pose entropy in J (>= 0 for the lower bounds)
     w_class: float = 1.0  # weight of the class entropy in J (>= 0)
@@ -236,6 +239,11 @@ class PlannerConfig:
     expansion_batch: int = 64  # nodes expanded together per while-loop iteration (each with n children)
     frontier_capacity: int = 16384  # fixed size of the open-node arrays; overflow is reported as a gap
     beam_width: int = 8  # width of the beam rollout that gives the first incumbent
+
+    @classmethod
+    def for_robot(cls, robot: RobotModel, **kwargs) -> "PlannerConfig":
+        """A config whose velocity limits are ``robot``'s; ``kwargs`` set the other fields."""
+        return cls(**limits_of(robot.validate()), **kwargs)
 
     def validate(self) -> "PlannerConfig":
         """Checks every field; returns ``self``. Raises ``ValueError`` naming the field."""

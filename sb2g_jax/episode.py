@@ -70,6 +70,7 @@ from sb2g_jax.grid import FREE, OCCUPIED, world_to_cell
 from sb2g_jax.config import (DOOR, FIRE_EXTINGUISHER, INSPECTED, NUM_CLASSES, OTHER, REJECTED, STAIRS, TO_INSPECT, PlannerConfig,
                              SensorParams, TransitionThresholds)
 from sb2g_jax.floors import floor_index
+from sb2g_jax.robot import ROBOT
 from sb2g_jax.observation import wrap_angle
 
 METHODS = ("sb2g", "coverage", "coverage_inspect", "oracle")
@@ -136,7 +137,7 @@ class EpisodeConfig:
     planner: PlannerConfig = PlannerConfig(horizon=4, num_primitives=12, num_samples=16, node_budget=256,
                                            expansion_batch=32, frontier_capacity=2048, beam_width=4)
     behavior: beh.BehaviorParams = beh.BehaviorParams()
-    clearance: float = 0.3  # m: planned paths keep cell centres this far from mapped walls (see decide)
+    clearance: float = ROBOT.radius  # m: planned paths keep cell centres this far from mapped walls (see decide)
     clearance_cells: int = 1  # static dilation half-width (cells); exact for clearance <= 1.5 cells
     # m: the world resolution the cell counts above and in behavior are meant for, and the ray
     # sampling density (every cell a LIDAR or coverage ray crosses is sampled); config_for fits a

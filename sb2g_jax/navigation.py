@@ -93,6 +93,7 @@ import numpy as np
 from jax import lax
 
 from sb2g_jax.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid, world_to_cell
+from sb2g_jax.robot import ROBOT
 
 SQRT2 = math.sqrt(2.0)
 # The 8 propagation directions (dr, dc): value flows from cell (r - dr, c - dc) into (r, c).
@@ -336,7 +337,8 @@ def _window_offsets(radius: int) -> np.ndarray:
 
 
 def follow_info(distance_field: chex.Array, passable: chex.Array, grid: OccupancyGrid, pose: chex.Array, *,
-                lookahead_cells: int, max_forward, max_lateral, max_yaw_rate, goal_yaw=None, dt=0.1,
+                lookahead_cells: int, max_forward=ROBOT.max_forward_speed, max_lateral=ROBOT.max_lateral_speed,
+                max_yaw_rate=ROBOT.max_yaw_rate, goal_yaw=None, dt=0.1,
                 slow_radius=1.0, turn_threshold=math.pi / 4, yaw_gain=2.0) -> NavInfo:
     """:func:`follow` with what it decided (target point, arrived, reachable); same arguments."""
     span = _check_static_int("follow: lookahead_cells", lookahead_cells, 1)
@@ -404,7 +406,8 @@ def follow_info(distance_field: chex.Array, passable: chex.Array, grid: Occupanc
 
 
 def follow(distance_field: chex.Array, passable: chex.Array, grid: OccupancyGrid, pose: chex.Array, *,
-           lookahead_cells: int, max_forward, max_lateral, max_yaw_rate, goal_yaw=None, dt=0.1,
+           lookahead_cells: int, max_forward=ROBOT.max_forward_speed, max_lateral=ROBOT.max_lateral_speed,
+           max_yaw_rate=ROBOT.max_yaw_rate, goal_yaw=None, dt=0.1,
            slow_radius=1.0, turn_threshold=math.pi / 4, yaw_gain=2.0) -> chex.Array:
     """Body-frame velocity command ``(vx, vy, wz) [3]`` that descends a distance field.
 
@@ -414,7 +417,8 @@ def follow(distance_field: chex.Array, passable: chex.Array, grid: OccupancyGrid
       grid: geometry (only ``resolution`` and ``origin`` are used).
       pose: ``[4]`` robot pose ``(px, py, pz, yaw)``.
       lookahead_cells: static int >= 1, half-width of the square window searched for the target.
-      max_forward, max_lateral, max_yaw_rate: limits (m/s, m/s, rad/s): ``0 <= vx <= max_forward``
+      max_forward, max_lateral, max_yaw_rate: limits (m/s, m/s, rad/s), default the robot model's
+        (``robot.ROBOT``): ``0 <= vx <= max_forward``
         while travelling, ``|vy| <= max_lateral``, ``|wz| <= max_yaw_rate``; when centring on
         arrival the step is at most ``max_lateral`` in any direction (so ``vx >= -max_lateral``).
       goal_yaw: ``[]`` yaw to turn to once arrived, or ``None`` (do not turn).

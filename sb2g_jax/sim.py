@@ -15,8 +15,8 @@ against a whole building's boxes is what makes a naive model slow, and a robot m
 world (``F * NB`` geoms) for ``mjx.ray``. Unused boxes are parked 1 km below the building, out of
 every contact and ray. The MJCFs carry one material (``mjx.ray`` needs one, DESIGN section 9).
 
-Robot. A Spot-sized robot (1.1 m x 0.5 m) as a sphere of radius ``robot_radius`` (0.3 m: Spot's
-half width plus 5 cm) for contacts: MJX sphere-box contacts are several times cheaper than box-box
+Robot. A Spot-sized robot (1.1 m x 0.5 m) as a sphere of radius ``robot_radius`` (the robot
+model's ``radius``, ``robot.ROBOT``: 0.3 m, Spot's half width plus 5 cm) for contacts: MJX sphere-box contacts are several times cheaper than box-box
 (DESIGN section 9), and the sphere is the robot's clearance disc. It must fit inside the clearance
 the planner keeps (``EpisodeConfig.clearance``) and the world's reachability assumes
 (``world.ROBOT_CLEARANCE``): with 0.4 m the sphere did not pass the 0.7-0.8 m doorways that the
@@ -72,6 +72,7 @@ from mujoco import mjx
 from sb2g_jax import observation as obs
 from sb2g_jax.config import OTHER, STAIRS, SensorParams
 from sb2g_jax.floors import floor_index
+from sb2g_jax.robot import ROBOT, RobotModel, clip_velocity, limits_of
 from sb2g_jax.observation import Detections, empty_detections, wrap_angle
 
 PARK_DEPTH = -1000.0  # z (m) of unused wall boxes
@@ -84,12 +85,12 @@ class SimConfig:
     physics_dt: float = 0.02  # s, MuJoCo timestep
     control_dt: float = 0.1  # s, one call of step(); a multiple of physics_dt
     sense_every: int = 1  # sensing frame every this many control steps (1 -> 10 Hz)
-    robot_radius: float = 0.3  # m, contact sphere of the Spot-sized robot (module docstring)
+    robot_radius: float = ROBOT.radius  # m, contact sphere of the Spot-sized robot (module docstring)
     wall_height: float = 2.5  # m
-    max_forward_speed: float = 1.0  # m/s
-    max_backward_speed: float = 0.5  # m/s
-    max_lateral_speed: float = 0.5  # m/s
-    max_yaw_rate: float = 1.0  # rad/s
+    max_forward_speed: float = ROBOT.max_forward_speed  # m/s
+    max_backward_speed: float = ROBOT.max_backward_speed  # m/s
+    max_lateral_speed: float = ROBOT.max_lateral_speed  # m/s
+    max_yaw_rate: float = ROBOT.max_yaw_rate  # rad/s
     lidar_beams: int = 64  # over 360 degrees
     lidar_range: float = 15.0  # m
     lidar_height: float = 0.5  # m above the floor
@@ -110,6 +111,12 @@ class SimConfig:
     # CPU and its trajectories are bit-identical (64 robots x 100 steps into walls).
     solver_iterations: int = 4
     solver_ls_iterations: int = 8
+
+    @classmethod
+    def for_robot(cls, robot: RobotModel, **kwargs) -> "SimConfig":
+        """A config whose contact sphere (``robot.radius``) and velocity limits are ``robot``'s;
+        ``kwargs`` set the other fields."""
+        return cls(robot_radius=robot.validate().radius, **limits_of(robot), **kwargs)
 
     def validate(self) -> "SimConfig":
         """Raises ``ValueError`` naming the field when a setting is out of range."""
@@ -351,12 +358,6 @@ def _as_control(control: Union[Control, chex.Array]) -> Control:
     return Control.move(v)
 
 
-def _clip_velocity(v: chex.Array, config: SimConfig) -> chex.Array:
-    return jnp.stack([jnp.clip(v[0], -config.max_backward_speed, config.max_forward_speed),
-                      jnp.clip(v[1], -config.max_lateral_speed, config.max_lateral_speed),
-                      jnp.clip(v[2], -config.max_yaw_rate, config.max_yaw_rate)])
-
-
 def _start_climb(world, state: SimState, pose: chex.Array, control: Control, config: SimConfig):
     """Checks the approach pose and returns (start, fail, from, to, duration)."""
     floor = floor_of(world, pose)
@@ -536,7 +537,7 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
         elapsed = jnp.where(start, 0.0, state.climb_elapsed)
         failed = state.failed | fail
 
-    velocity = jnp.where(climbing | failed, 0.0, _clip_velocity(control.velocity, config))
+    velocity = jnp.where(climbing | failed, 0.0, clip_velocity(control.velocity, config))
 
     def physics(d, _):
         yaw = d.qpos[3]

@@ -1,7 +1,7 @@
 """Reachability: where the robot can go in a ``World`` and which objects it can reach.
 
 The robot (Spot, about 1.1 m x 0.5 m) is a disc of radius ``clearance`` (default
-``ROBOT_CLEARANCE``) for connectivity: a free cell is
+``ROBOT_CLEARANCE``, the robot model's ``clearance``) for connectivity: a free cell is
 *traversable* if no occupied cell (or the grid edge) comes closer than ``clearance`` to its centre.
 The *reachable set* of a floor is the 4-connected component of traversable cells containing the
 start pose (floor 0) or the top or bottom of a staircase whose other end is reachable. An object is
@@ -18,10 +18,11 @@ import numpy as np
 
 from sb2g_jax.config import STAIRS
 from sb2g_jax.raster import cell_of, components, dilate_within, erode
+from sb2g_jax.robot import ROBOT
 from sb2g_jax.world_pytree import _FREE, World
 
-# Robot clearance radius for connectivity (m): Spot is about 1.1 m x 0.5 m.
-ROBOT_CLEARANCE = 0.35
+# Robot clearance radius for connectivity (m): the robot model's (robot.ROBOT.clearance).
+ROBOT_CLEARANCE = ROBOT.clearance
 # An object is reachable if it lies within this many metres (through free cells) of where the robot can be.
 REACH_M = 1.0
 
