@@ -187,13 +187,10 @@ def _methods(text: str) -> tuple:
 
 
 def _quiet_mjx_import() -> None:
-    """Imports MuJoCo MJX with its notices about optional backends it did not find ("Failed to import
-    warp", printed to stdout) kept off the command's output, which holds results."""
-    import contextlib
-    import io
-
-    with contextlib.redirect_stdout(io.StringIO()):
-        import mujoco.mjx  # noqa: F401
+    """Imports MuJoCo MJX the way ``sim`` does, with its notices about optional backends it did not
+    find ("Failed to import warp", printed to stdout) kept off the command's output, which holds
+    results. Before any other import of MJX: a later one finds the module loaded and prints nothing."""
+    from sb2g_jax import sim  # noqa: F401
 
 
 def _enable_cache(args) -> None:

@@ -59,21 +59,41 @@ bit.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import io
+import logging
 from typing import NamedTuple, Optional, Union
 
 import chex
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 
 from sb2g_jax import observation as obs
 from sb2g_jax.config import OTHER, STAIRS, SensorParams
 from sb2g_jax.floors import floor_index
-from sb2g_jax.robot import ROBOT, RobotModel, clip_velocity, limits_of
 from sb2g_jax.observation import Detections, empty_detections, wrap_angle
+from sb2g_jax.robot import ROBOT, RobotModel, clip_velocity, limits_of
+
+
+def _import_mjx():
+    """``mujoco.mjx``, imported without its notices about optional backends it did not find.
+
+    Importing MJX probes for the Warp backend and prints "Failed to import warp" and "Failed to
+    import mujoco_warp" to stdout (mujoco-mjx 3.17), where a command's results go; this library
+    never uses Warp. The notices go to this module's logger at DEBUG level instead.
+    """
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        from mujoco import mjx
+    if out.getvalue().strip():
+        logging.getLogger(__name__).debug("importing mujoco.mjx: %s", out.getvalue().strip())
+    return mjx
+
+
+mjx = _import_mjx()
 
 PARK_DEPTH = -1000.0  # z (m) of unused wall boxes
 
