@@ -69,7 +69,7 @@ def main() -> None:
     def view(w, s):
         # The decision's own view stage (agent.view): the robot's floor map and where it may go.
         pose = s.belief.robot.mean
-        floor = agent.floor_index(pose[2], w.floor_height, w.occupancy.shape[0])
+        floor = agent.floor_of(pose[2], w.floor_height, w.occupancy.shape[0])
         return agent.view(s.maps, pose, floor, floor_height=w.floor_height, climbing=s.sim.climbing,
                           goal_reachable=s.goal_reachable, flags=flags, config=cfg)
 

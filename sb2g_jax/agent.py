@@ -32,14 +32,14 @@ from sb2g_jax import bnb, entropy, mapping, sim
 from sb2g_jax import graph as gr
 from sb2g_jax import navigation as nav
 from sb2g_jax.config import DOOR, FIRE_EXTINGUISHER, INSPECTED, OTHER, REJECTED, STAIRS, TO_INSPECT, TransitionThresholds
+from sb2g_jax.floors import floor_index
 from sb2g_jax.grid import FREE, OCCUPIED, world_to_cell
 from sb2g_jax.observation import wrap_angle
 
 
-def floor_index(z, floor_height, num_floors: int | None = None) -> chex.Array:
-    """``[]`` int32 floor of height ``z`` (m; floors ``floor_height`` apart), clipped to ``num_floors`` when given."""
-    f = jnp.floor(z / floor_height + 1e-3).astype(jnp.int32)
-    return f if num_floors is None else jnp.clip(f, 0, num_floors - 1)
+def floor_of(z, floor_height, num_floors: int) -> chex.Array:
+    """``[]`` int32 floor of height ``z`` (``floors.floor_index``), clipped to the world's ``num_floors``."""
+    return jnp.clip(floor_index(z, floor_height), 0, num_floors - 1)
 
 
 def floor_map(maps: mapping.MapState, f) -> mapping.MapState:
@@ -137,7 +137,7 @@ def update_belief(b: bel.Belief, sensor, maps: mapping.MapState, *, flags, belie
     cfg = config
     dets = sensor.detections
     dets = dets.replace(mask=dets.mask & ~(flags.oracle & (dets.object_id < 0)))
-    fm = floor_map(maps, floor_index(sensor.odom_pose[2], floor_height, maps.log_odds.shape[0]))
+    fm = floor_map(maps, floor_of(sensor.odom_pose[2], floor_height, maps.log_odds.shape[0]))
     b_new = bel.update(b, dets, belief_params, mapping.occupancy_grid(fm), association=cfg.association,
                        floor_height=floor_height, recycle_prob=cfg.recycle_prob)
     take = sensor.sensed & ~sensor.climbing & ~sensor.failed & ~flags.oracle
@@ -149,7 +149,7 @@ def update_maps(maps: mapping.MapState, sensor, *, flags, belief_params, floor_h
     cfg = config
     lidar_samples = int(np.ceil(cfg.sim.lidar_range / (cfg.cell_size / 2))) + 1  # every cell a ray crosses
     cov_samples = int(np.ceil(cfg.coverage_range / (cfg.cell_size / 2))) + 1
-    f_now = floor_index(sensor.odom_pose[2], floor_height, maps.log_odds.shape[0])
+    f_now = floor_of(sensor.odom_pose[2], floor_height, maps.log_odds.shape[0])
     fm = floor_map(maps, f_now)
     scan = mapping.LidarScan(pose=sensor.odom_pose, angles=sensor.lidar_angles, ranges=sensor.lidar_ranges,
                              hit=sensor.lidar_hit)
@@ -205,7 +205,7 @@ def track(b: bel.Belief, before: bel.Belief, target, rejections, sim_before, sim
     rejections = jnp.where(renewed[:, None], 0, rejections)
     b = b.replace(objects=drift_growth(b.objects, b.robot.mean, sim_after.odom_cov - sim_before.odom_cov))
     arrived = jnp.sum(sim_after.climbs) > jnp.sum(sim_before.climbs)
-    f_arr = floor_index(b.robot.mean[2], floor_height, num_floors)
+    f_arr = floor_of(b.robot.mean[2], floor_height, num_floors)
     marked = mark_arrival(b.objects, b.robot.mean, f_arr, cfg.arrival_radius, floor_height)
     b = b.replace(objects=jax.tree.map(lambda new, old: jnp.where(arrived, new, old), marked, b.objects))
     return b, target, rejections, f_arr
@@ -355,7 +355,7 @@ def drift_growth(objects: bel.ObjectBelief, robot_pose: chex.Array, d_odom_cov: 
     return objects.replace(cov=objects.cov + grow, yaw_var=objects.yaw_var + jnp.where(objects.active, q_yaw, 0.0))
 
 
-__all__ = ["floor_index", "floor_map", "set_floor_map", "view", "plan", "command", "update_belief", "update_maps",
+__all__ = ["floor_of", "floor_map", "set_floor_map", "view", "plan", "command", "update_belief", "update_maps",
            "perceive", "track", "Progress",
            "init_progress", "monitor", "on_the_way", "mark_arrival", "reopen_rejected", "traversal_allowed",
            "drift_growth"]

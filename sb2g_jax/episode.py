@@ -54,6 +54,7 @@ from sb2g_jax.config import NUM_CLASSES, STAIRS, PlannerConfig, SensorParams, Tr
 from sb2g_jax.coverage import coverage_exclusion, drop_blocked_goal, goal_progress, no_motion
 from sb2g_jax.grid import world_to_cell
 from sb2g_jax.observation import wrap_angle
+from sb2g_jax.robot import ROBOT
 from sb2g_jax.referee import CLOSEST_CAP, Metrics, Trace, interest_mask
 from sb2g_jax.sb2g_graph import NODES, build_graph
 
@@ -116,7 +117,7 @@ class EpisodeConfig:
     planner: PlannerConfig = PlannerConfig(horizon=4, num_primitives=12, num_samples=16, node_budget=256,
                                            expansion_batch=32, frontier_capacity=2048, beam_width=4)
     behavior: beh.BehaviorParams = beh.BehaviorParams()
-    clearance: float = 0.3  # m: planned paths keep cell centres this far from mapped walls (see decide)
+    clearance: float = ROBOT.radius  # m: planned paths keep cell centres this far from mapped walls (see decide)
     clearance_cells: int = 1  # static dilation half-width (cells); exact for clearance <= 1.5 cells
     # m: the world resolution the cell counts above and in behavior are meant for, and the ray
     # sampling density (every cell a LIDAR or coverage ray crosses is sampled); config_for fits a
@@ -456,7 +457,7 @@ def _decide(world, state: EpisodeState, flags, params, belief_params, thresholds
     fh, num_floors = world.floor_height, world.occupancy.shape[0]
     key, k_plan, k_pol = jax.random.split(state.key, 3)
     pose, o = state.belief.robot.mean, state.belief.objects
-    floor = agent.floor_index(pose[2], fh, num_floors)
+    floor = agent.floor_of(pose[2], fh, num_floors)
     with jax.named_scope("view"):
         v = st.view(state.maps, pose, floor, floor_height=fh, climbing=state.sim.climbing,
                        goal_reachable=state.goal_reachable, flags=flags, config=cfg)

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from sb2g_jax import belief as bel
 from sb2g_jax import sim
 from sb2g_jax.config import DOOR, FIRE_EXTINGUISHER, OTHER, STAIRS
+from sb2g_jax.floors import floor_index
 
 CLOSEST_CAP = 5.0  # m: each object's closest-distance metric is capped here
 
@@ -132,7 +133,7 @@ def step(world, metrics: Metrics, true_before, sensor) -> Metrics:
     after one simulator step (``sensor``: its ``sim.SensorOutput``)."""
     true_after = sensor.true_pose
     step_len = jnp.where(sensor.climbing, 0.0, jnp.linalg.norm(true_after[:2] - true_before[:2]))
-    f_true = jnp.floor(true_after[2] / world.floor_height + 1e-3).astype(jnp.int32)
+    f_true = floor_index(true_after[2], world.floor_height)
     dist = jnp.linalg.norm(world.obj_pos[:, :2] - true_after[:2], axis=-1)
     dist = jnp.where((world.obj_floor == f_true) & interest_mask(world), dist, jnp.inf)
     return metrics._replace(path_length=metrics.path_length + step_len, closest=jnp.minimum(metrics.closest, dist),
