@@ -203,14 +203,50 @@ def mahalanobis_sq(s: chex.Array, innovation: chex.Array) -> chex.Array:
     return jnp.sum(w * w, -1)
 
 
-def _kalman(mean: chex.Array, cov: chex.Array, z: chex.Array, noise: chex.Array) -> tuple[chex.Array, chex.Array]:
-    """Kalman update with ``H = I3`` in Joseph form; the result is symmetrised."""
-    s = 0.5 * (cov + cov.T) + noise
-    gain = spd_solve3(s, cov).T  # K = cov S^-1 = (S^-1 cov)^T, both symmetric
-    eye = jnp.eye(mean.shape[-1], dtype=cov.dtype)
-    a = eye - gain
-    new_cov = a @ cov @ a.T + gain @ noise @ gain.T
-    return mean + gain @ (z - mean), 0.5 * (new_cov + new_cov.T)
+def _entries3(a: chex.Array) -> list:
+    """The nine entries ``a[..., i, j]`` of a ``[..., 3, 3]`` array as nested lists of arrays."""
+    return [[a[..., i, j] for j in range(3)] for i in range(3)]
+
+
+def _kalman(mean: chex.Array, cov: chex.Array, z: chex.Array, noise) -> tuple[chex.Array, chex.Array]:
+    """Kalman update with ``H = I3`` in Joseph form; the result is symmetrised. ``noise``: ``R [3, 3]``.
+
+    Written entry by entry (closed-form Cholesky of ``S = sym(cov) + R``, two triangular solves
+    for ``K = cov S^-1``, the Joseph products as sums of three terms) instead of ``@`` on 3x3
+    blocks: under ``vmap`` every step is then an element-wise operation on ``[N]`` vectors, which
+    XLA fuses into a few loops, where batched 3x3 matrix products become one small GEMM per
+    object (the detection update was 5x slower on a CPU that way). Same algorithm and the same
+    operations as the matrix form, up to the order of three-term sums.
+    """
+    c, r = _entries3(cov), _entries3(noise)
+    # S = sym(cov) + R; only its lower triangle is read.
+    s00, s10, s20, s11, s21, s22 = (0.5 * (c[i][j] + c[j][i]) + r[i][j]
+                                    for i, j in ((0, 0), (1, 0), (2, 0), (1, 1), (2, 1), (2, 2)))
+    l00 = jnp.sqrt(s00)
+    l10, l20 = s10 / l00, s20 / l00
+    l11 = jnp.sqrt(s11 - l10 * l10)
+    l21 = (s21 - l20 * l10) / l11
+    l22 = jnp.sqrt(s22 - l20 * l20 - l21 * l21)
+    # X = S^-1 cov column by column (forward then backward substitution); K = X^T.
+    k = [[None] * 3 for _ in range(3)]
+    for j in range(3):
+        y0 = c[0][j] / l00
+        y1 = (c[1][j] - l10 * y0) / l11
+        y2 = (c[2][j] - l20 * y0 - l21 * y1) / l22
+        x2 = y2 / l22
+        x1 = (y1 - l21 * x2) / l11
+        x0 = (y0 - l10 * x1 - l20 * x2) / l00
+        k[j][0], k[j][1], k[j][2] = x0, x1, x2
+    a = [[(1.0 - k[i][j]) if i == j else -k[i][j] for j in range(3)] for i in range(3)]
+    ac = [[a[i][0] * c[0][j] + a[i][1] * c[1][j] + a[i][2] * c[2][j] for j in range(3)] for i in range(3)]
+    kr = [[k[i][0] * r[0][j] + k[i][1] * r[1][j] + k[i][2] * r[2][j] for j in range(3)] for i in range(3)]
+    new = [[ac[i][0] * a[j][0] + ac[i][1] * a[j][1] + ac[i][2] * a[j][2]
+            + (kr[i][0] * k[j][0] + kr[i][1] * k[j][1] + kr[i][2] * k[j][2]) for j in range(3)] for i in range(3)]
+    new_cov = jnp.stack([jnp.stack([0.5 * (new[i][j] + new[j][i]) for j in range(3)], -1) for i in range(3)], -2)
+    innov = [z[..., i] - mean[..., i] for i in range(3)]
+    new_mean = jnp.stack([mean[..., i] + (k[i][0] * innov[0] + k[i][1] * innov[1] + k[i][2] * innov[2])
+                          for i in range(3)], -1)
+    return new_mean, new_cov
 
 
 def detection_log_likelihood(params: SensorParams, distance: chex.Array, z_label, z_score) -> chex.Array:
@@ -254,11 +290,32 @@ def detection_update(mean, cov, class_probs, robot_pose, z_pos, z_label, z_score
     checks.shape(where, "robot_pose", robot_pose, (4,))
     checks.shape(where, "z_pos", z_pos, (3,))
     ok = checks.label_ok(where, "z_label", z_label, params.num_classes)
-    geo = obs.geometry(params, robot_pose, mean)
-    new_probs = _bayes(class_probs, detection_log_likelihood(params, geo.distance, z_label, z_score))
-    noise = obs.position_covariance(params, robot_pose, mean, z_label)
+    distance, beta = _distance_off_axis(params, robot_pose, mean)
+    new_probs = _bayes(class_probs, detection_log_likelihood(params, distance, z_label, z_score))
+    sigma_p, _ = obs.noise_std(params, distance, beta, z_label)
+    noise = (sigma_p * sigma_p) * jnp.eye(3, dtype=jnp.result_type(sigma_p, jnp.float32))  # R = sigma_p^2 I3
     new_mean, new_cov = _kalman(mean, cov, z_pos, noise)
     return tuple(jnp.where(ok, a, jnp.nan) for a in (new_mean, new_cov, new_probs))
+
+
+def _distance_off_axis(params: SensorParams, robot_pose: chex.Array, obj_pos: chex.Array):
+    """``(d, beta)`` of ``observation.geometry``, written for speed under ``vmap``.
+
+    Scalar per coordinate and per camera (no reductions over axes of length 3), the bearing from
+    the element-wise ``observation.atan2`` and the wrap from ``floor`` (``jnp.mod`` is a libm
+    ``fmodf`` per element on CPUs). Equal to ``geometry``'s values to float32 round-off.
+    """
+    dx, dy, dz = (obj_pos[..., i] - robot_pose[..., i] for i in range(3))
+    sq = dx * dx + dy * dy + dz * dz
+    pos = sq > 0
+    distance = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    bearing = jnp.where(distance > 0, obs.atan2(dy, dx) - robot_pose[..., 3], 0.0)
+    beta = None
+    for c in range(params.num_cameras):
+        off = bearing - params.cam_yaw[..., c]
+        off = jnp.abs(off - (2.0 * math.pi) * jnp.floor((off + math.pi) * (0.5 / math.pi)))
+        beta = off if beta is None else jnp.minimum(beta, off)
+    return distance, beta
 
 
 def miss_update(mean, class_probs, robot_pose, params: SensorParams, grid: Optional[OccupancyGrid] = None):

@@ -32,6 +32,29 @@ def wrap_angle(angle: chex.Array) -> chex.Array:
     return jnp.mod(angle + jnp.pi, 2.0 * jnp.pi) - jnp.pi
 
 
+def atan2(y: chex.Array, x: chex.Array) -> chex.Array:
+    """``atan2(y, x)`` in ``[-pi, pi]`` from element-wise arithmetic (Cephes ``atanf``), for hot loops.
+
+    XLA on CPUs lowers ``jnp.arctan2`` to one scalar libm call per element (about 20 ns, twenty
+    times an ``exp``); this polynomial vectorises like any other arithmetic. Accuracy: within
+    3e-7 rad of the float64 value for float32 inputs (a few ulp, as ``jnp.arctan2`` in float32);
+    ``atan2(0, 0) = 0``. Octant reduction to ``|t| <= tan(pi / 8)``, then Cephes' degree-9 odd
+    polynomial. Not used by ``geometry`` (whose results the rest of the library reproduces);
+    the batched single-object updates use it.
+    """
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    hi, lo = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
+    a = lo / jnp.where(hi > 0, hi, 1.0)  # in [0, 1]
+    big = a > 0.41421356237309503  # tan(pi / 8)
+    t = jnp.where(big, (a - 1.0) / (a + 1.0), a)
+    z = t * t
+    r = (((8.05374449538e-2 * z - 1.38776856032e-1) * z + 1.99777106478e-1) * z - 3.33329491539e-1) * z * t + t
+    r = jnp.where(big, r + 0.25 * math.pi, r)
+    r = jnp.where(ay > ax, 0.5 * math.pi - r, r)
+    r = jnp.where(x < 0, math.pi - r, r)
+    return jnp.where(y < 0, -r, r)
+
+
 def _safe_norm(v: chex.Array) -> chex.Array:
     """Euclidean norm with a finite gradient at zero (calibration differentiates through it)."""
     sq = jnp.sum(v * v, axis=-1)
@@ -180,7 +203,7 @@ def sample_detection(key: chex.PRNGKey, params: SensorParams, robot_pose: chex.A
 
 
 __all__ = [
-    "Geometry", "Detection", "wrap_angle", "geometry", "in_fov", "detection_probability_ungated",
+    "Geometry", "Detection", "wrap_angle", "atan2", "geometry", "in_fov", "detection_probability_ungated",
     "detection_probabilities", "detection_probability", "noise_std", "position_covariance",
     "yaw_variance", "class_likelihood", "score_mean", "score_log_likelihood", "score_likelihood",
     "sample_detection",
