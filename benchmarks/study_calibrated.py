@@ -56,6 +56,7 @@ import numpy as np
 from sb2g_jax import calibrate as cal
 from sb2g_jax import collect as col
 from sb2g_jax import episode as ep
+from sb2g_jax import measure
 from sb2g_jax import study
 from sb2g_jax import world as wd
 from sb2g_jax.config import SensorParams
@@ -205,9 +206,7 @@ def make_batch(config: ep.EpisodeConfig):
 
 
 def ci95(x) -> tuple[float, float]:
-    x = np.asarray(x, np.float64)
-    half = 1.96 * x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else math.nan
-    return float(x.mean()), float(half)
+    return measure.interval95(x)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -35,6 +35,7 @@ import jax
 import numpy as np
 
 from sb2g_jax import episode as ep
+from sb2g_jax import measure
 from sb2g_jax import world
 
 
@@ -43,8 +44,7 @@ PAPER_ORDER = ("sb2g", "coverage_inspect", "coverage")  # the paper's finding: e
 
 def ci(x):
     """Mean and 95% half-width (1.96 standard errors) of ``x [E]``."""
-    x = np.asarray(x, float)
-    return float(x.mean()), float(1.96 * x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+    return measure.interval95(x)
 
 
 def summarize_arrays(inspected, inspect_time, interest, path_length, false_inspections, failed) -> dict:

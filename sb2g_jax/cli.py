@@ -299,15 +299,29 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     _check_seed(args.seed)
     parts = bench.PARTS if args.parts == "all" else tuple(p.strip() for p in args.parts.split(","))
-    cfg = bench.BenchConfig(parts=parts, belief_batch=args.belief_batch, reps=args.reps,
+    cfg = bench.BenchConfig(parts=parts, peak_mb=args.peak_mb, peak_matmul=args.peak_matmul,
+                            belief_batch=args.belief_batch, reps=args.reps, entropy_sequences=args.entropy_sequences,
+                            entropy_horizon=args.entropy_horizon, entropy_samples=args.entropy_samples,
+                            numpy_max_entropy=args.numpy_max_entropy,
                             planner_beliefs=args.planner_beliefs, sim_batch=args.sim_batch, sim_steps=args.sim_steps,
                             episode_batch=args.episode_batch, episode_decisions=args.episode_decisions,
-                            episode_baseline=args.episode_baseline, repeats=args.repeats, seed=args.seed)
+                            episode_baseline=args.episode_baseline, repeats=args.repeats, seed=args.seed,
+                            curves=args.curves)
     try:
         cfg.validate()
     except ValueError as err:
         raise _UsageError(f"--{err}") from err
-    bench.run(cfg)
+    if args.json is not None and not str(args.json).endswith(".json"):
+        raise _UsageError(f"--json must name a .json file, got {args.json}")
+    if args.record and not bench.RESULTS_MD.exists():
+        raise _UsageError(f"--record appends to {bench.RESULTS_MD}, which does not exist (run from a source checkout)")
+    command = "sb2g " + " ".join(args.argv) if getattr(args, "argv", None) else "sb2g bench"
+    rows = bench.run(cfg)
+    if args.json is not None:
+        bench.write_json(rows, args.json, command)
+        print(f"rows written to {args.json}")
+    if args.record:
+        print(f"recorded in {bench.record(rows, command)}")
     return 0
 
 
@@ -711,7 +725,25 @@ def build_parser() -> argparse.ArgumentParser:
                                     "defaults, most of it compiling the episode (--parts belief,planner,sim: under "
                                     "a minute). It reports compile times, so it does not use the persistent "
                                     "compilation cache.")
-    be.add_argument("--parts", default="all", help="comma list of belief,planner,sim,episode (default all)")
+    be.add_argument("--parts", default="all",
+                    help="comma list of peak,belief,entropy,planner,sim,episode (default all; peak gives the roofline "
+                         "its ceilings)")
+    be.add_argument("--json", default=None, help="write the rows (benchmark, metric, device, value, unit, baseline, "
+                                                 "baseline_value, ratio, compile_s, note) to this .json file")
+    be.add_argument("--record", action="store_true",
+                    help="append a dated entry (card, versions, load average, command, table) to benchmarks/RESULTS.md")
+    be.add_argument("--curves", default=None, help="folder for throughput curves as PNG (belief against batch, "
+                                                   "entropy against S, T and K, simulator against batch)")
+    be.add_argument("--peak-mb", dest="peak_mb", type=int, default=None,
+                    help="MB copied for the bandwidth peak (default CPU 64, GPU 1024)")
+    be.add_argument("--peak-matmul", dest="peak_matmul", type=int, default=None,
+                    help="n of the n x n float32 matmul for the FLOP peak (default CPU 1024, GPU 8192)")
+    be.add_argument("--entropy-sequences", dest="entropy_sequences", type=int, default=1000,
+                    help="S, pose sequences of the expected-entropy part (default 1000)")
+    be.add_argument("--entropy-horizon", dest="entropy_horizon", type=int, default=8, help="T (default 8)")
+    be.add_argument("--entropy-samples", dest="entropy_samples", type=int, default=32, help="K (default 32)")
+    be.add_argument("--numpy-max-entropy", dest="numpy_max_entropy", type=int, default=2000,
+                    help="largest S the NumPy J_K baseline runs (its rate is taken there; default 2000)")
     be.add_argument("--belief-batch", dest="belief_batch", type=int, default=20_000,
                     help="objects updated at once (default 20000)")
     be.add_argument("--reps", type=int, default=20, help="fused successive belief updates per timed call (default 20)")
@@ -726,7 +758,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="decisions (1 s each) per timed episode (default 10)")
     be.add_argument("--episode-baseline", dest="episode_baseline", action="store_true",
                     help="also time an episode batch of 1 (one more compilation)")
-    be.add_argument("--repeats", type=int, default=3, help="timed calls per measurement, best reported (default 3)")
+    be.add_argument("--repeats", type=int, default=3, help="timed calls per measurement, median reported (default 3)")
     be.add_argument("--seed", type=int, default=0, help=f"random seed, in [0, {_MAX_SEED}] (default 0)")
     be.set_defaults(func=_cmd_bench)
 
@@ -783,6 +815,7 @@ def main(argv=None) -> int:
 
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # the command as typed (bench --record keeps it)
     if extra:  # name the subcommand in the error, as for its other flags
         args.subparsers[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
     shown = warnings.showwarning

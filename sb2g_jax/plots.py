@@ -34,6 +34,8 @@ from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from sb2g_jax import measure
+
 FIGURES = ("paths", "progress", "objects")
 FORMATS = ("png", "svg")
 REQUIRED = ("spec.json", "summary.json", "timeseries.npz", "details.npz")
@@ -377,7 +379,7 @@ def progress_figure(data: StudyData) -> Figure:
 def _mean_ci(x: np.ndarray):
     if len(x) == 0:
         return math.nan, math.nan
-    return float(np.mean(x)), (float(1.96 * np.std(x, ddof=1) / math.sqrt(len(x))) if len(x) > 1 else math.nan)
+    return measure.interval95(x)
 
 
 def objects_figure(data: StudyData) -> Figure:

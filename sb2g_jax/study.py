@@ -95,7 +95,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from sb2g_jax import compile_cache
+from sb2g_jax import compile_cache, measure
 from sb2g_jax.outputs import check_writable
 from sb2g_jax import episode as ep
 from sb2g_jax.config import CLASS_NAMES, OTHER
@@ -663,7 +663,7 @@ def _same_record(old: dict, new: dict) -> bool:
 
 
 def _ci(x: np.ndarray) -> float:
-    return float(1.96 * x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else float("nan")
+    return measure.interval95(x)[1]
 
 
 def _json_num(v: float):
@@ -696,8 +696,7 @@ def timeseries(results: dict) -> dict:
     for m, r in results.items():
         for s in SERIES:
             x = np.asarray(r[f"series_{s}"], np.float64)
-            mean = x.mean(0)
-            half = 1.96 * x.std(0, ddof=1) / math.sqrt(len(x)) if len(x) > 1 else np.full_like(mean, np.nan)
+            mean, half = measure.interval95(x, axis=0)
             out[f"{m}/{s}_mean"], out[f"{m}/{s}_lo"], out[f"{m}/{s}_hi"] = mean, mean - half, mean + half
     return out
 
