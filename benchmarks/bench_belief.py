@@ -20,7 +20,6 @@ import argparse
 import datetime
 import pathlib
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -28,44 +27,13 @@ import numpy as np
 
 from sb2g_jax import SensorParams
 from sb2g_jax import belief as bel
-
-
-def numpy_detection_update(mean, cov, probs, pose, z, label, score, p):
-    """Loop-free NumPy (float32) detection update over a batch, written from DESIGN section 4."""
-    delta = mean - pose[:, :3]
-    d = np.sqrt((delta ** 2).sum(-1))
-    bearing = np.where(d > 0, np.arctan2(delta[:, 1], delta[:, 0]) - pose[:, 3], 0.0)
-    off = np.abs(np.mod(bearing[:, None] - p["cam_yaw"][None] + np.pi, 2 * np.pi) - np.pi)
-    beta = off.min(-1)
-    pd = p["p0"] * np.exp(-np.abs(p["m0"] - d[:, None]) / p["v0"])
-    mu = p["score_p"] * np.exp(-np.abs(p["score_m"] - d[:, None]) / p["score_v"])
-    r = (score[:, None] - mu) / p["score_sigma"]
-    with np.errstate(divide="ignore"):
-        logp = (np.log(probs) + np.log(pd) + np.log(p["confusion"][:, label].T) - 0.5 * r * r)
-    top = logp.max(-1, keepdims=True)
-    post = np.exp(logp - top)
-    post /= post.sum(-1, keepdims=True)
-    sigma = p["sigma_pd"] * d + p["sigma_pb"] * beta + p["sigma_pl"] * p["gamma"][label]
-    noise = (sigma ** 2)[:, None, None] * np.eye(3, dtype=np.float32)
-    s = cov + noise
-    gain = np.linalg.solve(s, cov).transpose(0, 2, 1)
-    a = np.eye(3, dtype=np.float32) - gain
-    new_cov = a @ cov @ a.transpose(0, 2, 1) + gain @ noise @ gain.transpose(0, 2, 1)
-    new_mean = mean + (gain @ (z - mean)[..., None])[..., 0]
-    return new_mean, new_cov, post
+from sb2g_jax import bench
+from sb2g_jax.bench import numpy_detection_update
+from sb2g_jax.measure import timed
 
 
 def make_batch(n, seed=0):
-    rng = np.random.default_rng(seed)
-    mean = rng.uniform(-5, 5, (n, 3)).astype(np.float32)
-    a = rng.normal(size=(n, 3, 3)).astype(np.float32) * 0.3
-    cov = a @ a.transpose(0, 2, 1) + 0.05 * np.eye(3, dtype=np.float32)
-    probs = rng.dirichlet(np.ones(4), n).astype(np.float32)
-    pose = np.concatenate([rng.uniform(-5, 5, (n, 3)), rng.uniform(-np.pi, np.pi, (n, 1))], -1).astype(np.float32)
-    z = (mean + rng.normal(size=(n, 3)) * 0.3).astype(np.float32)
-    label = rng.integers(0, 4, n).astype(np.int32)
-    score = rng.uniform(0, 1, n).astype(np.float32)
-    return mean, cov, probs, pose, z, label, score
+    return bench.belief_batch(n, seed, np.float32)
 
 
 _VUPDATE = jax.vmap(bel.detection_update, in_axes=(0, 0, 0, 0, 0, 0, 0, None))
@@ -93,21 +61,14 @@ def _call_miss(mean, probs, pose, params):
 
 
 def _time(fn, args, repeats):
-    out = fn(*args)
-    jax.block_until_ready(out)  # compile + warm-up
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
+    return timed(lambda: fn(*args), repeats=repeats).run_s
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[1_000, 10_000, 100_000, 1_000_000])
     ap.add_argument("--reps", type=int, default=20, help="updates per fused call")
-    ap.add_argument("--repeats", type=int, default=5, help="timed repetitions (best is reported)")
+    ap.add_argument("--repeats", type=int, default=5, help="timed repetitions (median is reported)")
     ap.add_argument("--numpy-max", type=int, default=1_000_000, help="largest batch for the NumPy baseline")
     ap.add_argument("--record", action="store_true", help="append the table to benchmarks/RESULTS.md")
     args = ap.parse_args(argv)
@@ -133,7 +94,7 @@ def main(argv=None):
             want = numpy_detection_update(*host, p_np)
             np.testing.assert_allclose(np.asarray(got[2]), want[2], rtol=2e-3, atol=1e-5)
             np.testing.assert_allclose(np.asarray(got[0]), want[0], rtol=2e-3, atol=1e-4)
-            t_np = min(_timed_numpy(host, p_np) for _ in range(max(1, args.repeats // 2)))
+            t_np = timed(lambda: numpy_detection_update(*host, p_np), repeats=max(1, args.repeats // 2)).run_s
             np_rate = n / t_np
             ratio = f"{n * args.reps / t_fused / np_rate:.1f}x"
             np_col = f"{np_rate:.3e}"
@@ -152,12 +113,6 @@ def main(argv=None):
         with open(path, "a") as f:
             f.write(text)
         print(f"recorded in {path}")
-
-
-def _timed_numpy(host, p_np):
-    t0 = time.perf_counter()
-    numpy_detection_update(*host, p_np)
-    return time.perf_counter() - t0
 
 
 if __name__ == "__main__":

@@ -35,6 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from sb2g_jax import SensorParams, bnb, entropy
+from sb2g_jax.bench import numpy_expected_entropy
+from sb2g_jax.measure import timed
 from sb2g_jax.config import PlannerConfig
 from sb2g_jax.grid import OccupancyGrid
 
@@ -43,17 +45,10 @@ from sb2g_jax.grid import OccupancyGrid
 
 
 def _timeit(fn, *args, repeats: int):
-    """(compile seconds, list of run seconds) for a jitted fn."""
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(*args))  # warm-up
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        runs.append(time.perf_counter() - t0)
-    return compile_s, runs, compiled
+    """(compile seconds, list of run seconds, the jitted fn) through ``measure.timed``."""
+    jitted = jax.jit(fn)
+    t = timed(lambda: jitted(*args), repeats=repeats)
+    return t.compile_s, list(t.runs), jitted
 
 
 def _room(size_cells: int, res: float = 0.25) -> OccupancyGrid:
@@ -68,55 +63,6 @@ def _room(size_cells: int, res: float = 0.25) -> OccupancyGrid:
 
 def _np_params(params: SensorParams) -> dict:
     return {k: np.asarray(getattr(params, k), np.float64) for k in params.__dataclass_fields__}
-
-
-def numpy_expected_entropy(mean, cov, probs, poses, p, u):
-    """Plain NumPy J_K (open space) of poses [S, T, 4] with uniforms u [K, T+1]. Same algorithm as
-    sb2g_jax.entropy (CRN inverse CDF, spectral covariance update, log-space class update)."""
-    mean, cov, probs, poses, u = (np.asarray(a, np.float64) for a in (mean, cov, probs, poses, u))
-    s_num, horizon = poses.shape[:2]
-    k_num, num_classes = u.shape[0], probs.shape[0]
-    eig = np.maximum(np.linalg.eigvalsh(0.5 * (cov + cov.T)), 1e-12)
-
-    def last_pos(pr):
-        idx = np.arange(pr.shape[-1])
-        return np.max(np.where(pr > 0, idx, 0), axis=-1)
-
-    cls = np.minimum(np.sum(np.cumsum(probs)[None, :-1] <= u[:, :1], axis=1), last_pos(probs))  # [K]
-    added = np.zeros((s_num, k_num))
-    with np.errstate(divide="ignore"):
-        log_w = np.broadcast_to(np.log(probs), (s_num, k_num, num_classes)).copy()
-    conf = p["confusion"]
-    for k in range(horizon):
-        pose = poses[:, k]
-        delta = mean[None, :] - pose[:, :3]
-        d = np.sqrt(np.sum(delta ** 2, axis=1))
-        bearing = np.where(d > 0, np.arctan2(delta[:, 1], delta[:, 0]) - pose[:, 3], 0.0)
-        off = np.abs(np.mod(bearing[:, None] - p["cam_yaw"][None] + np.pi, 2 * np.pi) - np.pi)
-        beta = off.min(axis=1)
-        in_fov = (d <= p["max_range"]) & np.any(off <= p["cam_half_fov"][None], axis=1)
-        pd = np.where(in_fov[:, None], p["p0"] * np.exp(-np.abs(p["m0"] - d[:, None]) / p["v0"]), 0.0)  # [S, L]
-        sigma = p["sigma_pd"] * d[:, None] + p["sigma_pb"] * beta[:, None] + p["sigma_pl"] * p["gamma"][None]
-        info = np.concatenate([np.zeros((s_num, 1)), 1.0 / sigma ** 2], axis=1)  # [S, L+1]
-        prob_o = np.concatenate([(1 - pd)[:, :, None], pd[:, :, None] * conf[None]], axis=2)  # [S, L, L+1]
-        cdf = np.cumsum(prob_o, axis=2)[:, cls]  # [S, K, L+1]
-        last = last_pos(prob_o)[:, cls]  # [S, K]
-        o = np.minimum(np.sum(cdf[..., :-1] <= u[None, :, k + 1, None], axis=2), last)  # [S, K]
-        added += np.take_along_axis(info, o, axis=1)
-        with np.errstate(divide="ignore"):
-            log_lik = np.log(np.take_along_axis(prob_o, np.broadcast_to(o[:, None, :], (s_num, num_classes, k_num)),
-                                                axis=2))  # [S, L, K]
-        new = log_w + np.transpose(log_lik, (0, 2, 1))
-        top = new.max(axis=2, keepdims=True)
-        ok = top > -np.inf
-        with np.errstate(invalid="ignore"):
-            log_w = np.where(ok, new - np.where(ok, top, 0.0), log_w)
-    h_pose = 0.5 * (3 * math.log(2 * math.pi * math.e) + np.sum(np.log(eig)[None, None] - np.log1p(eig * added[..., None]),
-                                                                 axis=-1))
-    log_p = log_w - np.log(np.sum(np.exp(log_w), axis=2, keepdims=True))
-    pr = np.exp(log_p)
-    h_class = -np.sum(np.where(pr > 0, pr * np.where(pr > 0, log_p, 0.0), 0.0), axis=2)
-    return np.mean(h_pose + h_class, axis=1)
 
 
 def _belief(rng, robot_xy):
@@ -154,9 +100,8 @@ def bench_entropy(args, params):
             rate = s * k * horizon / t
             row = dict(S=s, grid="room" if with_grid else "none", compile_s=comp, jax_s=t, jax_rate=rate)
             if not with_grid and s <= args.numpy_max_entropy:
-                t0 = time.perf_counter()
+                t_np = timed(lambda: numpy_expected_entropy(mean, cov, probs, poses, p_np, u), repeats=1).run_s
                 ref = numpy_expected_entropy(mean, cov, probs, poses, p_np, u)
-                t_np = time.perf_counter() - t0
                 row.update(np_s=t_np, np_rate=s * k * horizon / t_np, speedup=t_np / t,
                            max_diff=float(np.max(np.abs(np.asarray(compiled(mean, cov, probs, poses_j, key)) - ref))))
             rows.append(row)
@@ -192,15 +137,12 @@ def bench_search(args, params, numpy_rate):
         for i in range(args.search_instances):
             robot = np.array([rng.uniform(2, 6), rng.uniform(2, 14), 0.5, rng.uniform(-np.pi, np.pi)], np.float32)
             instances.append((*_belief(rng, robot[:2]), jnp.asarray(robot), jax.random.PRNGKey(100 + i)))
-        t0 = time.perf_counter()
-        compiled = jax.jit(fn).lower(*instances[0]).compile()
-        comp = time.perf_counter() - t0
-        jax.block_until_ready(compiled(*instances[0]))
+        compiled = jax.jit(fn)
+        comp = timed(lambda: compiled(*instances[0]), repeats=1).compile_s
         times, frac, opt, gaps = [], [], [], []
         for inst in instances:
-            t0 = time.perf_counter()
-            res = jax.block_until_ready(compiled(*inst))
-            times.append(time.perf_counter() - t0)
+            times.append(timed(lambda: compiled(*inst), repeats=1).run_s)
+            res = compiled(*inst)
             frac.append(int(res.nodes_expanded) / n ** horizon)
             opt.append(bool(res.optimal))
             gaps.append(float(res.value - res.lower_bound))

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sb2g_jax import sim, world
+from sb2g_jax.measure import timed
 
 
 def _batch_of_offices(n: int, distinct: int, seed: int):
@@ -50,6 +51,7 @@ def main(argv=None):
                     help="MuJoCo solver Newton iterations (MuJoCo's default: 100)")
     ap.add_argument("--solver-ls-iterations", type=int, default=sim.SimConfig.solver_ls_iterations,
                     help="MuJoCo solver line-search iterations (MuJoCo's default: 50)")
+    ap.add_argument("--repeats", type=int, default=1, help="timed calls per batch size (median reported)")
     ap.add_argument("--record", action="store_true", help="append the table to benchmarks/RESULTS.md")
     args = ap.parse_args(argv)
     if args.quick:
@@ -83,12 +85,9 @@ def main(argv=None):
         keys = jax.random.split(jax.random.PRNGKey(1), n)
         rng = np.random.default_rng(n)
         velocity = jnp.asarray(rng.uniform([-0.5, -0.5, -1.0], [1.0, 0.5, 1.0], (n, 3)), jnp.float32)
-        t0 = time.perf_counter()
-        jax.block_until_ready(run(worlds, keys, velocity))
-        t_compile = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        _, count = jax.block_until_ready(run(worlds, keys, velocity))
-        wall = time.perf_counter() - t0
+        t = timed(lambda: run(worlds, keys, velocity), repeats=args.repeats)
+        t_compile, wall = t.compile_s, t.run_s
+        _, count = run(worlds, keys, velocity)
         phys = n * args.steps * config.substeps / wall
         ctrl = n * args.steps / wall
         base = phys if base is None else base

@@ -32,6 +32,7 @@ from sb2g_jax import belief as bel
 from sb2g_jax import bnb, mapping, sim, study, world
 from sb2g_jax import episode as ep
 from sb2g_jax import navigation as nav
+from sb2g_jax.measure import timed
 
 VARIANTS = ("base", "nosearch", "df1", "noupdate", "nomap", "nosense")
 
@@ -93,22 +94,15 @@ def main() -> None:
         for v in variants:
             _patch(v, orig)
             fn = decisions(args.decisions)
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(worlds, states, flags))
-            compile_s = time.perf_counter() - t0
-            best = float("inf")
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(fn(worlds, states, flags))
-                best = min(best, time.perf_counter() - t0)
-            rows.append((v, compile_s, best / args.decisions * 1e3))
+            t = timed(lambda: fn(worlds, states, flags), repeats=args.repeats)
+            rows.append((v, t.first_s, t.run_s / args.decisions * 1e3))
             print(f"  {v:9s} compile+run {compile_s:6.1f} s, {rows[-1][2]:8.1f} ms per decision", flush=True)
     finally:
         _patch("base", orig)
     base = dict((r[0], r[2]) for r in rows)["base"]
     dev = jax.devices()[0]
     print(f"\n## profile_decide — {dev.device_kind} ({dev.platform}), {datetime.date.today()}, jax {jax.__version__}")
-    print(f"batch {b}, {args.decisions} decisions after {args.warmup}, best of {args.repeats}\n")
+    print(f"batch {b}, {args.decisions} decisions after {args.warmup}, median of {args.repeats}\n")
     print("| variant | compile + first call (s) | ms per decision of the batch | share of base |")
     print("|---|---|---|---|")
     for v, c, ms in rows:

@@ -30,18 +30,13 @@ from sb2g_jax import episode as ep
 from sb2g_jax import navigation as nav
 from sb2g_jax.config import SensorParams
 from sb2g_jax.grid import world_to_cell
+from sb2g_jax.measure import timed
 
 
 def _best_time(fn, args, repeats):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return out, first, best
+    """(output, first call seconds, median seconds) through ``measure.timed``."""
+    t = timed(lambda: fn(*args), repeats=repeats)
+    return fn(*args), t.first_s, t.run_s
 
 
 def main() -> None:

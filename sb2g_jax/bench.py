@@ -517,8 +517,8 @@ def bench_sim(cfg: BenchConfig) -> list[Row]:
         return n * steps / t, compile_s, (worlds, keys, velocity)
 
     b = cfg.sim_batch
-    rate1, _, _ = measure_batch(1)
     rate, compile_s, args = measure_batch(b)
+    rate1 = measure_batch(1)[0] if b > 1 else rate  # --sim-batch 1: one compile, ratio 1
     sub = config.substeps
     rows = [Row("sim", f"control steps ({config.control_dt} s each, sensing every {config.sense_every}), "
                        f"batch {b} x {steps}", rate, "steps/s", "batch 1", rate1, rate / rate1, compile_s,
@@ -526,7 +526,7 @@ def bench_sim(cfg: BenchConfig) -> list[Row]:
             Row("sim", f"physics steps, batch {b}", rate * sub, "steps/s", "batch 1", rate1 * sub, rate / rate1,
                 compile_s, f"{sub} physics steps per control step; sensing cost included")]
     cost = _cost(run.lower(*args).compile())
-    per = b * steps
+    per = b  # the scan over control steps is one loop: XLA counts its body once
     rows += roofline_rows("sim", "control step", rate, cost["bytes accessed"] / per,
                           (cost["flops"] + cost["transcendentals"]) / per,
                           "bytes and FLOP: XLA cost analysis, loops (solver, scan) counted once: lower bounds")
@@ -651,9 +651,9 @@ def write_json(rows: list[Row], path, command: str = "") -> None:
     path.write_text(json.dumps(doc, indent=1) + "\n")
 
 
-def record(rows: list[Row], command: str, path=RESULTS_MD) -> pathlib.Path:
-    """Appends a dated entry (card, versions, load average, command, table) to RESULTS.md."""
-    path = pathlib.Path(path)
+def record(rows: list[Row], command: str, path=None) -> pathlib.Path:
+    """Appends a dated entry (card, versions, load average, command, table) to ``path`` (default RESULTS_MD)."""
+    path = pathlib.Path(RESULTS_MD if path is None else path)
     if not path.exists():
         raise FileNotFoundError(f"no RESULTS.md at {path} (run from a source checkout, or pass the file)")
     text = (f"\n### sb2g bench — {device_name()}, {datetime.date.today().isoformat()}\n\n"
