@@ -482,11 +482,14 @@ def bench_planner(cfg: BenchConfig) -> list[Row]:
 # --------------------------------------------------------------------------------------------- sim
 
 
-def _offices(n: int, seed: int):
+def _offices(n: int, seed: int, distinct: int = 16):
+    """``n`` procedural offices: ``min(n, distinct)`` different ones, repeated (building thousands of
+    offices on the host would take longer than the benchmark)."""
     from sb2g_jax import world as wd
 
-    keys = [jax.random.fold_in(jax.random.PRNGKey(seed), i) for i in range(n)]
-    return wd.stack_worlds([wd.office(k) for k in keys])
+    keys = [jax.random.fold_in(jax.random.PRNGKey(seed), i) for i in range(min(n, distinct))]
+    worlds = wd.stack_worlds([wd.office(k) for k in keys])
+    return jax.tree.map(lambda x: x[np.arange(n) % len(keys)], worlds)
 
 
 def bench_sim(cfg: BenchConfig) -> list[Row]:
