@@ -131,7 +131,8 @@ def test_bench_tiny(capsys):
     assert cli.main(argv) == 0
     text = capsys.readouterr().out
     assert "sb2g bench on" in text and "jax" in text
-    rows = [line for line in text.splitlines() if line.startswith("| ") and not line.startswith("| part")]
-    assert [r.split("|")[1].strip() for r in rows] == ["belief", "planner", "episode"]
+    rows = [line for line in text.splitlines() if line.startswith("| ") and not line.startswith("| benchmark")]
+    parts = [r.split("|")[1].strip() for r in rows]
+    assert sorted(set(parts), key=parts.index) == ["belief", "planner", "episode"]
     for r in rows:
         assert r.split("|")[6].strip().endswith("x")
