@@ -2,7 +2,7 @@
 
 A batch of default offices (episodes cycling through sb2g, coverage_inspect, coverage, flags per
 episode as in a ``--mix-methods`` study) is warmed up for ``--warmup`` decisions, then each variant
-is compiled and timed on ``--decisions`` decisions from that same state (best of ``--repeats``).
+is compiled and timed on ``--decisions`` decisions from that same state (median of ``--repeats``).
 Variants replace a stage of the decision (``episode.Stages``, passed to ``decide``; no library
 code is patched). A variant's trajectories are of course not the real ones; only its cost matters:
 
@@ -30,6 +30,7 @@ import jax
 
 from sb2g_jax import agent, sim, study, world
 from sb2g_jax import episode as ep
+from sb2g_jax.measure import timed
 
 VARIANTS = ("base", "nosearch", "noupdate", "nomap", "nosense")
 
@@ -64,7 +65,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=16, help="episodes decided at once (default 16)")
     ap.add_argument("--decisions", type=int, default=10, help="timed decisions per call (default 10)")
     ap.add_argument("--warmup", type=int, default=30, help="decisions run before timing (default 30)")
-    ap.add_argument("--repeats", type=int, default=2, help="timed calls per variant, best kept (default 2)")
+    ap.add_argument("--repeats", type=int, default=2, help="timed calls per variant, median kept (default 2)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {','.join(VARIANTS)}")
     args = ap.parse_args()
     variants = [v for v in args.variants.split(",") if v]
@@ -90,20 +91,13 @@ def main() -> None:
     rows = []
     for v in variants:
         fn = decisions(args.decisions, stages(v))
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(worlds, states, flags))
-        compile_s = time.perf_counter() - t0
-        best = float("inf")
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(worlds, states, flags))
-            best = min(best, time.perf_counter() - t0)
-        rows.append((v, compile_s, best / args.decisions * 1e3))
-        print(f"  {v:9s} compile+run {compile_s:6.1f} s, {rows[-1][2]:8.1f} ms per decision", flush=True)
+        t = timed(lambda: fn(worlds, states, flags), repeats=args.repeats)
+        rows.append((v, t.first_s, t.run_s / args.decisions * 1e3))
+        print(f"  {v:9s} compile+run {t.first_s:6.1f} s, {rows[-1][2]:8.1f} ms per decision", flush=True)
     base = dict((r[0], r[2]) for r in rows)["base"]
     dev = jax.devices()[0]
     print(f"\n## profile_decide — {dev.device_kind} ({dev.platform}), {datetime.date.today()}, jax {jax.__version__}")
-    print(f"batch {b}, {args.decisions} decisions after {args.warmup}, best of {args.repeats}\n")
+    print(f"batch {b}, {args.decisions} decisions after {args.warmup}, median of {args.repeats}\n")
     print("| variant | compile + first call (s) | ms per decision of the batch | share of base |")
     print("|---|---|---|---|")
     for v, c, ms in rows:
