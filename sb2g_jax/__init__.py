@@ -29,7 +29,7 @@ __version__ = "0.1.0"
 
 _SUBMODULES = ("active_search", "agent", "batching", "behaviors", "belief", "bnb", "calib_fit", "calib_likelihood",
                "calib_log", "calib_plot", "calib_sim", "calibrate", "checks", "collect", "compile_cache", "config",
-               "coverage", "entropy", "episode", "floors", "graph", "grid", "mapping", "methods", "navigation",
+               "coverage", "entropy", "episode", "floors", "graph", "grid", "linalg3", "mapping", "methods", "navigation",
                "observation", "raster", "referee", "robot", "ros_map", "sb2g_graph", "sensor_io", "sim", "study",
                "world", "world_from_map", "world_objects", "world_office", "world_pytree", "world_reach")
 _NAMES = {  # exported name -> the submodule that defines it

@@ -53,6 +53,7 @@ from sb2g_jax import observation as obs
 from sb2g_jax.config import INSPECTED, OTHER, TO_INSPECT, SensorParams, TransitionThresholds
 from sb2g_jax.floors import floor_index  # noqa: F401 (belief.floor_index: the one rule)
 from sb2g_jax.grid import OccupancyGrid
+from sb2g_jax.linalg3 import _kalman, chol3, mahalanobis_sq, spd_solve3  # noqa: F401 (chol3 etc. re-exported)
 # The detection type lives in observation; belief re-exports it (belief.Detections is the same class).
 from sb2g_jax.observation import NO_SOURCE, Detections, empty_detections  # noqa: F401
 
@@ -137,99 +138,6 @@ def _bayes(class_probs: chex.Array, log_likelihood: chex.Array) -> chex.Array:
     post = jnp.exp(logp - jnp.where(ok, top, 0.0))
     post = post / jnp.sum(post)
     return jnp.where(ok, post, class_probs)
-
-
-def chol3(s: chex.Array) -> chex.Array:
-    """Lower Cholesky factor of a symmetric positive definite ``[..., 3, 3]`` matrix, in closed form.
-
-    Element-wise arithmetic that XLA fuses (batched LAPACK-style factorizations are far slower for
-    3x3 blocks on GPUs), and backward stable like any Cholesky factorization: an ill-conditioned
-    innovation covariance (a long, thin prior plus a small ``R``) keeps its accuracy, which a
-    cofactor inverse does not.
-    """
-    a, b, c = s[..., 0, 0], s[..., 1, 0], s[..., 2, 0]
-    d, e, f = s[..., 1, 1], s[..., 2, 1], s[..., 2, 2]
-    l00 = jnp.sqrt(a)
-    l10, l20 = b / l00, c / l00
-    l11 = jnp.sqrt(d - l10 * l10)
-    l21 = (e - l20 * l10) / l11
-    l22 = jnp.sqrt(f - l20 * l20 - l21 * l21)
-    z = jnp.zeros_like(a)
-    return jnp.stack([jnp.stack([l00, z, z], -1), jnp.stack([l10, l11, z], -1), jnp.stack([l20, l21, l22], -1)], -2)
-
-
-def _forward3(l: chex.Array, v: chex.Array) -> chex.Array:
-    """Solves ``L x = v`` for lower-triangular ``L [..., 3, 3]`` and ``v [..., 3, K]``."""
-    x0 = v[..., 0, :] / l[..., 0, 0, None]
-    x1 = (v[..., 1, :] - l[..., 1, 0, None] * x0) / l[..., 1, 1, None]
-    x2 = (v[..., 2, :] - l[..., 2, 0, None] * x0 - l[..., 2, 1, None] * x1) / l[..., 2, 2, None]
-    return jnp.stack([x0, x1, x2], -2)
-
-
-def _backward3(l: chex.Array, v: chex.Array) -> chex.Array:
-    """Solves ``L^T x = v`` for lower-triangular ``L [..., 3, 3]`` and ``v [..., 3, K]``."""
-    x2 = v[..., 2, :] / l[..., 2, 2, None]
-    x1 = (v[..., 1, :] - l[..., 2, 1, None] * x2) / l[..., 1, 1, None]
-    x0 = (v[..., 0, :] - l[..., 1, 0, None] * x1 - l[..., 2, 0, None] * x2) / l[..., 0, 0, None]
-    return jnp.stack([x0, x1, x2], -2)
-
-
-def spd_solve3(s: chex.Array, v: chex.Array) -> chex.Array:
-    """``S^-1 V`` for symmetric positive definite ``S [..., 3, 3]`` and ``V [..., 3, K]`` (Cholesky)."""
-    l = chol3(s)
-    return _backward3(l, _forward3(l, v))
-
-
-def mahalanobis_sq(s: chex.Array, innovation: chex.Array) -> chex.Array:
-    """``v^T S^-1 v`` for ``S [..., 3, 3]`` SPD and ``v [..., 3]``."""
-    w = _forward3(chol3(s), innovation[..., None])[..., 0]
-    return jnp.sum(w * w, -1)
-
-
-def _entries3(a: chex.Array) -> list:
-    """The nine entries ``a[..., i, j]`` of a ``[..., 3, 3]`` array as nested lists of arrays."""
-    return [[a[..., i, j] for j in range(3)] for i in range(3)]
-
-
-def _kalman(mean: chex.Array, cov: chex.Array, z: chex.Array, noise) -> tuple[chex.Array, chex.Array]:
-    """Kalman update with ``H = I3`` in Joseph form; the result is symmetrised. ``noise``: ``R [3, 3]``.
-
-    Written entry by entry (closed-form Cholesky of ``S = sym(cov) + R``, two triangular solves
-    for ``K = cov S^-1``, the Joseph products as sums of three terms) instead of ``@`` on 3x3
-    blocks: under ``vmap`` every step is then an element-wise operation on ``[N]`` vectors, which
-    XLA fuses into a few loops, where batched 3x3 matrix products become one small GEMM per
-    object (the detection update was 5x slower on a CPU that way). Same algorithm and the same
-    operations as the matrix form, up to the order of three-term sums.
-    """
-    c, r = _entries3(cov), _entries3(noise)
-    # S = sym(cov) + R; only its lower triangle is read.
-    s00, s10, s20, s11, s21, s22 = (0.5 * (c[i][j] + c[j][i]) + r[i][j]
-                                    for i, j in ((0, 0), (1, 0), (2, 0), (1, 1), (2, 1), (2, 2)))
-    l00 = jnp.sqrt(s00)
-    l10, l20 = s10 / l00, s20 / l00
-    l11 = jnp.sqrt(s11 - l10 * l10)
-    l21 = (s21 - l20 * l10) / l11
-    l22 = jnp.sqrt(s22 - l20 * l20 - l21 * l21)
-    # X = S^-1 cov column by column (forward then backward substitution); K = X^T.
-    k = [[None] * 3 for _ in range(3)]
-    for j in range(3):
-        y0 = c[0][j] / l00
-        y1 = (c[1][j] - l10 * y0) / l11
-        y2 = (c[2][j] - l20 * y0 - l21 * y1) / l22
-        x2 = y2 / l22
-        x1 = (y1 - l21 * x2) / l11
-        x0 = (y0 - l10 * x1 - l20 * x2) / l00
-        k[j][0], k[j][1], k[j][2] = x0, x1, x2
-    a = [[(1.0 - k[i][j]) if i == j else -k[i][j] for j in range(3)] for i in range(3)]
-    ac = [[a[i][0] * c[0][j] + a[i][1] * c[1][j] + a[i][2] * c[2][j] for j in range(3)] for i in range(3)]
-    kr = [[k[i][0] * r[0][j] + k[i][1] * r[1][j] + k[i][2] * r[2][j] for j in range(3)] for i in range(3)]
-    new = [[ac[i][0] * a[j][0] + ac[i][1] * a[j][1] + ac[i][2] * a[j][2]
-            + (kr[i][0] * k[j][0] + kr[i][1] * k[j][1] + kr[i][2] * k[j][2]) for j in range(3)] for i in range(3)]
-    new_cov = jnp.stack([jnp.stack([0.5 * (new[i][j] + new[j][i]) for j in range(3)], -1) for i in range(3)], -2)
-    innov = [z[..., i] - mean[..., i] for i in range(3)]
-    new_mean = jnp.stack([mean[..., i] + (k[i][0] * innov[0] + k[i][1] * innov[1] + k[i][2] * innov[2])
-                          for i in range(3)], -1)
-    return new_mean, new_cov
 
 
 def detection_log_likelihood(params: SensorParams, distance: chex.Array, z_label, z_score) -> chex.Array:
@@ -393,6 +301,77 @@ class _ScanCarry(NamedTuple):
     joined: chex.Array  # [N] bool: slot already took a detection this frame
 
 
+def _check_update_inputs(belief: Belief, detections: Detections, params, association, gate, floor_height,
+                         class_prior) -> chex.Array:
+    """``update``'s argument checks (ValueError / TypeError naming the argument); the new slots' class prior ``[L]``."""
+    checks.sensor_params("belief.update", params)
+    if association not in ASSOCIATIONS:
+        raise ValueError(f"association must be one of {ASSOCIATIONS}, got {association!r}")
+    num_classes = belief.objects.class_probs.shape[-1]
+    _validate_detections(detections, num_classes)
+    checks.label_ok("belief.update", "Detections.label", detections.label, num_classes, detections.mask)
+    if isinstance(gate, (int, float)) and not gate > 0:
+        raise ValueError(f"gate must be > 0, got {gate}")
+    if isinstance(floor_height, (int, float)) and not floor_height > 0:
+        raise ValueError(f"floor_height must be > 0 (metres), got {floor_height}")
+    prior = jnp.full((num_classes,), 1.0 / num_classes) if class_prior is None else jnp.asarray(class_prior)
+    if prior.shape != (num_classes,):
+        raise ValueError(f"class_prior must have shape ({num_classes},), got {prior.shape}")
+    return prior
+
+
+def _associate(objs: ObjectBelief, joined, robot_floor, z, noise, oid, gate, known: bool):
+    """``(slot, found)``: the open slot on the robot's floor a detection at ``z`` joins (``[N, 3, 3]``
+    ``noise`` at each slot): the nearest by Mahalanobis distance within ``gate``, or (``known``) the
+    slot its simulator id ``oid`` opened."""
+    open_slot = objs.active & (objs.floor == robot_floor) & ~joined
+    innov = z - objs.mean
+    s = objs.cov + noise
+    d2 = mahalanobis_sq(s, innov)
+    gated_ok = open_slot & (d2 < gate)
+    d2_masked = jnp.where(gated_ok, d2, jnp.inf)
+    best_gated = jnp.argmin(d2_masked)
+    found_gated = gated_ok[best_gated]
+    if not known:
+        return best_gated, found_gated
+    id_match = open_slot & (objs.source_id == oid)
+    by_id = oid >= 0
+    return jnp.where(by_id, jnp.argmax(id_match), best_gated), jnp.where(by_id, jnp.any(id_match), found_gated)
+
+
+def _slot_to_open(objs: ObjectBelief, joined, recycle_prob):
+    """``(slot, can_open)``: the first free slot, or (``recycle_prob``) the active slot most certainly
+    ``OTHER`` above it that is neither inspected nor joined this frame."""
+    free = ~objs.active
+    if recycle_prob is None:
+        return jnp.argmax(free), jnp.any(free)
+    p_other = objs.class_probs[:, OTHER]
+    recyclable = objs.active & ~joined & (objs.status != INSPECTED) & (p_other > recycle_prob)
+    pick = jnp.where(free, 2.0, jnp.where(recyclable, p_other, -1.0))  # a free slot first
+    return jnp.argmax(pick), jnp.any(free | recyclable)
+
+
+def _write_slot(objs: ObjectBelief, slot, write, do_join, *, joined, opened, oid, floor) -> ObjectBelief:
+    """Slot ``slot`` after a detection, where ``write``: the joined slot's posterior (``do_join``) or a
+    slot opened at the detection; each of ``joined`` / ``opened`` is ``(mean, cov, yaw, yaw_var,
+    class_probs)``."""
+    sel = lambda a, b: jnp.where(do_join, a, b)  # noqa: E731
+    upd = lambda arr, val: arr.at[slot].set(jnp.where(write, val, arr[slot]))  # noqa: E731
+    (m_j, c_j, yaw_j, yaw_var_j, p_j), (m_o, c_o, yaw_o, yaw_var_o, p_o) = joined, opened
+    return objs.replace(
+        mean=upd(objs.mean, sel(m_j, m_o)),
+        cov=upd(objs.cov, sel(c_j, c_o)),
+        yaw=upd(objs.yaw, sel(yaw_j, yaw_o)),
+        yaw_var=upd(objs.yaw_var, sel(yaw_var_j, yaw_var_o)),
+        class_probs=upd(objs.class_probs, sel(p_j, p_o)),
+        status=upd(objs.status, sel(objs.status[slot], jnp.int32(TO_INSPECT))),
+        active=upd(objs.active, True),
+        num_detections=upd(objs.num_detections, sel(objs.num_detections[slot] + 1, 1)),
+        source_id=upd(objs.source_id, sel(objs.source_id[slot], oid.astype(jnp.int32))),
+        floor=upd(objs.floor, sel(objs.floor[slot], floor)),
+    )
+
+
 def update(belief: Belief, detections: Detections, params: SensorParams, grid: Optional[OccupancyGrid] = None,
            *, association: str = "gated", floor_height=DEFAULT_FLOOR_HEIGHT, gate=CHI2_3DOF_99,
            class_prior: Optional[chex.Array] = None, recycle_prob=None) -> Belief:
@@ -430,21 +409,9 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
       out-of-range label is not clamped to a class: the slot it joins or opens gets NaN class
       probabilities (``sb2g_jax.checks``).
     """
-    checks.sensor_params("belief.update", params)
-    if association not in ASSOCIATIONS:
-        raise ValueError(f"association must be one of {ASSOCIATIONS}, got {association!r}")
+    prior = _check_update_inputs(belief, detections, params, association, gate, floor_height, class_prior)
     objects = belief.objects
     num_classes = objects.class_probs.shape[-1]
-    _validate_detections(detections, num_classes)
-    checks.label_ok("belief.update", "Detections.label", detections.label, num_classes, detections.mask)
-    if isinstance(gate, (int, float)) and not gate > 0:
-        raise ValueError(f"gate must be > 0, got {gate}")
-    if isinstance(floor_height, (int, float)) and not floor_height > 0:
-        raise ValueError(f"floor_height must be > 0 (metres), got {floor_height}")
-    prior = jnp.full((num_classes,), 1.0 / num_classes) if class_prior is None else jnp.asarray(class_prior)
-    if prior.shape != (num_classes,):
-        raise ValueError(f"class_prior must have shape ({num_classes},), got {prior.shape}")
-
     robot = belief.robot
     robot_floor = floor_index(jnp.asarray(robot.mean[2]), floor_height)
     known = association == "known"
@@ -452,35 +419,9 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
     def one_detection(carry: _ScanCarry, det):
         z, z_yaw, z_label, z_score, real, oid = det
         objs = carry.objects
-        same_floor = objs.floor == robot_floor
-        open_slot = objs.active & same_floor & ~carry.joined
-
         noise, noise_yaw = jax.vmap(lambda m: detection_noise(params, robot, m, z, z_label))(objs.mean)
-        innov = z - objs.mean
-        s = objs.cov + noise
-        d2 = mahalanobis_sq(s, innov)
-        gated_ok = open_slot & (d2 < gate)
-        d2_masked = jnp.where(gated_ok, d2, jnp.inf)
-        best_gated = jnp.argmin(d2_masked)
-        found_gated = gated_ok[best_gated]
-        if known:
-            id_match = open_slot & (objs.source_id == oid)
-            by_id = oid >= 0
-            best = jnp.where(by_id, jnp.argmax(id_match), best_gated)
-            found = jnp.where(by_id, jnp.any(id_match), found_gated)
-        else:
-            best, found = best_gated, found_gated
-
-        free = ~objs.active
-        if recycle_prob is None:
-            new_slot = jnp.argmax(free)
-            can_open = jnp.any(free)
-        else:
-            p_other = objs.class_probs[:, OTHER]
-            recyclable = objs.active & ~carry.joined & (objs.status != INSPECTED) & (p_other > recycle_prob)
-            pick = jnp.where(free, 2.0, jnp.where(recyclable, p_other, -1.0))  # a free slot first
-            new_slot = jnp.argmax(pick)
-            can_open = jnp.any(free | recyclable)
+        best, found = _associate(objs, carry.joined, robot_floor, z, noise, oid, gate, known)
+        new_slot, can_open = _slot_to_open(objs, carry.joined, recycle_prob)
         do_join = real & found
         do_open = real & ~found & can_open
         do_drop = real & ~found & ~can_open
@@ -501,20 +442,9 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
         p_new = jnp.where(label_ok, _bayes(prior, detection_log_likelihood(params, dist_new, z_label, z_score)), jnp.nan)
 
         write = do_join | do_open
-        sel = lambda a, b: jnp.where(do_join, a, b)  # noqa: E731
-        upd = lambda arr, val: arr.at[slot].set(jnp.where(write, val, arr[slot]))  # noqa: E731
-        objs = objs.replace(
-            mean=upd(objs.mean, sel(m_j, z)),
-            cov=upd(objs.cov, sel(c_j, noise_new)),
-            yaw=upd(objs.yaw, sel(yaw_j, obs.wrap_angle(z_yaw))),
-            yaw_var=upd(objs.yaw_var, sel(yaw_var_j, noise_yaw_new)),
-            class_probs=upd(objs.class_probs, sel(p_j, p_new)),
-            status=upd(objs.status, sel(objs.status[slot], jnp.int32(TO_INSPECT))),
-            active=upd(objs.active, True),
-            num_detections=upd(objs.num_detections, sel(objs.num_detections[slot] + 1, 1)),
-            source_id=upd(objs.source_id, sel(objs.source_id[slot], oid.astype(jnp.int32))),
-            floor=upd(objs.floor, sel(objs.floor[slot], robot_floor)),
-        )
+        objs = _write_slot(objs, slot, write, do_join, joined=(m_j, c_j, yaw_j, yaw_var_j, p_j),
+                           opened=(z, noise_new, obs.wrap_angle(z_yaw), noise_yaw_new, p_new), oid=oid,
+                           floor=robot_floor)
         joined = carry.joined.at[slot].set(carry.joined[slot] | write)
         return _ScanCarry(objs, carry.dropped + do_drop.astype(jnp.int32), joined), None
 
