@@ -516,6 +516,35 @@ def _clutter(key, m, d, pose, floor_base, params: SensorParams, clutter_rate, co
     return on, pos, yaw, label, score
 
 
+def _sense(world, pose1, odom_pose, frame, k_det, k_clut, params, clutter_rate, config: SimConfig, sense: bool):
+    """The step's LIDAR scan and camera detections from the true pose ``pose1``: ``(angles, ranges,
+    hit, Detections)``; detections in the odometry frame, real where ``frame`` (a frame was taken:
+    on the schedule, not climbing, not failed). ``sense`` False (static): no ray is cast."""
+    floor = floor_of(world, pose1)
+    floor_base = floor * world.floor_height
+    num_obj = world.obj_pos.shape[-2]
+    ids = jnp.concatenate([jnp.arange(2 * num_obj, dtype=jnp.int32), jnp.full(config.max_clutter, obs.NO_SOURCE, jnp.int32)])
+    if not sense:
+        angles = lidar_angles(config)
+        return (angles, jnp.full(angles.shape, config.lidar_range, jnp.float32), jnp.zeros(angles.shape, bool),
+                empty_detections(ids.shape[0]).replace(object_id=ids))
+    m_ray = world_model(world, config)
+    d_ray = _ray_data(m_ray)
+    with jax.named_scope("sim_sense"):
+        angles, ranges, hit = _lidar(m_ray, d_ray, pose1, floor_base, config)
+        det = _detect_objects(k_det, m_ray, d_ray, world, pose1, floor, params, config)
+        c_on, c_pos, c_yaw, c_label, c_score = _clutter(k_clut, m_ray, d_ray, pose1, floor_base, params, clutter_rate,
+                                                         config)
+        pos = jnp.concatenate([det.pos, c_pos])
+        yaw = jnp.concatenate([det.yaw, c_yaw])
+        pos, yaw = jax.vmap(lambda p, y: to_odom_frame(pose1, odom_pose, p, y))(pos, yaw)
+        detections = Detections(
+            pos=pos, yaw=yaw, label=jnp.concatenate([det.label, c_label]),
+            score=jnp.concatenate([det.score, c_score]),
+            mask=jnp.concatenate([det.mask, c_on]) & frame, object_id=ids)
+    return angles, ranges, hit, detections
+
+
 def step(world, state: SimState, control, *, params: Optional[SensorParams] = None,
          config: SimConfig = SimConfig(), clutter_rate=None, odom_noise_scale=None, sense: bool = True):
     """Advances one control period (``config.control_dt``) and senses.
@@ -588,31 +617,8 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
                                     1.0 if odom_noise_scale is None else odom_noise_scale)
 
     sensed = ((state.step_count % config.sense_every) == 0) & sense
-    floor = floor_of(world, pose1)
-    floor_base = floor * world.floor_height
-    num_obj = world.obj_pos.shape[-2]
-    ids = jnp.concatenate([jnp.arange(2 * num_obj, dtype=jnp.int32), jnp.full(config.max_clutter, obs.NO_SOURCE, jnp.int32)])
-    if not sense:
-        angles = lidar_angles(config)
-        ranges = jnp.full(angles.shape, config.lidar_range, jnp.float32)
-        hit = jnp.zeros(angles.shape, bool)
-        detections = empty_detections(ids.shape[0]).replace(object_id=ids)
-    else:
-        m_ray = world_model(world, config)
-        d_ray = _ray_data(m_ray)
-        with jax.named_scope("sim_sense"):
-            angles, ranges, hit = _lidar(m_ray, d_ray, pose1, floor_base, config)
-            det = _detect_objects(k_det, m_ray, d_ray, world, pose1, floor, params, config)
-            c_on, c_pos, c_yaw, c_label, c_score = _clutter(k_clut, m_ray, d_ray, pose1, floor_base, params, clutter_rate,
-                                                             config)
-            pos = jnp.concatenate([det.pos, c_pos])
-            yaw = jnp.concatenate([det.yaw, c_yaw])
-            pos, yaw = jax.vmap(lambda p, y: to_odom_frame(pose1, odom_pose, p, y))(pos, yaw)
-            detections = Detections(
-                pos=pos, yaw=yaw, label=jnp.concatenate([det.label, c_label]),
-                score=jnp.concatenate([det.score, c_score]),
-                mask=jnp.concatenate([det.mask, c_on]) & sensed & ~climbing & ~failed,
-                object_id=ids)
+    angles, ranges, hit, detections = _sense(world, pose1, odom_pose, sensed & ~climbing & ~failed, k_det, k_clut,
+                                             params, clutter_rate, config, sense)
 
     new_state = state.replace(
         data=d, odom_pose=odom_pose, odom_cov=odom_cov, key=key, time=state.time + config.control_dt,
