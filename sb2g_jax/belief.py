@@ -51,9 +51,12 @@ import numpy as np
 from sb2g_jax import checks
 from sb2g_jax import observation as obs
 from sb2g_jax.config import INSPECTED, OTHER, TO_INSPECT, SensorParams, TransitionThresholds
+from sb2g_jax.floors import floor_index  # noqa: F401 (belief.floor_index: the one rule)
 from sb2g_jax.grid import OccupancyGrid
+from sb2g_jax.linalg3 import _kalman, chol3, mahalanobis_sq, spd_solve3  # noqa: F401 (chol3 etc. re-exported)
+# The detection type lives in observation; belief re-exports it (belief.Detections is the same class).
+from sb2g_jax.observation import NO_SOURCE, Detections, empty_detections  # noqa: F401
 
-NO_SOURCE = -1  # source_id of a slot opened by a detection of unknown origin
 CHI2_3DOF_99 = 11.344866730144373  # chi-square 99% quantile, 3 degrees of freedom
 DEFAULT_FLOOR_HEIGHT = 5.0  # metres floor to floor (DESIGN section 8)
 ASSOCIATIONS = ("gated", "known")
@@ -96,18 +99,6 @@ class Belief:
     dropped: chex.Array  # [] int32 detections dropped because every slot was in use
 
 
-@chex.dataclass(frozen=True)
-class Detections:
-    """One frame of padded detections (the format the simulator emits). ``M`` is static."""
-
-    pos: chex.Array  # [M, 3] measured position, world frame
-    yaw: chex.Array  # [M] measured yaw, world frame
-    label: chex.Array  # [M] int32 detected class
-    score: chex.Array  # [M] detection score in [0, 1]
-    mask: chex.Array  # [M] bool: real detection (False = padding)
-    object_id: chex.Array  # [M] int32 simulator id of the source, -1 for clutter / unknown
-
-
 def init_objects(num_slots: int, num_classes: int = 4) -> ObjectBelief:
     """Empty object slots (all inactive)."""
     n, l = int(num_slots), int(num_classes)
@@ -132,13 +123,6 @@ def init_belief(num_slots: int, robot_pose, robot_cov=None, num_classes: int = 4
                   dropped=jnp.zeros((), jnp.int32))
 
 
-def empty_detections(max_detections: int) -> Detections:
-    """A frame with no detections (all padding)."""
-    m = int(max_detections)
-    return Detections(pos=jnp.zeros((m, 3)), yaw=jnp.zeros(m), label=jnp.zeros(m, jnp.int32),
-                      score=jnp.zeros(m), mask=jnp.zeros(m, bool), object_id=jnp.full(m, -1, jnp.int32))
-
-
 # --------------------------------------------------------------------------------------------
 # Single-object updates (DESIGN section 4).
 
@@ -154,63 +138,6 @@ def _bayes(class_probs: chex.Array, log_likelihood: chex.Array) -> chex.Array:
     post = jnp.exp(logp - jnp.where(ok, top, 0.0))
     post = post / jnp.sum(post)
     return jnp.where(ok, post, class_probs)
-
-
-def chol3(s: chex.Array) -> chex.Array:
-    """Lower Cholesky factor of a symmetric positive definite ``[..., 3, 3]`` matrix, in closed form.
-
-    Element-wise arithmetic that XLA fuses (batched LAPACK-style factorizations are far slower for
-    3x3 blocks on GPUs), and backward stable like any Cholesky factorization: an ill-conditioned
-    innovation covariance (a long, thin prior plus a small ``R``) keeps its accuracy, which a
-    cofactor inverse does not.
-    """
-    a, b, c = s[..., 0, 0], s[..., 1, 0], s[..., 2, 0]
-    d, e, f = s[..., 1, 1], s[..., 2, 1], s[..., 2, 2]
-    l00 = jnp.sqrt(a)
-    l10, l20 = b / l00, c / l00
-    l11 = jnp.sqrt(d - l10 * l10)
-    l21 = (e - l20 * l10) / l11
-    l22 = jnp.sqrt(f - l20 * l20 - l21 * l21)
-    z = jnp.zeros_like(a)
-    return jnp.stack([jnp.stack([l00, z, z], -1), jnp.stack([l10, l11, z], -1), jnp.stack([l20, l21, l22], -1)], -2)
-
-
-def _forward3(l: chex.Array, v: chex.Array) -> chex.Array:
-    """Solves ``L x = v`` for lower-triangular ``L [..., 3, 3]`` and ``v [..., 3, K]``."""
-    x0 = v[..., 0, :] / l[..., 0, 0, None]
-    x1 = (v[..., 1, :] - l[..., 1, 0, None] * x0) / l[..., 1, 1, None]
-    x2 = (v[..., 2, :] - l[..., 2, 0, None] * x0 - l[..., 2, 1, None] * x1) / l[..., 2, 2, None]
-    return jnp.stack([x0, x1, x2], -2)
-
-
-def _backward3(l: chex.Array, v: chex.Array) -> chex.Array:
-    """Solves ``L^T x = v`` for lower-triangular ``L [..., 3, 3]`` and ``v [..., 3, K]``."""
-    x2 = v[..., 2, :] / l[..., 2, 2, None]
-    x1 = (v[..., 1, :] - l[..., 2, 1, None] * x2) / l[..., 1, 1, None]
-    x0 = (v[..., 0, :] - l[..., 1, 0, None] * x1 - l[..., 2, 0, None] * x2) / l[..., 0, 0, None]
-    return jnp.stack([x0, x1, x2], -2)
-
-
-def spd_solve3(s: chex.Array, v: chex.Array) -> chex.Array:
-    """``S^-1 V`` for symmetric positive definite ``S [..., 3, 3]`` and ``V [..., 3, K]`` (Cholesky)."""
-    l = chol3(s)
-    return _backward3(l, _forward3(l, v))
-
-
-def mahalanobis_sq(s: chex.Array, innovation: chex.Array) -> chex.Array:
-    """``v^T S^-1 v`` for ``S [..., 3, 3]`` SPD and ``v [..., 3]``."""
-    w = _forward3(chol3(s), innovation[..., None])[..., 0]
-    return jnp.sum(w * w, -1)
-
-
-def _kalman(mean: chex.Array, cov: chex.Array, z: chex.Array, noise: chex.Array) -> tuple[chex.Array, chex.Array]:
-    """Kalman update with ``H = I3`` in Joseph form; the result is symmetrised."""
-    s = 0.5 * (cov + cov.T) + noise
-    gain = spd_solve3(s, cov).T  # K = cov S^-1 = (S^-1 cov)^T, both symmetric
-    eye = jnp.eye(mean.shape[-1], dtype=cov.dtype)
-    a = eye - gain
-    new_cov = a @ cov @ a.T + gain @ noise @ gain.T
-    return mean + gain @ (z - mean), 0.5 * (new_cov + new_cov.T)
 
 
 def detection_log_likelihood(params: SensorParams, distance: chex.Array, z_label, z_score) -> chex.Array:
@@ -254,11 +181,32 @@ def detection_update(mean, cov, class_probs, robot_pose, z_pos, z_label, z_score
     checks.shape(where, "robot_pose", robot_pose, (4,))
     checks.shape(where, "z_pos", z_pos, (3,))
     ok = checks.label_ok(where, "z_label", z_label, params.num_classes)
-    geo = obs.geometry(params, robot_pose, mean)
-    new_probs = _bayes(class_probs, detection_log_likelihood(params, geo.distance, z_label, z_score))
-    noise = obs.position_covariance(params, robot_pose, mean, z_label)
+    distance, beta = _distance_off_axis(params, robot_pose, mean)
+    new_probs = _bayes(class_probs, detection_log_likelihood(params, distance, z_label, z_score))
+    sigma_p, _ = obs.noise_std(params, distance, beta, z_label)
+    noise = (sigma_p * sigma_p) * jnp.eye(3, dtype=jnp.result_type(sigma_p, jnp.float32))  # R = sigma_p^2 I3
     new_mean, new_cov = _kalman(mean, cov, z_pos, noise)
     return tuple(jnp.where(ok, a, jnp.nan) for a in (new_mean, new_cov, new_probs))
+
+
+def _distance_off_axis(params: SensorParams, robot_pose: chex.Array, obj_pos: chex.Array):
+    """``(d, beta)`` of ``observation.geometry``, written for speed under ``vmap``.
+
+    Scalar per coordinate and per camera (no reductions over axes of length 3), the bearing from
+    the element-wise ``observation.atan2`` and the wrap from ``floor`` (``jnp.mod`` is a libm
+    ``fmodf`` per element on CPUs). Equal to ``geometry``'s values to float32 round-off.
+    """
+    dx, dy, dz = (obj_pos[..., i] - robot_pose[..., i] for i in range(3))
+    sq = dx * dx + dy * dy + dz * dz
+    pos = sq > 0
+    distance = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    bearing = jnp.where(distance > 0, obs.atan2(dy, dx) - robot_pose[..., 3], 0.0)
+    beta = None
+    for c in range(params.num_cameras):
+        off = bearing - params.cam_yaw[..., c]
+        off = jnp.abs(off - (2.0 * math.pi) * jnp.floor((off + math.pi) * (0.5 / math.pi)))
+        beta = off if beta is None else jnp.minimum(beta, off)
+    return distance, beta
 
 
 def miss_update(mean, class_probs, robot_pose, params: SensorParams, grid: Optional[OccupancyGrid] = None):
@@ -328,14 +276,9 @@ def predict_robot(robot: RobotBelief, control: chex.Array, dt, process_std: chex
 # The full update tau.
 
 
-def floor_index(z: chex.Array, floor_height) -> chex.Array:
-    """Floor number ``floor(z / floor_height)`` (int32)."""
-    return jnp.floor(z / floor_height).astype(jnp.int32)
-
-
 def _validate_detections(detections: Detections, num_classes: int) -> None:
     if not isinstance(detections, Detections):
-        raise TypeError(f"detections must be a sb2g_jax.belief.Detections, got {type(detections).__name__}")
+        raise TypeError(f"detections must be a sb2g_jax.observation.Detections, got {type(detections).__name__}")
     pos = detections.pos
     if pos.ndim != 2 or pos.shape[-1] != 3:
         raise ValueError(f"Detections.pos must have shape (M, 3), got {tuple(pos.shape)}")
@@ -356,6 +299,77 @@ class _ScanCarry(NamedTuple):
     objects: ObjectBelief
     dropped: chex.Array  # [] int32
     joined: chex.Array  # [N] bool: slot already took a detection this frame
+
+
+def _check_update_inputs(belief: Belief, detections: Detections, params, association, gate, floor_height,
+                         class_prior) -> chex.Array:
+    """``update``'s argument checks (ValueError / TypeError naming the argument); the new slots' class prior ``[L]``."""
+    checks.sensor_params("belief.update", params)
+    if association not in ASSOCIATIONS:
+        raise ValueError(f"association must be one of {ASSOCIATIONS}, got {association!r}")
+    num_classes = belief.objects.class_probs.shape[-1]
+    _validate_detections(detections, num_classes)
+    checks.label_ok("belief.update", "Detections.label", detections.label, num_classes, detections.mask)
+    if isinstance(gate, (int, float)) and not gate > 0:
+        raise ValueError(f"gate must be > 0, got {gate}")
+    if isinstance(floor_height, (int, float)) and not floor_height > 0:
+        raise ValueError(f"floor_height must be > 0 (metres), got {floor_height}")
+    prior = jnp.full((num_classes,), 1.0 / num_classes) if class_prior is None else jnp.asarray(class_prior)
+    if prior.shape != (num_classes,):
+        raise ValueError(f"class_prior must have shape ({num_classes},), got {prior.shape}")
+    return prior
+
+
+def _associate(objs: ObjectBelief, joined, robot_floor, z, noise, oid, gate, known: bool):
+    """``(slot, found)``: the open slot on the robot's floor a detection at ``z`` joins (``[N, 3, 3]``
+    ``noise`` at each slot): the nearest by Mahalanobis distance within ``gate``, or (``known``) the
+    slot its simulator id ``oid`` opened."""
+    open_slot = objs.active & (objs.floor == robot_floor) & ~joined
+    innov = z - objs.mean
+    s = objs.cov + noise
+    d2 = mahalanobis_sq(s, innov)
+    gated_ok = open_slot & (d2 < gate)
+    d2_masked = jnp.where(gated_ok, d2, jnp.inf)
+    best_gated = jnp.argmin(d2_masked)
+    found_gated = gated_ok[best_gated]
+    if not known:
+        return best_gated, found_gated
+    id_match = open_slot & (objs.source_id == oid)
+    by_id = oid >= 0
+    return jnp.where(by_id, jnp.argmax(id_match), best_gated), jnp.where(by_id, jnp.any(id_match), found_gated)
+
+
+def _slot_to_open(objs: ObjectBelief, joined, recycle_prob):
+    """``(slot, can_open)``: the first free slot, or (``recycle_prob``) the active slot most certainly
+    ``OTHER`` above it that is neither inspected nor joined this frame."""
+    free = ~objs.active
+    if recycle_prob is None:
+        return jnp.argmax(free), jnp.any(free)
+    p_other = objs.class_probs[:, OTHER]
+    recyclable = objs.active & ~joined & (objs.status != INSPECTED) & (p_other > recycle_prob)
+    pick = jnp.where(free, 2.0, jnp.where(recyclable, p_other, -1.0))  # a free slot first
+    return jnp.argmax(pick), jnp.any(free | recyclable)
+
+
+def _write_slot(objs: ObjectBelief, slot, write, do_join, *, joined, opened, oid, floor) -> ObjectBelief:
+    """Slot ``slot`` after a detection, where ``write``: the joined slot's posterior (``do_join``) or a
+    slot opened at the detection; each of ``joined`` / ``opened`` is ``(mean, cov, yaw, yaw_var,
+    class_probs)``."""
+    sel = lambda a, b: jnp.where(do_join, a, b)  # noqa: E731
+    upd = lambda arr, val: arr.at[slot].set(jnp.where(write, val, arr[slot]))  # noqa: E731
+    (m_j, c_j, yaw_j, yaw_var_j, p_j), (m_o, c_o, yaw_o, yaw_var_o, p_o) = joined, opened
+    return objs.replace(
+        mean=upd(objs.mean, sel(m_j, m_o)),
+        cov=upd(objs.cov, sel(c_j, c_o)),
+        yaw=upd(objs.yaw, sel(yaw_j, yaw_o)),
+        yaw_var=upd(objs.yaw_var, sel(yaw_var_j, yaw_var_o)),
+        class_probs=upd(objs.class_probs, sel(p_j, p_o)),
+        status=upd(objs.status, sel(objs.status[slot], jnp.int32(TO_INSPECT))),
+        active=upd(objs.active, True),
+        num_detections=upd(objs.num_detections, sel(objs.num_detections[slot] + 1, 1)),
+        source_id=upd(objs.source_id, sel(objs.source_id[slot], oid.astype(jnp.int32))),
+        floor=upd(objs.floor, sel(objs.floor[slot], floor)),
+    )
 
 
 def update(belief: Belief, detections: Detections, params: SensorParams, grid: Optional[OccupancyGrid] = None,
@@ -395,57 +409,19 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
       out-of-range label is not clamped to a class: the slot it joins or opens gets NaN class
       probabilities (``sb2g_jax.checks``).
     """
-    checks.sensor_params("belief.update", params)
-    if association not in ASSOCIATIONS:
-        raise ValueError(f"association must be one of {ASSOCIATIONS}, got {association!r}")
+    prior = _check_update_inputs(belief, detections, params, association, gate, floor_height, class_prior)
     objects = belief.objects
     num_classes = objects.class_probs.shape[-1]
-    _validate_detections(detections, num_classes)
-    checks.label_ok("belief.update", "Detections.label", detections.label, num_classes, detections.mask)
-    if isinstance(gate, (int, float)) and not gate > 0:
-        raise ValueError(f"gate must be > 0, got {gate}")
-    if isinstance(floor_height, (int, float)) and not floor_height > 0:
-        raise ValueError(f"floor_height must be > 0 (metres), got {floor_height}")
-    prior = jnp.full((num_classes,), 1.0 / num_classes) if class_prior is None else jnp.asarray(class_prior)
-    if prior.shape != (num_classes,):
-        raise ValueError(f"class_prior must have shape ({num_classes},), got {prior.shape}")
-
     robot = belief.robot
-    robot_floor = floor_index(robot.mean[2], floor_height)
+    robot_floor = floor_index(jnp.asarray(robot.mean[2]), floor_height)
     known = association == "known"
 
     def one_detection(carry: _ScanCarry, det):
         z, z_yaw, z_label, z_score, real, oid = det
         objs = carry.objects
-        same_floor = objs.floor == robot_floor
-        open_slot = objs.active & same_floor & ~carry.joined
-
         noise, noise_yaw = jax.vmap(lambda m: detection_noise(params, robot, m, z, z_label))(objs.mean)
-        innov = z - objs.mean
-        s = objs.cov + noise
-        d2 = mahalanobis_sq(s, innov)
-        gated_ok = open_slot & (d2 < gate)
-        d2_masked = jnp.where(gated_ok, d2, jnp.inf)
-        best_gated = jnp.argmin(d2_masked)
-        found_gated = gated_ok[best_gated]
-        if known:
-            id_match = open_slot & (objs.source_id == oid)
-            by_id = oid >= 0
-            best = jnp.where(by_id, jnp.argmax(id_match), best_gated)
-            found = jnp.where(by_id, jnp.any(id_match), found_gated)
-        else:
-            best, found = best_gated, found_gated
-
-        free = ~objs.active
-        if recycle_prob is None:
-            new_slot = jnp.argmax(free)
-            can_open = jnp.any(free)
-        else:
-            p_other = objs.class_probs[:, OTHER]
-            recyclable = objs.active & ~carry.joined & (objs.status != INSPECTED) & (p_other > recycle_prob)
-            pick = jnp.where(free, 2.0, jnp.where(recyclable, p_other, -1.0))  # a free slot first
-            new_slot = jnp.argmax(pick)
-            can_open = jnp.any(free | recyclable)
+        best, found = _associate(objs, carry.joined, robot_floor, z, noise, oid, gate, known)
+        new_slot, can_open = _slot_to_open(objs, carry.joined, recycle_prob)
         do_join = real & found
         do_open = real & ~found & can_open
         do_drop = real & ~found & ~can_open
@@ -466,20 +442,9 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
         p_new = jnp.where(label_ok, _bayes(prior, detection_log_likelihood(params, dist_new, z_label, z_score)), jnp.nan)
 
         write = do_join | do_open
-        sel = lambda a, b: jnp.where(do_join, a, b)  # noqa: E731
-        upd = lambda arr, val: arr.at[slot].set(jnp.where(write, val, arr[slot]))  # noqa: E731
-        objs = objs.replace(
-            mean=upd(objs.mean, sel(m_j, z)),
-            cov=upd(objs.cov, sel(c_j, noise_new)),
-            yaw=upd(objs.yaw, sel(yaw_j, obs.wrap_angle(z_yaw))),
-            yaw_var=upd(objs.yaw_var, sel(yaw_var_j, noise_yaw_new)),
-            class_probs=upd(objs.class_probs, sel(p_j, p_new)),
-            status=upd(objs.status, sel(objs.status[slot], jnp.int32(TO_INSPECT))),
-            active=upd(objs.active, True),
-            num_detections=upd(objs.num_detections, sel(objs.num_detections[slot] + 1, 1)),
-            source_id=upd(objs.source_id, sel(objs.source_id[slot], oid.astype(jnp.int32))),
-            floor=upd(objs.floor, sel(objs.floor[slot], robot_floor)),
-        )
+        objs = _write_slot(objs, slot, write, do_join, joined=(m_j, c_j, yaw_j, yaw_var_j, p_j),
+                           opened=(z, noise_new, obs.wrap_angle(z_yaw), noise_yaw_new, p_new), oid=oid,
+                           floor=robot_floor)
         joined = carry.joined.at[slot].set(carry.joined[slot] | write)
         return _ScanCarry(objs, carry.dropped + do_drop.astype(jnp.int32), joined), None
 

@@ -185,23 +185,32 @@ def _load_sensor(path):
 
 def _methods(text: str) -> tuple:
     _quiet_mjx_import()
-    from sb2g_jax import episode as ep
+    from sb2g_jax import methods as registry
 
     methods = tuple(m.strip() for m in text.split(","))
-    bad = [m for m in methods if m not in ep.METHODS]
+    known = registry.names()
+    bad = [m for m in methods if m not in known]
     if bad or not methods or len(set(methods)) != len(methods):
-        raise _UsageError(f"--methods must be distinct names from {','.join(ep.METHODS)}, got {text!r}")
+        raise _UsageError(f"--methods must be distinct names from {','.join(known)}, got {text!r}")
     return methods
 
 
-def _quiet_mjx_import() -> None:
-    """Imports MuJoCo MJX with its notices about optional backends it did not find ("Failed to import
-    warp", printed to stdout) kept off the command's output, which holds results."""
-    import contextlib
-    import io
+def _import_modules(modules) -> None:
+    """``--import``: the user's modules, where their own methods are registered (``methods.register``)."""
+    import importlib
 
-    with contextlib.redirect_stdout(io.StringIO()):
-        import mujoco.mjx  # noqa: F401
+    for name in modules or ():
+        try:
+            importlib.import_module(name)
+        except Exception as err:  # any failure of the user's module is a one-line usage error
+            raise _UsageError(f"--import {name}: {type(err).__name__}: {err}") from err
+
+
+def _quiet_mjx_import() -> None:
+    """Imports MuJoCo MJX the way ``sim`` does, with its notices about optional backends it did not
+    find ("Failed to import warp", printed to stdout) kept off the command's output, which holds
+    results. Before any other import of MJX: a later one finds the module loaded and prints nothing."""
+    from sb2g_jax import sim  # noqa: F401
 
 
 def _enable_cache(args) -> None:
@@ -307,15 +316,29 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     _check_seed(args.seed)
     parts = bench.PARTS if args.parts == "all" else tuple(p.strip() for p in args.parts.split(","))
-    cfg = bench.BenchConfig(parts=parts, belief_batch=args.belief_batch, reps=args.reps,
+    cfg = bench.BenchConfig(parts=parts, peak_mb=args.peak_mb, peak_matmul=args.peak_matmul,
+                            belief_batch=args.belief_batch, reps=args.reps, entropy_sequences=args.entropy_sequences,
+                            entropy_horizon=args.entropy_horizon, entropy_samples=args.entropy_samples,
+                            numpy_max_entropy=args.numpy_max_entropy,
                             planner_beliefs=args.planner_beliefs, sim_batch=args.sim_batch, sim_steps=args.sim_steps,
                             episode_batch=args.episode_batch, episode_decisions=args.episode_decisions,
-                            episode_baseline=args.episode_baseline, repeats=args.repeats, seed=args.seed)
+                            episode_baseline=args.episode_baseline, repeats=args.repeats, seed=args.seed,
+                            curves=args.curves)
     try:
         cfg.validate()
     except ValueError as err:
         raise _UsageError(f"--{err}") from err
-    bench.run(cfg)
+    if args.json is not None and not str(args.json).endswith(".json"):
+        raise _UsageError(f"--json must name a .json file, got {args.json}")
+    if args.record and not bench.RESULTS_MD.exists():
+        raise _UsageError(f"--record appends to {bench.RESULTS_MD}, which does not exist (run from a source checkout)")
+    command = "sb2g " + " ".join(args.argv) if getattr(args, "argv", None) else "sb2g bench"
+    rows = bench.run(cfg)
+    if args.json is not None:
+        bench.write_json(rows, args.json, command)
+        print(f"rows written to {args.json}")
+    if args.record:
+        print(f"recorded in {bench.record(rows, command)}")
     return 0
 
 
@@ -521,6 +544,7 @@ def _study_spec(args: argparse.Namespace):
     from sb2g_jax import episode as ep
     from sb2g_jax import study
 
+    _import_modules(getattr(args, "imports", None))
     methods = _names(values.get("methods", ",".join(ep.METHODS)))
     worlds = tuple(_resolve_world(w, names["worlds"]) for w in _names(values.get("world", "office")))
     episodes = values.get("episodes", 20)
@@ -550,6 +574,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
         if writer:
             _check_out_folder(out)
         spec, names = _study_spec(args)  # the flags first, then the folder
+        sensor = _load_sensor(args.sensor) if args.sensor is not None else None
         if writer:
             _check_study_out(out, args.force)
     except _UsageError as err:
@@ -565,7 +590,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
     t0, clock = time.perf_counter(), compile_cache.CompileClock()
     try:
         summary = study.run_study(spec, out, progress=lambda s: line(s, done=True), live=line, force=args.force,
-                                  cluster=cluster)
+                                  cluster=cluster, sensor=sensor)
     except study.SpecError as err:
         raise _UsageError(_spec_message(err, names)) from err
     except study.DifferentStudyError as err:
@@ -735,7 +760,15 @@ def build_parser() -> argparse.ArgumentParser:
                     "files: they are identified by their contents, not their paths) is refused. Example, the "
                     "paper's comparison: sb2g study --methods sb2g,coverage_inspect,coverage --episodes 5 "
                     "--duration 700 --out runs/paper")
-    st.add_argument("--methods", default=None, help="comma list of sb2g,coverage,coverage_inspect,oracle (default all)")
+    st.add_argument("--methods", default=None,
+                    help="comma list of registered methods: sb2g,coverage,coverage_inspect,oracle (default all four) "
+                         "and your own (see --import)")
+    st.add_argument("--sensor", default=None, metavar="FIT.json",
+                    help="the detector's sensor model for every episode (a SensorParams JSON, e.g. the fit "
+                         "sb2g calibrate writes): simulated and believed (default DESIGN's)")
+    st.add_argument("--import", dest="imports", action="append", default=None, metavar="MODULE",
+                    help="import this Python module first (repeatable), e.g. one that registers your own methods "
+                         "with sb2g_jax.methods.register")
     st.add_argument("--episodes", type=int, default=None, help="episodes per method, >= 1 (default 20)")
     st.add_argument("--duration", type=float, default=None,
                     help=f"seconds per episode, in (0, {_MAX_DURATION:g}] (default 700)")
@@ -798,7 +831,25 @@ def build_parser() -> argparse.ArgumentParser:
                                     "defaults, most of it compiling the episode (--parts belief,planner,sim: under "
                                     "a minute). It reports compile times, so it does not use the persistent "
                                     "compilation cache.")
-    be.add_argument("--parts", default="all", help="comma list of belief,planner,sim,episode (default all)")
+    be.add_argument("--parts", default="all",
+                    help="comma list of peak,belief,entropy,planner,sim,episode (default all; peak gives the roofline "
+                         "its ceilings)")
+    be.add_argument("--json", default=None, help="write the rows (benchmark, metric, device, value, unit, baseline, "
+                                                 "baseline_value, ratio, compile_s, note) to this .json file")
+    be.add_argument("--record", action="store_true",
+                    help="append a dated entry (card, versions, load average, command, table) to benchmarks/RESULTS.md")
+    be.add_argument("--curves", default=None, help="folder for throughput curves as PNG (belief against batch, "
+                                                   "entropy against S, T and K, simulator against batch)")
+    be.add_argument("--peak-mb", dest="peak_mb", type=int, default=None,
+                    help="MB copied for the bandwidth peak (default CPU 64, GPU 1024)")
+    be.add_argument("--peak-matmul", dest="peak_matmul", type=int, default=None,
+                    help="n of the n x n float32 matmul for the FLOP peak (default CPU 1024, GPU 8192)")
+    be.add_argument("--entropy-sequences", dest="entropy_sequences", type=int, default=1000,
+                    help="S, pose sequences of the expected-entropy part (default 1000)")
+    be.add_argument("--entropy-horizon", dest="entropy_horizon", type=int, default=8, help="T (default 8)")
+    be.add_argument("--entropy-samples", dest="entropy_samples", type=int, default=32, help="K (default 32)")
+    be.add_argument("--numpy-max-entropy", dest="numpy_max_entropy", type=int, default=2000,
+                    help="largest S the NumPy J_K baseline runs (its rate is taken there; default 2000)")
     be.add_argument("--belief-batch", dest="belief_batch", type=int, default=20_000,
                     help="objects updated at once (default 20000)")
     be.add_argument("--reps", type=int, default=20, help="fused successive belief updates per timed call (default 20)")
@@ -813,7 +864,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="decisions (1 s each) per timed episode (default 10)")
     be.add_argument("--episode-baseline", dest="episode_baseline", action="store_true",
                     help="also time an episode batch of 1 (one more compilation)")
-    be.add_argument("--repeats", type=int, default=3, help="timed calls per measurement, best reported (default 3)")
+    be.add_argument("--repeats", type=int, default=3, help="timed calls per measurement, median reported (default 3)")
     be.add_argument("--seed", type=int, default=0, help=f"random seed, in [0, {_MAX_SEED}] (default 0)")
     be.set_defaults(func=_cmd_bench)
 
@@ -870,6 +921,7 @@ def main(argv=None) -> int:
 
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # the command as typed (bench --record keeps it)
     if extra:  # name the subcommand in the error, as for its other flags
         args.subparsers[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
     shown = warnings.showwarning

@@ -32,6 +32,29 @@ def wrap_angle(angle: chex.Array) -> chex.Array:
     return jnp.mod(angle + jnp.pi, 2.0 * jnp.pi) - jnp.pi
 
 
+def atan2(y: chex.Array, x: chex.Array) -> chex.Array:
+    """``atan2(y, x)`` in ``[-pi, pi]`` from element-wise arithmetic (Cephes ``atanf``), for hot loops.
+
+    XLA on CPUs lowers ``jnp.arctan2`` to one scalar libm call per element (about 20 ns, twenty
+    times an ``exp``); this polynomial vectorises like any other arithmetic. Accuracy: within
+    3e-7 rad of the float64 value for float32 inputs (a few ulp, as ``jnp.arctan2`` in float32);
+    ``atan2(0, 0) = 0``. Octant reduction to ``|t| <= tan(pi / 8)``, then Cephes' degree-9 odd
+    polynomial. Not used by ``geometry`` (whose results the rest of the library reproduces);
+    the batched single-object updates use it.
+    """
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    hi, lo = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
+    a = lo / jnp.where(hi > 0, hi, 1.0)  # in [0, 1]
+    big = a > 0.41421356237309503  # tan(pi / 8)
+    t = jnp.where(big, (a - 1.0) / (a + 1.0), a)
+    z = t * t
+    r = (((8.05374449538e-2 * z - 1.38776856032e-1) * z + 1.99777106478e-1) * z - 3.33329491539e-1) * z * t + t
+    r = jnp.where(big, r + 0.25 * math.pi, r)
+    r = jnp.where(ay > ax, 0.5 * math.pi - r, r)
+    r = jnp.where(x < 0, math.pi - r, r)
+    return jnp.where(y < 0, -r, r)
+
+
 def _safe_norm(v: chex.Array) -> chex.Array:
     """Euclidean norm with a finite gradient at zero (calibration differentiates through it)."""
     sq = jnp.sum(v * v, axis=-1)
@@ -143,27 +166,44 @@ def score_likelihood(params: SensorParams, robot_pose: chex.Array, obj_pos: chex
     return jnp.exp(score_log_likelihood(params, d, z_score))
 
 
-@chex.dataclass(frozen=True)
-class Detection:
-    """One sampled observation ``z = (z_p, z_q, z_l, z_s)`` and whether it happened."""
+# object_id of a detection whose source is unknown (clutter, or not known to the caller).
+NO_SOURCE = -1
 
-    detected: chex.Array  # [] bool
-    pos: chex.Array  # [3] measured position (world frame)
-    yaw: chex.Array  # [] measured yaw (world frame), wrapped
-    label: chex.Array  # [] int32 detected class
-    score: chex.Array  # [] detection score in [0, 1]
+
+@chex.dataclass(frozen=True)
+class Detections:
+    """Detections ``z = (z_p, z_q, z_l, z_s)``: one (all fields unbatched) or a padded frame of ``M``.
+
+    The one detection type: ``sample_detection`` returns one, the simulator emits frames of them and
+    ``belief.update`` consumes frames. ``M`` is static; ``mask`` marks real entries.
+    """
+
+    pos: chex.Array  # [..., 3] measured position, world frame
+    yaw: chex.Array  # [...] measured yaw, world frame, wrapped
+    label: chex.Array  # [...] int32 detected class
+    score: chex.Array  # [...] detection score in [0, 1]
+    mask: chex.Array  # [...] bool: a real detection (False: padding, or not detected)
+    object_id: chex.Array  # [...] int32 simulator id of the source, NO_SOURCE for clutter / unknown
+
+
+def empty_detections(max_detections: int) -> Detections:
+    """A frame of ``max_detections`` entries, all padding."""
+    m = int(max_detections)
+    return Detections(pos=jnp.zeros((m, 3)), yaw=jnp.zeros(m), label=jnp.zeros(m, jnp.int32),
+                      score=jnp.zeros(m), mask=jnp.zeros(m, bool), object_id=jnp.full(m, NO_SOURCE, jnp.int32))
 
 
 def sample_detection(key: chex.PRNGKey, params: SensorParams, robot_pose: chex.Array,
                      obj_pos: chex.Array, obj_yaw: chex.Array, obj_class,
-                     grid: Optional[OccupancyGrid] = None) -> Detection:
+                     grid: Optional[OccupancyGrid] = None) -> Detections:
     """Samples a detection of a true object from the observation model. Consumes ``key``.
 
     The object is detected with the gated ``p_d``; the label is drawn from the confusion row of
     the true class; position and yaw get Gaussian noise with the standard deviations of the
     *detected* label at the true geometry; the score is drawn around ``mu_s[true class](d)`` and
-    clipped to ``[0, 1]``. Fields other than ``detected`` are filled even when not detected (so
-    the output has a fixed shape); mask them with ``detected``.
+    clipped to ``[0, 1]``. ``mask`` says whether it was detected; the other fields are filled even
+    when not (so the output has a fixed shape). ``object_id`` is ``NO_SOURCE``: the caller knows
+    the object. ``vmap`` over objects gives a frame.
     """
     k_det, k_lab, k_pos, k_yaw, k_score = jax.random.split(key, 5)
     geo = geometry(params, robot_pose, obj_pos)
@@ -176,11 +216,12 @@ def sample_detection(key: chex.PRNGKey, params: SensorParams, robot_pose: chex.A
     yaw = wrap_angle(obj_yaw + sigma_q * jax.random.normal(k_yaw, (), dtype=obj_pos.dtype))
     mu = score_mean(params, geo.distance)[obj_class]
     score = jnp.clip(mu + params.score_sigma * jax.random.normal(k_score, (), dtype=obj_pos.dtype), 0.0, 1.0)
-    return Detection(detected=detected, pos=pos, yaw=yaw, label=label, score=score)
+    return Detections(pos=pos, yaw=yaw, label=label, score=score, mask=detected,
+                      object_id=jnp.full((), NO_SOURCE, jnp.int32))
 
 
 __all__ = [
-    "Geometry", "Detection", "wrap_angle", "geometry", "in_fov", "detection_probability_ungated",
+    "Geometry", "Detections", "NO_SOURCE", "empty_detections", "wrap_angle", "atan2", "geometry", "in_fov", "detection_probability_ungated",
     "detection_probabilities", "detection_probability", "noise_std", "position_covariance",
     "yaw_variance", "class_likelihood", "score_mean", "score_log_likelihood", "score_likelihood",
     "sample_detection",

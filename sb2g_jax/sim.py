@@ -15,8 +15,8 @@ against a whole building's boxes is what makes a naive model slow, and a robot m
 world (``F * NB`` geoms) for ``mjx.ray``. Unused boxes are parked 1 km below the building, out of
 every contact and ray. The MJCFs carry one material (``mjx.ray`` needs one, DESIGN section 9).
 
-Robot. A Spot-sized robot (1.1 m x 0.5 m) as a sphere of radius ``robot_radius`` (0.3 m: Spot's
-half width plus 5 cm) for contacts: MJX sphere-box contacts are several times cheaper than box-box
+Robot. A Spot-sized robot (1.1 m x 0.5 m) as a sphere of radius ``robot_radius`` (the robot
+model's ``radius``, ``robot.ROBOT``: 0.3 m, Spot's half width plus 5 cm) for contacts: MJX sphere-box contacts are several times cheaper than box-box
 (DESIGN section 9), and the sphere is the robot's clearance disc. It must fit inside the clearance
 the planner keeps (``EpisodeConfig.clearance``) and the world's reachability assumes
 (``world.ROBOT_CLEARANCE``): with 0.4 m the sphere did not pass the 0.7-0.8 m doorways that the
@@ -46,7 +46,7 @@ from both of its ends: from its bottom floor as the stair object (its position, 
 direction) and from the floor above as its top end (``stair_top``'s position at that floor's
 height, yaw the direction *down* the stairs, class ``STAIRS``), so a robot can find a staircase
 to descend as it finds one to climb. Detections are reported in the world frame *through the
-odometry estimate* (what a robot's detector would report), in the ``belief.Detections`` format
+odometry estimate* (what a robot's detector would report), in the ``observation.Detections`` format
 with ``object_id`` the world's object index ``i`` for an object, ``O + i`` for the top end of
 staircase ``i`` (``O`` = ``obj_pos.shape[0]``) and ``-1`` for clutter; ``M = 2 O + max_clutter``.
 
@@ -59,20 +59,41 @@ bit.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import io
+import logging
 from typing import NamedTuple, Optional, Union
 
 import chex
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 
 from sb2g_jax import observation as obs
-from sb2g_jax.belief import Detections, empty_detections
 from sb2g_jax.config import OTHER, STAIRS, SensorParams
-from sb2g_jax.observation import wrap_angle
+from sb2g_jax.floors import floor_index
+from sb2g_jax.observation import Detections, empty_detections, wrap_angle
+from sb2g_jax.robot import ROBOT, RobotModel, clip_velocity, limits_of
+
+
+def _import_mjx():
+    """``mujoco.mjx``, imported without its notices about optional backends it did not find.
+
+    Importing MJX probes for the Warp backend and prints "Failed to import warp" and "Failed to
+    import mujoco_warp" to stdout (mujoco-mjx 3.17), where a command's results go; this library
+    never uses Warp. The notices go to this module's logger at DEBUG level instead.
+    """
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        from mujoco import mjx
+    if out.getvalue().strip():
+        logging.getLogger(__name__).debug("importing mujoco.mjx: %s", out.getvalue().strip())
+    return mjx
+
+
+mjx = _import_mjx()
 
 PARK_DEPTH = -1000.0  # z (m) of unused wall boxes
 
@@ -84,12 +105,12 @@ class SimConfig:
     physics_dt: float = 0.02  # s, MuJoCo timestep
     control_dt: float = 0.1  # s, one call of step(); a multiple of physics_dt
     sense_every: int = 1  # sensing frame every this many control steps (1 -> 10 Hz)
-    robot_radius: float = 0.3  # m, contact sphere of the Spot-sized robot (module docstring)
+    robot_radius: float = ROBOT.radius  # m, contact sphere of the Spot-sized robot (module docstring)
     wall_height: float = 2.5  # m
-    max_forward_speed: float = 1.0  # m/s
-    max_backward_speed: float = 0.5  # m/s
-    max_lateral_speed: float = 0.5  # m/s
-    max_yaw_rate: float = 1.0  # rad/s
+    max_forward_speed: float = ROBOT.max_forward_speed  # m/s
+    max_backward_speed: float = ROBOT.max_backward_speed  # m/s
+    max_lateral_speed: float = ROBOT.max_lateral_speed  # m/s
+    max_yaw_rate: float = ROBOT.max_yaw_rate  # rad/s
     lidar_beams: int = 64  # over 360 degrees
     lidar_range: float = 15.0  # m
     lidar_height: float = 0.5  # m above the floor
@@ -110,6 +131,12 @@ class SimConfig:
     # CPU and its trajectories are bit-identical (64 robots x 100 steps into walls).
     solver_iterations: int = 4
     solver_ls_iterations: int = 8
+
+    @classmethod
+    def for_robot(cls, robot: RobotModel, **kwargs) -> "SimConfig":
+        """A config whose contact sphere (``robot.radius``) and velocity limits are ``robot``'s;
+        ``kwargs`` set the other fields."""
+        return cls(robot_radius=robot.validate().radius, **limits_of(robot), **kwargs)
 
     def validate(self) -> "SimConfig":
         """Raises ``ValueError`` naming the field when a setting is out of range."""
@@ -328,7 +355,7 @@ def true_pose(state: SimState) -> chex.Array:
 
 def floor_of(world, pose: chex.Array) -> chex.Array:
     """Floor index of a pose (int32)."""
-    return jnp.floor(pose[2] / world.floor_height + 1e-3).astype(jnp.int32)
+    return floor_index(pose[2], world.floor_height)
 
 
 def reset(world, key: chex.PRNGKey, *, config: SimConfig = SimConfig()) -> SimState:
@@ -355,12 +382,6 @@ def _as_control(control: Union[Control, chex.Array]) -> Control:
     if v.shape[-1:] != (3,):
         raise ValueError(f"control must be a sim.Control or a (vx, vy, wz) array of shape (3,), got shape {v.shape}")
     return Control.move(v)
-
-
-def _clip_velocity(v: chex.Array, config: SimConfig) -> chex.Array:
-    return jnp.stack([jnp.clip(v[0], -config.max_backward_speed, config.max_forward_speed),
-                      jnp.clip(v[1], -config.max_lateral_speed, config.max_lateral_speed),
-                      jnp.clip(v[2], -config.max_yaw_rate, config.max_yaw_rate)])
 
 
 def _start_climb(world, state: SimState, pose: chex.Array, control: Control, config: SimConfig):
@@ -461,7 +482,7 @@ def _detect_objects(key, m, d, world, pose, floor, params, config: SimConfig):
         hit, _ = mjx.ray(m, d, cam, vec / jnp.maximum(dist_cam, 1e-6))
         clear = (hit < 0) | (hit >= dist_cam - config.los_margin)
         det = obs.sample_detection(k, params, pose, y, yaw, cls)
-        return det.replace(detected=det.detected & clear & on_floor & geo.in_cone)
+        return det.replace(mask=det.mask & clear & on_floor & geo.in_cone)
 
     on_floor = world.obj_mask & (world.obj_floor == floor)
     # Top ends of the staircases, seen from the floor above their bottom.
@@ -499,6 +520,35 @@ def _clutter(key, m, d, pose, floor_base, params: SensorParams, clutter_rate, co
     score = jnp.clip(mu + params.score_sigma * jax.random.normal(k_score, (k,)), 0.0, 1.0)
     yaw = jax.random.uniform(k_yaw, (k,), minval=-jnp.pi, maxval=jnp.pi)
     return on, pos, yaw, label, score
+
+
+def _sense(world, pose1, odom_pose, frame, k_det, k_clut, params, clutter_rate, config: SimConfig, sense: bool):
+    """The step's LIDAR scan and camera detections from the true pose ``pose1``: ``(angles, ranges,
+    hit, Detections)``; detections in the odometry frame, real where ``frame`` (a frame was taken:
+    on the schedule, not climbing, not failed). ``sense`` False (static): no ray is cast."""
+    floor = floor_of(world, pose1)
+    floor_base = floor * world.floor_height
+    num_obj = world.obj_pos.shape[-2]
+    ids = jnp.concatenate([jnp.arange(2 * num_obj, dtype=jnp.int32), jnp.full(config.max_clutter, obs.NO_SOURCE, jnp.int32)])
+    if not sense:
+        angles = lidar_angles(config)
+        return (angles, jnp.full(angles.shape, config.lidar_range, jnp.float32), jnp.zeros(angles.shape, bool),
+                empty_detections(ids.shape[0]).replace(object_id=ids))
+    m_ray = world_model(world, config)
+    d_ray = _ray_data(m_ray)
+    with jax.named_scope("sim_sense"):
+        angles, ranges, hit = _lidar(m_ray, d_ray, pose1, floor_base, config)
+        det = _detect_objects(k_det, m_ray, d_ray, world, pose1, floor, params, config)
+        c_on, c_pos, c_yaw, c_label, c_score = _clutter(k_clut, m_ray, d_ray, pose1, floor_base, params, clutter_rate,
+                                                         config)
+        pos = jnp.concatenate([det.pos, c_pos])
+        yaw = jnp.concatenate([det.yaw, c_yaw])
+        pos, yaw = jax.vmap(lambda p, y: to_odom_frame(pose1, odom_pose, p, y))(pos, yaw)
+        detections = Detections(
+            pos=pos, yaw=yaw, label=jnp.concatenate([det.label, c_label]),
+            score=jnp.concatenate([det.score, c_score]),
+            mask=jnp.concatenate([det.mask, c_on]) & frame, object_id=ids)
+    return angles, ranges, hit, detections
 
 
 def step(world, state: SimState, control, *, params: Optional[SensorParams] = None,
@@ -542,7 +592,7 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
         elapsed = jnp.where(start, 0.0, state.climb_elapsed)
         failed = state.failed | fail
 
-    velocity = jnp.where(climbing | failed, 0.0, _clip_velocity(control.velocity, config))
+    velocity = jnp.where(climbing | failed, 0.0, clip_velocity(control.velocity, config))
 
     def physics(d, _):
         yaw = d.qpos[3]
@@ -573,31 +623,8 @@ def step(world, state: SimState, control, *, params: Optional[SensorParams] = No
                                     1.0 if odom_noise_scale is None else odom_noise_scale)
 
     sensed = ((state.step_count % config.sense_every) == 0) & sense
-    floor = floor_of(world, pose1)
-    floor_base = floor * world.floor_height
-    num_obj = world.obj_pos.shape[-2]
-    ids = jnp.concatenate([jnp.arange(2 * num_obj, dtype=jnp.int32), jnp.full(config.max_clutter, -1, jnp.int32)])
-    if not sense:
-        angles = lidar_angles(config)
-        ranges = jnp.full(angles.shape, config.lidar_range, jnp.float32)
-        hit = jnp.zeros(angles.shape, bool)
-        detections = empty_detections(ids.shape[0]).replace(object_id=ids)
-    else:
-        m_ray = world_model(world, config)
-        d_ray = _ray_data(m_ray)
-        with jax.named_scope("sim_sense"):
-            angles, ranges, hit = _lidar(m_ray, d_ray, pose1, floor_base, config)
-            det = _detect_objects(k_det, m_ray, d_ray, world, pose1, floor, params, config)
-            c_on, c_pos, c_yaw, c_label, c_score = _clutter(k_clut, m_ray, d_ray, pose1, floor_base, params, clutter_rate,
-                                                             config)
-            pos = jnp.concatenate([det.pos, c_pos])
-            yaw = jnp.concatenate([det.yaw, c_yaw])
-            pos, yaw = jax.vmap(lambda p, y: to_odom_frame(pose1, odom_pose, p, y))(pos, yaw)
-            detections = Detections(
-                pos=pos, yaw=yaw, label=jnp.concatenate([det.label, c_label]),
-                score=jnp.concatenate([det.score, c_score]),
-                mask=jnp.concatenate([det.detected, c_on]) & sensed & ~climbing & ~failed,
-                object_id=ids)
+    angles, ranges, hit, detections = _sense(world, pose1, odom_pose, sensed & ~climbing & ~failed, k_det, k_clut,
+                                             params, clutter_rate, config, sense)
 
     new_state = state.replace(
         data=d, odom_pose=odom_pose, odom_cov=odom_cov, key=key, time=state.time + config.control_dt,

@@ -92,7 +92,7 @@ import os
 import pathlib
 import sys
 import time
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -100,10 +100,13 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from sb2g_jax import compile_cache
+from sb2g_jax import compile_cache, measure
 from sb2g_jax.outputs import check_writable
 from sb2g_jax import episode as ep
-from sb2g_jax.config import CLASS_NAMES, OTHER
+from sb2g_jax import methods as registry
+from sb2g_jax import behaviors as beh
+from sb2g_jax import checks
+from sb2g_jax.config import CLASS_NAMES, OTHER, SensorParams, TransitionThresholds
 from sb2g_jax import world as wd
 
 OFFICE = "office"
@@ -155,7 +158,7 @@ class NotEmptyError(ValueError):
 class StudySpec:
     """What a study runs. JSON-serialisable (``to_json`` / ``from_json``)."""
 
-    methods: tuple = ep.METHODS  # method names (episode.METHODS)
+    methods: tuple = ep.METHODS  # registered method names (methods.names(): the built-in four and users' own)
     worlds: tuple = (OFFICE,)  # "office" or ROS map yaml paths; episode i uses worlds[i % len(worlds)]
     episodes: int = 20  # episodes per method
     duration: float = 700.0  # s per episode
@@ -171,7 +174,8 @@ class StudySpec:
     def validate(self) -> "StudySpec":
         """Checks every setting; returns ``self``. Raises ``SpecError`` (a ``ValueError``) naming the field.
 
-        Allowed: ``methods`` distinct names of ``episode.METHODS``; ``worlds`` "office" or existing
+        Allowed: ``methods`` distinct registered names (``methods.names()``; with ``mix_methods``, of
+        methods sharing one graph builder); ``worlds`` "office" or existing
         map YAML files; ``episodes`` and ``batch_size`` ints >= 1 (``batch_size`` a multiple of the
         device count: every process's devices in a multi-process job); ``duration`` a number in
         (0, ``MAX_DURATION``] s; ``seed`` an int in [0, ``MAX_SEED``]; ``mix_methods`` a bool. Ints
@@ -182,11 +186,16 @@ class StudySpec:
 
         if not self.methods:
             raise SpecError("methods", "must name at least one method")
+        known = registry.names()
         for m in self.methods:
-            if m not in ep.METHODS:
-                raise SpecError("methods", f"{m!r} is not one of {', '.join(ep.METHODS)}")
+            if m not in known:
+                raise SpecError("methods", f"{m!r} is not one of {', '.join(known)} (register your own with "
+                                "sb2g_jax.methods.register)")
         if len(set(self.methods)) != len(self.methods):
             raise SpecError("methods", f"has duplicates: {', '.join(self.methods)}")
+        if self.mix_methods and len({registry.get(m).graph for m in self.methods}) > 1:
+            raise SpecError("mix_methods", "needs methods with one graph builder (a batch runs one compiled "
+                            f"graph); {', '.join(self.methods)} have several")
         if not self.worlds:
             raise SpecError("worlds", "must name at least one world")
         for w in self.worlds:
@@ -374,6 +383,10 @@ def _record_differences(old: dict, new: dict) -> list[tuple[str, str]]:
     if old.get("episode_config") != new["episode_config"]:
         diffs.append(("episode_config", "the episode settings (EpisodeConfig) differ from the folder's study "
                                         "(other settings, or another sb2g_jax version)"))
+    if old.get("parameters") != new.get("parameters"):
+        diffs.append(("parameters", "the traced settings (sensor model, thresholds, behaviour settings: "
+                                    "run_study's sensor / belief_sensor / thresholds / behavior, sb2g study --sensor) "
+                                    "differ from the folder's study"))
     return diffs + _world_differences(spec["worlds"], old.get("worlds"), new["spec"]["worlds"], new.get("worlds"))
 
 
@@ -576,9 +589,72 @@ def chunking(num_decisions: int, chunk: int = CHUNK_DECISIONS) -> tuple[int, int
     return -(-num_decisions // count), count
 
 
+class StudyParams(NamedTuple):
+    """The traced settings of a study's episodes: shared by all, or one value per episode (sweeps,
+    domain randomisation). A field ``None`` is the episode's default, compiled in as a constant
+    (``SensorParams.default()``, ``sensor`` for the belief, Table I, ``EpisodeConfig.behavior``)."""
+
+    sensor: SensorParams | None = None  # the simulated detector (episode.run_episode's params)
+    belief_sensor: SensorParams | None = None  # the model the robot believes in (belief_params)
+    thresholds: TransitionThresholds | None = None
+    behavior: beh.BehaviorParams | None = None
+
+
+def study_params(spec: StudySpec, *, sensor=None, belief_sensor=None, thresholds=None, behavior=None):
+    """``(StudyParams, axes)``: the given settings (``None`` where not given: the default), and per
+    field ``0`` where it holds one value per episode (every leaf with a leading axis of ``spec.episodes``, the same for
+    every method) or ``None`` where it is shared. Concrete values are validated (each episode's).
+
+    Raises ``SpecError`` naming the field for a wrong type, shape or value.
+    """
+    params = StudyParams(sensor=sensor, belief_sensor=belief_sensor, thresholds=thresholds, behavior=behavior)
+    refs = StudyParams(sensor=SensorParams.default(), belief_sensor=SensorParams.default(),
+                       thresholds=TransitionThresholds.default(), behavior=beh.BehaviorParams())
+    axes = []
+    for name, value, ref in zip(StudyParams._fields, params, refs):
+        if value is None:
+            axes.append(None)
+            continue
+        if type(value) is not type(ref):
+            raise SpecError(name, f"must be {type(ref).__name__}, got {type(value).__name__}")
+        if jax.tree.structure(value) != jax.tree.structure(ref):
+            raise SpecError(name, "has another structure than the default (other fields or cell counts)")
+        extra = {np.ndim(v) - np.ndim(r) for v, r in zip(jax.tree.leaves(value), jax.tree.leaves(ref))}
+        lead = {np.shape(v)[0] for v, r in zip(jax.tree.leaves(value), jax.tree.leaves(ref)) if np.ndim(v) > np.ndim(r)}
+        if extra == {0}:
+            axes.append(None)
+        elif extra == {1} and lead == {spec.episodes}:
+            axes.append(0)
+        else:
+            raise SpecError(name, f"leaves must all have the default's shapes (shared) or all a leading axis of "
+                            f"{spec.episodes} episodes (one value per episode)")
+        for i in range(spec.episodes if axes[-1] == 0 else 1):
+            one = value if axes[-1] is None else jax.tree.map(lambda x, i=i: np.asarray(x)[i], value)
+            try:
+                if isinstance(ref, SensorParams):
+                    checks.sensor_params(f"study {name}", one)
+                else:
+                    one.validate()
+            except ValueError as err:
+                raise SpecError(name, f"episode {i}: {err}" if axes[-1] == 0 else str(err)) from None
+    return params, tuple(axes)
+
+
+def _params_fingerprint(params: StudyParams) -> str:
+    """SHA-256 of the settings' values (spec.json, so that a resumed study runs with the same ones)."""
+    h = hashlib.sha256()
+    for name, value in zip(StudyParams._fields, params):
+        h.update(name.encode())
+        for leaf in jax.tree.leaves(value):
+            a = np.ascontiguousarray(np.asarray(leaf, np.float64))
+            h.update(str(a.shape).encode() + a.tobytes())
+    return h.hexdigest()
+
+
 @functools.lru_cache(maxsize=8)
-def _programs(config: ep.EpisodeConfig, length: int):
-    """The jitted ``(init, chunk)`` batch functions of one EpisodeConfig and chunk length.
+def _programs(config: ep.EpisodeConfig, length: int, graph=ep.build_graph, axes=(None, None, None, None)):
+    """The jitted ``(init, chunk)`` batch functions of one EpisodeConfig, chunk length, graph builder
+    and ``StudyParams`` batch axes (``study_params``; the settings' values are traced).
 
     Neither reads ``config.duration`` (only ``num_decisions`` does, and the host loop of ``run_batch``
     handles that), so callers pass a config whose duration is normalised: studies of any duration then
@@ -589,27 +665,29 @@ def _programs(config: ep.EpisodeConfig, length: int):
         return 0 if jnp.ndim(flags.search) else None
 
     def init(worlds, keys, flags):
-        states = jax.vmap(lambda w, k, f: ep.init_episode(w, k, f, config),
+        states = jax.vmap(lambda w, k, f: ep.init_episode(w, k, f, config, graph),
                           in_axes=(0, 0, flag_axis(flags)))(worlds, keys, flags)
         # Strong types (init_episode has weakly typed constants; the chunk's outputs are strong), so
         # that the first and the later chunks hit one compilation.
         return jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), states)
 
-    def chunk(worlds, states, flags, valid):
-        def one(world, state, f):
+    def chunk(worlds, states, flags, valid, params):
+        def one(world, state, f, p):
             def body(s, i):
-                new, rec = ep.decide(world, s, flags=f, config=config)
+                new, rec = ep.decide(world, s, flags=f, params=p.sensor, belief_params=p.belief_sensor,
+                                     thresholds=p.thresholds, config=config, graph=graph, behavior=p.behavior)
                 # Decisions past the episode's end (the last chunk's padding) leave the state as it is.
                 s = jax.tree.map(lambda a, b: jnp.where(i < valid, a, b), new, s)
                 return s, {k: getattr(rec, k) for k in TRACE_FIELDS}
             return jax.lax.scan(body, state, jnp.arange(length))
-        return jax.vmap(one, in_axes=(0, 0, flag_axis(flags)))(worlds, states, flags)
+        return jax.vmap(one, in_axes=(0, 0, flag_axis(flags), StudyParams(*axes)))(worlds, states, flags, params)
 
     return jax.jit(init), jax.jit(chunk)
 
 
 def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, chunk: int = CHUNK_DECISIONS,
-              on_chunk: Callable[[int, int], None] | None = None, cluster=None):
+              on_chunk: Callable[[int, int], None] | None = None, graph: Callable = ep.build_graph,
+              params: StudyParams | None = None, axes: tuple = (None, None, None, None), cluster=None):
     """Runs a batch of episodes in chunks of decisions; returns ``(final Metrics, trace)`` as numpy.
 
     Equal to ``jax.vmap(run_episode)(worlds, keys, flags)`` (the same ``init_episode`` and ``decide``
@@ -625,6 +703,9 @@ def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, 
         work only some methods need, such as the search planner, is then skipped by the others).
       chunk: decisions per compiled call (the chunk length is ``chunking(num_decisions, chunk)[0]``).
       on_chunk: called as ``on_chunk(decisions_done, num_decisions)`` after each chunk.
+      graph: the methods' graph builder (``methods.Method.graph``; one for the whole batch).
+      params: the traced settings (``StudyParams``; default the defaults), with ``axes`` per field:
+        ``0`` where the field holds one value per episode of the batch (leading axis ``B``).
       cluster: the job (a ``distributed.Cluster``, or ``distributed.Local``) whose global arrays the
         inputs are (``Cluster.put``): the results are then this process's rows (``Cluster.local``), and
         before a program's first run the processes compile it and meet (``Cluster.ready``).
@@ -635,7 +716,8 @@ def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, 
     """
     total = config.num_decisions
     length, count = chunking(total, chunk)
-    init, step = _programs(dataclasses.replace(config, duration=1.0), length)
+    init, step = _programs(dataclasses.replace(config, duration=1.0), length, graph, tuple(axes))
+    params = StudyParams() if params is None else params
     # Every chunk gets its state with the batch's sharding (that of ``keys``), so that the one
     # compiled chunk program serves them all (a jit is specialised on its inputs' shardings).
     place = functools.partial(jax.device_put, device=keys.sharding) if isinstance(keys, jax.Array) else (
@@ -647,8 +729,8 @@ def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, 
     parts = []
     for c in range(count):
         valid = min(length, total - c * length)
-        ready(step, worlds, states, flags, jnp.int32(valid))
-        states, rec = step(worlds, states, flags, jnp.int32(valid))
+        ready(step, worlds, states, flags, jnp.int32(valid), params)
+        states, rec = step(worlds, states, flags, jnp.int32(valid), params)
         states = place(states)
         parts.append({k: np.asarray(v)[:, :valid] for k, v in get(rec).items()})
         if on_chunk is not None:
@@ -706,7 +788,7 @@ def _same_record(old: dict, new: dict) -> bool:
 
 
 def _ci(x: np.ndarray) -> float:
-    return float(1.96 * x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else float("nan")
+    return measure.interval95(x)[1]
 
 
 def _json_num(v: float):
@@ -739,8 +821,7 @@ def timeseries(results: dict) -> dict:
     for m, r in results.items():
         for s in SERIES:
             x = np.asarray(r[f"series_{s}"], np.float64)
-            mean = x.mean(0)
-            half = 1.96 * x.std(0, ddof=1) / math.sqrt(len(x)) if len(x) > 1 else np.full_like(mean, np.nan)
+            mean, half = measure.interval95(x, axis=0)
             out[f"{m}/{s}_mean"], out[f"{m}/{s}_lo"], out[f"{m}/{s}_hi"] = mean, mean - half, mean + half
     return out
 
@@ -846,7 +927,8 @@ def load_results(out_dir) -> dict:
 def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | None = print,
               config: ep.EpisodeConfig | None = None, live: Callable[..., None] | None = None,
               chunk: int = CHUNK_DECISIONS, force: bool = False, memory_limit: int | None = None,
-              cluster=None) -> dict:
+              cluster=None, sensor: SensorParams | None = None, belief_sensor: SensorParams | None = None,
+              thresholds: TransitionThresholds | None = None, behavior: beh.BehaviorParams | None = None) -> dict:
     """Runs (or resumes) a study and writes its outputs to ``out_dir``; returns the summary dict.
 
     Everything is checked before anything is written: the spec, the episode settings, the worlds
@@ -873,6 +955,12 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
         processes, each calling ``run_study`` with the same arguments; default ``distributed.current()``,
         or a job of one (``distributed.Local``) in a single process. Process 0 checks and writes
         ``out_dir`` and reports progress; every process returns the summary.
+      sensor, belief_sensor, thresholds, behavior: the traced settings of the episodes
+        (``study_params``): the simulated detector (e.g. one fitted by ``sb2g calibrate``), the model
+        the robot believes in (default ``sensor``), the belief-set thresholds and the behaviour
+        settings (default ``config.behavior``); each shared by all episodes or with a leading axis of
+        ``spec.episodes`` (one value per episode, the same for every method: a sweep runs in one
+        compiled program). Given ones are fingerprinted in spec.json.
 
     Raises:
       SpecError: a setting is invalid, a world cannot be built or leaves no room to move, or a batch
@@ -888,15 +976,20 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
         progress = live = None
     with job.abort_on_error():  # so that the others stop at their next sync point, not at a timeout
         return _run_study(spec, pathlib.Path(out_dir), job, progress=progress, config=config, live=live,
-                          chunk=chunk, force=force, memory_limit=memory_limit)
+                          chunk=chunk, force=force, memory_limit=memory_limit, sensor=sensor,
+                          belief_sensor=belief_sensor, thresholds=thresholds, behavior=behavior)
 
 
 def _run_study(spec: StudySpec, out: pathlib.Path, job, *, progress, config, live, chunk, force,
-               memory_limit) -> dict:
+               memory_limit, sensor, belief_sensor, thresholds, behavior) -> dict:
     spec.validate()
     config = dataclasses.replace(config or ep.EpisodeConfig(), duration=float(spec.duration)).validate()
     chunking(config.num_decisions, chunk)  # validates chunk
+    params, axes = study_params(spec, sensor=sensor, belief_sensor=belief_sensor, thresholds=thresholds,
+                                behavior=behavior)
     record = _spec_record(spec, config)
+    if any(v is not None for v in (sensor, belief_sensor, thresholds, behavior)):
+        record["parameters"] = _params_fingerprint(params)
     job.check_study({**record, "chunk": chunk})  # the same study (worlds' fingerprints included) everywhere
     if job.is_writer:  # only process 0 touches out_dir
         check_resume(out, record)  # before building worlds: a refusal costs nothing
@@ -977,7 +1070,11 @@ def _run_study(spec: StudySpec, out: pathlib.Path, job, *, progress, config, liv
                      f"simulated s x {len(items)} episodes, wall {_clock(now - t0)}, ETA {_clock(eta)}",
                      done=done == num)
 
-            metrics, trace = run_batch(config, w_b, k_b, f_b, chunk=chunk, on_chunk=report, cluster=job)
+            episodes = np.array([i for _, i in mine])  # the settings are per episode, as the keys
+            p_b = StudyParams(*[v if a is None else job.put(jax.tree.map(lambda x: np.asarray(x)[episodes], v), bs)
+                                for v, a in zip(params, axes)])
+            metrics, trace = run_batch(config, w_b, k_b, f_b, chunk=chunk, on_chunk=report, cluster=job,
+                                       graph=registry.get(padded[0][0]).graph, params=p_b, axes=axes)
             r = _reduce(metrics, trace, interest[idx], obj_class[idx])
             # Process 0 gets the whole batch, the others None.
             r, trace = job.gather_batch(f"results of batch {step + 1}/{total}", r, trace, mine)
@@ -1009,6 +1106,6 @@ def _run_study(spec: StudySpec, out: pathlib.Path, job, *, progress, config, liv
 
 __all__ = ["StudySpec", "SpecError", "DifferentStudyError", "NotEmptyError", "world_fingerprint", "check_reachable",
            "check_resume", "check_memory", "memory_plan", "episode_bytes", "results_bytes", "output_bytes", "available_memory",
-           "check_writable", "MAX_DURATION", "MAX_SEED", "MIN_REACHABLE_AREA", "MEMORY_FRACTION", "run_study", "run_batch", "stack_flags", "batch_sharding", "batch_put", "chunking", "load_results", "ProgressLine",
+           "check_writable", "MAX_DURATION", "MAX_SEED", "MIN_REACHABLE_AREA", "MEMORY_FRACTION", "run_study", "run_batch", "StudyParams", "study_params", "stack_flags", "batch_sharding", "batch_put", "chunking", "load_results", "ProgressLine",
            "maybe_initialize_distributed", "study_worlds", "episode_keys", "summarize", "timeseries", "details",
            "TRACED_EPISODES", "CHUNK_DECISIONS"]
