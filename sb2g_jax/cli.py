@@ -711,19 +711,8 @@ def _cmd_maps(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------- parser
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="sb2g", description="SB2G: semantic belief behavior graph inspection in JAX")
-    parser.add_argument("--version", action="version", version=_version())
-    sub = parser.add_subparsers(dest="command", required=True)
-    cache = _Parser(add_help=False)
-    cache.add_argument("--no-cache", dest="no_cache", action="store_true",
-                       help="do not use the persistent compilation cache (default: on, in $SB2G_CACHE_DIR or "
-                            "~/.cache/sb2g_jax/xla; a repeat or a resume then skips the compile)")
-    maps_dir = _Parser(add_help=False)
-    maps_dir.add_argument("--maps-dir", dest="maps_dir", default=None,
-                          help="folder of ROS map folders whose names --world accepts (default $SB2G_MAPS_DIR or "
-                               "the project's shared/maps)")
-
+def _add_demo(sub, cache) -> None:
+    """The ``sb2g demo`` subcommand."""
     demo = sub.add_parser(
         "demo", parents=[cache], help="the four methods on the default office in one vmapped call, then figures "
                                       "and a table",
@@ -748,6 +737,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="instead: the scripted demo of the belief core alone (a corridor walk, a few seconds)")
     demo.set_defaults(func=_cmd_demo)
 
+
+def _add_study(sub, cache, maps_dir) -> None:
+    """The ``sb2g study`` subcommand."""
     st = sub.add_parser(
         "study", parents=[cache, maps_dir], help="run a batched, checkpointed Monte Carlo study (resumes from --out)",
         description="Runs --episodes episodes of each method (each its own world and seed) as batches of vmapped "
@@ -809,6 +801,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="seconds without heartbeats before a process counts as dead and the job stops (default 100)")
     st.set_defaults(func=_cmd_study)
 
+
+def _add_plot(sub) -> None:
+    """The ``sb2g plot`` subcommand."""
     pl = sub.add_parser("plot", help="write the figures of a finished study folder (PNG and SVG)",
                         description="Writes paths.png/.svg (robot paths per method over the floor plan, coloured by "
                                     "behaviour), progress.png/.svg (objects inspected and sum of closest distances "
@@ -821,6 +816,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="which of the episodes with kept paths the paths figure shows (default 0; a study keeps 2)")
     pl.set_defaults(func=_cmd_plot)
 
+
+def _add_bench(sub) -> None:
+    """The ``sb2g bench`` subcommand."""
     be = sub.add_parser("bench", help="quick benchmark: belief updates, a planner decision, simulator steps, an "
                                       "episode batch, each against a baseline timed in the same run",
                         description="Times (after compiling) belief detection updates/s against NumPy float64, one "
@@ -868,6 +866,9 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--seed", type=int, default=0, help=f"random seed, in [0, {_MAX_SEED}] (default 0)")
     be.set_defaults(func=_cmd_bench)
 
+
+def _add_maps(sub, maps_dir) -> None:
+    """The ``sb2g maps`` subcommand."""
     mp = sub.add_parser("maps", parents=[maps_dir],
                         help="list the worlds --world accepts, or validate a ROS map YAML and summarise it",
                         description="Without an argument: the worlds --world accepts by name (office, and each map "
@@ -877,6 +878,9 @@ def build_parser() -> argparse.ArgumentParser:
     mp.add_argument("map", nargs="?", default=None, help="a map name or a ROS map_server YAML to validate")
     mp.set_defaults(func=_cmd_maps)
 
+
+def _add_collect(sub, cache, maps_dir) -> None:
+    """The ``sb2g collect`` subcommand."""
     col = sub.add_parser("collect", parents=[cache, maps_dir],
                          help="write a detection log from the simulator (for sb2g calibrate)")
     col.add_argument("--sensor", default=None, help="SensorParams JSON (default: the built-in defaults)")
@@ -888,6 +892,9 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--out", required=True, help="output log, .npz or .csv (written when complete)")
     col.set_defaults(func=_cmd_collect)
 
+
+def _add_calibrate(sub, cache) -> None:
+    """The ``sb2g calibrate`` subcommand."""
     fit = sub.add_parser("calibrate", parents=[cache], help="fit SensorParams to a detection log by maximum likelihood")
     fit.add_argument("log", help="detection log (.npz or .csv)")
     fit.add_argument("--out", required=True, help="output JSON (accepted by --sensor)")
@@ -897,6 +904,27 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--max-steps", dest="max_steps", type=int, default=2000, help="optimiser steps (default 2000)")
     fit.add_argument("--checkpoint", default=None, help="also save the fit as an orbax checkpoint here")
     fit.set_defaults(func=_cmd_calibrate)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="sb2g", description="SB2G: semantic belief behavior graph inspection in JAX")
+    parser.add_argument("--version", action="version", version=_version())
+    sub = parser.add_subparsers(dest="command", required=True)
+    cache = _Parser(add_help=False)
+    cache.add_argument("--no-cache", dest="no_cache", action="store_true",
+                       help="do not use the persistent compilation cache (default: on, in $SB2G_CACHE_DIR or "
+                            "~/.cache/sb2g_jax/xla; a repeat or a resume then skips the compile)")
+    maps_dir = _Parser(add_help=False)
+    maps_dir.add_argument("--maps-dir", dest="maps_dir", default=None,
+                          help="folder of ROS map folders whose names --world accepts (default $SB2G_MAPS_DIR or "
+                               "the project's shared/maps)")
+    _add_demo(sub, cache)
+    _add_study(sub, cache, maps_dir)
+    _add_plot(sub)
+    _add_bench(sub)
+    _add_maps(sub, maps_dir)
+    _add_collect(sub, cache, maps_dir)
+    _add_calibrate(sub, cache)
     parser.set_defaults(subparsers=sub.choices)
     return parser
 
