@@ -133,11 +133,12 @@ def _use_maps_dir(args) -> None:
 
 
 def _resolve_world(name: str, flag: str = "--world") -> str:
-    """'office', an existing map YAML path, or the name of a map folder in the maps dir (-> its YAML);
+    """A registered world ('office', users' own), an existing map YAML path, or the name of a map
+    folder in the maps dir (-> its YAML);
     several joined by '+' are one world with one plan per floor (each resolved)."""
     from sb2g_jax import world
 
-    if name == "office":
+    if name in world.world_generators():  # office and users' registered worlds (--import)
         return name
     if "+" in name:
         return "+".join(_resolve_world(part.strip(), flag) for part in name.split("+"))

@@ -200,9 +200,11 @@ class StudySpec:
             raise SpecError("worlds", "must name at least one world")
         for w in self.worlds:
             plans = w.split("+")
-            if w != OFFICE and not all(p.endswith((".yaml", ".yml")) and pathlib.Path(p).is_file() for p in plans):
-                raise SpecError("worlds", f"{w!r} is neither 'office' nor an existing map yaml "
-                                "(or several joined by '+', one plan per floor)")
+            if w not in wd.world_generators() and not all(p.endswith((".yaml", ".yml")) and pathlib.Path(p).is_file()
+                                                          for p in plans):
+                raise SpecError("worlds", f"{w!r} is neither a registered world ({', '.join(wd.world_generators())}; "
+                                "world.register_world) nor an existing map yaml (or several joined by '+', one plan "
+                                "per floor)")
             if len(plans) > 1 and self.floors is not None and self.floors != len(plans):
                 raise SpecError("floors", f"must equal the {len(plans)} floor plans of {w!r}, got {self.floors}")
         if self.floors is not None and (not is_int(self.floors) or self.floors < 1):
@@ -337,6 +339,10 @@ def world_fingerprint(name: str) -> dict:
     kinds, the generator's parameters. JSON-ready; equal dicts mean the same worlds for every key."""
     if name == OFFICE:
         return {"kind": OFFICE, "generator": _generator_params(wd.office)}
+    generator = wd.world_generators().get(name)
+    if generator is not None:  # a user's registered world: its name and the function (not its code)
+        return {"kind": "registered", "name": name,
+                "function": f"{getattr(generator, '__module__', '?')}.{getattr(generator, '__qualname__', '?')}"}
     if "+" in name:  # one plan per floor: each plan's files
         return {"kind": "ros_map_floors", "plans": [world_fingerprint(p) for p in name.split("+")],
                 "generator": _generator_params(wd.from_ros_map)}

@@ -105,9 +105,10 @@ def _map_yaml(folder: pathlib.Path) -> pathlib.Path | None:
 
 
 def builtin_worlds(directory=None) -> list[str]:
-    """Names of the built-in worlds: ``"office"`` and every map folder (holding a YAML) in the maps dir."""
+    """Names of the built-in worlds: the registered generators (``"office"`` first) and every map
+    folder (holding a YAML) in the maps dir."""
     d = pathlib.Path(directory) if directory is not None else maps_dir()
-    names = ["office"]
+    names = list(_GENERATORS)
     if d.is_dir():
         names += sorted(p.name for p in d.iterdir() if p.is_dir() and _map_yaml(p) is not None)
     return names
@@ -123,8 +124,8 @@ def builtin_map_yaml(name: str, directory=None) -> pathlib.Path | None:
 def builtin_world(name: str, key, *, directory=None, **kwargs) -> World:
     """Builds a built-in world by name (see ``builtin_worlds``): ``office(key, **kwargs)`` or the map folder's
     ``from_ros_map(yaml, key, **kwargs)``."""
-    if name == "office":
-        return office(key, **kwargs)
+    if name in _GENERATORS:
+        return _GENERATORS[name](key, **kwargs)
     d = pathlib.Path(directory) if directory is not None else maps_dir()
     folder = d / name
     yaml = _map_yaml(folder) if folder.is_dir() else None
@@ -133,9 +134,43 @@ def builtin_world(name: str, key, *, directory=None, **kwargs) -> World:
     return from_ros_map(yaml, key, **kwargs)
 
 
+_GENERATORS: dict = {"office": office}  # name -> generator(key, **kw) -> World (register_world)
+
+
+def register_world(name: str, generator, *, overwrite: bool = False):
+    """Adds a world generator by name, for ``build_world``, ``sb2g study --world NAME`` (with
+    ``--import MODULE``), ``study.StudySpec.worlds`` and ``sb2g maps``; returns ``generator``.
+
+    ``generator(key, num_floors=None) -> World``: the key places the objects (a study's episode i
+    passes ``fold_in(PRNGKey(seed), i)``), ``num_floors`` is ``--floors`` (``None``: its default).
+    A study identifies such a world by its name and the generator's module and qualified name
+    (spec.json): a changed generator under the same name is not detected.
+
+    Raises ``ValueError`` for a name that is empty, holds ``+``, ``/``, ``,`` or whitespace, ends
+    in ``.yaml`` / ``.yml``, is ``office``, or is registered already without ``overwrite``;
+    ``TypeError`` for a generator that is not callable.
+    """
+    bad = (not isinstance(name, str) or not name or any(c in name for c in "+/, \t\n")
+           or name.lower().endswith((".yaml", ".yml")) or name == "office")
+    if bad:
+        raise ValueError(f"world.register_world: name must be a non-empty string without '+', '/', ',' or spaces, "
+                         f"not a .yaml path and not 'office', got {name!r}")
+    if not callable(generator):
+        raise TypeError(f"world.register_world: {name}: generator must be callable (key, num_floors=None) -> World")
+    if name in _GENERATORS and not overwrite:
+        raise ValueError(f"world.register_world: world {name!r} is already registered (overwrite=True replaces it)")
+    _GENERATORS[name] = generator
+    return generator
+
+
+def world_generators() -> dict:
+    """The registered world generators by name (``office`` first), a copy."""
+    return dict(_GENERATORS)
+
+
 def build_world(name: str, key, *, floors: int | None = None, directory=None) -> World:
     """A world by name, as the study and the command line accept it: ``"office"`` (the procedural
-    office, ``floors`` default 2), a ROS map YAML path (its plan copied on ``floors`` floors, default
+    office, ``floors`` default 2) or another registered generator (``register_world``), a ROS map YAML path (its plan copied on ``floors`` floors, default
     1), several YAML paths joined by ``+`` (one plan per floor from the ground up: ``a.yaml+b.yaml``;
     ``floors``, if given, must equal their number), or a built-in map folder name
     (``builtin_worlds``). The key places the objects.
@@ -145,8 +180,8 @@ def build_world(name: str, key, *, floors: int | None = None, directory=None) ->
     if floors is not None and (isinstance(floors, bool) or not isinstance(floors, int) or floors < 1):
         raise ValueError(f"floors must be an int >= 1, got {floors!r}")
     kw = {} if floors is None else {"num_floors": floors}
-    if name == "office":
-        return office(key, **kw)
+    if name in _GENERATORS:
+        return _GENERATORS[name](key, **kw)
     parts = [pathlib.Path(p.strip()) for p in str(name).split("+")]
     if all(p.suffix.lower() in (".yaml", ".yml") for p in parts):
         for p in parts:
@@ -185,7 +220,8 @@ def study_duration(world: World, *, base: float = 700.0, clearance: float = ROBO
 
 
 __all__ = [
-    "World", "office", "from_ros_map", "load_ros_map", "rotate_to_world", "study_duration", "build_world", "OFFICE_REACHABLE_M2",
+    "World", "office", "from_ros_map", "load_ros_map", "rotate_to_world", "study_duration", "build_world", "register_world",
+    "world_generators", "OFFICE_REACHABLE_M2",
     "parse_map_yaml", "pad_world", "stack_sizes", "stack_worlds",
     "reachability", "wall_boxes_cells", "rasterize_boxes", "world_summary", "builtin_worlds", "builtin_world",
     "builtin_map_yaml",

@@ -108,3 +108,33 @@ def test_a_registered_method_runs_in_a_two_episode_study(home, tmp_path):
     assert len(by["sb2g_home"]) == 2
     for a, b in zip(by["sb2g_home"], by["sb2g"]):
         assert (a["inspected"], a["path_length"]) == (b["inspected"], b["path_length"])
+
+
+def test_a_registered_world_is_a_study_world():
+    """One registry of world generators: world.build_world, the study's spec and fingerprint, and the
+    command line's --world all take a user's registered name."""
+    from sb2g_jax import cli
+    from sb2g_jax import world
+
+    def one_floor_office(key, num_floors=None):
+        floors = 1 if num_floors is None else num_floors
+        return world.office(key, num_floors=floors, num_stairs=0 if floors == 1 else 2)
+
+    world.register_world("one_floor_office", one_floor_office, overwrite=True)
+    assert list(world.world_generators())[0] == "office" and "one_floor_office" in world.builtin_worlds()
+    w = world.build_world("one_floor_office", jax.random.PRNGKey(0))
+    assert w.occupancy.shape[0] == 1
+    assert world.build_world("one_floor_office", jax.random.PRNGKey(0), floors=2).occupancy.shape[0] == 2
+    st.StudySpec(methods=("sb2g",), worlds=("one_floor_office",), episodes=1, batch_size=1).validate()
+    print_ = st.world_fingerprint("one_floor_office")
+    assert print_["kind"] == "registered" and print_["function"].endswith("one_floor_office")
+    assert cli._resolve_world("one_floor_office") == "one_floor_office"
+    with pytest.raises(st.SpecError, match="registered world"):
+        st.StudySpec(worlds=("no_such_world",)).validate()
+    for bad in ("office", "a+b", "x.yaml", ""):
+        with pytest.raises(ValueError, match="name"):
+            world.register_world(bad, one_floor_office)
+    with pytest.raises(ValueError, match="already registered"):
+        world.register_world("one_floor_office", one_floor_office)
+    with pytest.raises(TypeError, match="callable"):
+        world.register_world("other", 3)
