@@ -57,15 +57,21 @@ def sensor_params(where: str, params) -> None:
         raise type(err)(f"{where}: params: {err}") from None
 
 
+def validated(where: str, name: str, value, cls) -> None:
+    """``TypeError`` unless ``value`` is a ``cls``; its ``validate()``'s ``ValueError`` prefixed with
+    ``where: name:``."""
+    if not isinstance(value, cls):
+        raise TypeError(f"{where}: {name} must be {cls.__name__}, got {type(value).__name__}")
+    try:
+        value.validate()
+    except ValueError as err:
+        raise ValueError(f"{where}: {name}: {err}") from None
+
+
 def planner_config(where: str, config) -> None:
     from sb2g_jax.config import PlannerConfig
 
-    if not isinstance(config, PlannerConfig):
-        raise TypeError(f"{where}: config must be a PlannerConfig, got {type(config).__name__}")
-    try:
-        config.validate()
-    except ValueError as err:
-        raise ValueError(f"{where}: config: {err}") from None
+    validated(where, "config", config, PlannerConfig)
 
 
 def grid(where: str, g) -> None:

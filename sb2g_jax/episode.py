@@ -358,12 +358,7 @@ def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig, graph: C
 
 def _check_episode_inputs(world, flags, params, belief_params, thresholds, config, behavior=None) -> None:
     where = "episode.run_episode"
-    if not isinstance(config, EpisodeConfig):
-        raise TypeError(f"{where}: config must be an EpisodeConfig, got {type(config).__name__}")
-    try:
-        config.validate()
-    except ValueError as err:
-        raise ValueError(f"{where}: config: {err}") from None
+    checks.validated(where, "config", config, EpisodeConfig)
     if not isinstance(flags, MethodFlags):
         raise TypeError(f"{where}: flags must be MethodFlags (method_flags(name)), got {type(flags).__name__}")
     if np.ndim(getattr(world, "occupancy", None)) != 3:

@@ -510,9 +510,9 @@ def output_bytes(spec: StudySpec, config: ep.EpisodeConfig, worlds) -> int:
 def available_memory() -> tuple[int, str]:
     """``(bytes, where)``: the first local device's memory limit, or on a CPU the host's available memory."""
     dev = jax.local_devices()[0]
-    try:
+    try:  # None on backends that keep no statistics (the CPU); an XLA runtime error on some plugins
         stats = dev.memory_stats() or {}
-    except (AttributeError, NotImplementedError, RuntimeError):
+    except RuntimeError:
         stats = {}
     if stats.get("bytes_limit"):
         return int(stats["bytes_limit"]), f"{dev.device_kind} memory"

@@ -7,7 +7,6 @@ fail before JAX compiles anything, most before JAX is even imported (``import sb
 each takes well under a second to a few seconds.
 """
 
-import hashlib
 import json
 import os
 import pathlib
@@ -16,6 +15,7 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import tree_hash  # tests/ is on sys.path (rootdir conftest)
 
 MAPS_DIR = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "maps"
 
@@ -30,13 +30,6 @@ def sb2g(args, cwd, *, prelude: str = "", env=None):
                           timeout=_TIMEOUT, env=full_env)
 
 
-def tree_hash(root: pathlib.Path) -> str:
-    """SHA-256 over the relative path and bytes of every file and folder under ``root``."""
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        h.update(str(p.relative_to(root)).encode())
-        h.update(p.read_bytes() if p.is_file() else b"<dir>")
-    return h.hexdigest()
 
 
 def assert_refused(r, *needles):

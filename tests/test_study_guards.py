@@ -4,13 +4,13 @@ folder that holds no study, settings that differ (named), a start that cannot su
 a batch that does not fit in memory, a map with no room to move. Nothing here compiles.
 """
 
-import hashlib
 import json
 import pathlib
 import shutil
 
 import numpy as np
 import pytest
+from helpers import tree_hash  # tests/ is on sys.path (rootdir conftest)
 
 from sb2g_jax import episode as ep
 from sb2g_jax import study as st
@@ -34,12 +34,6 @@ def write_map(folder: pathlib.Path, *, size=(120, 200), wall_row=None):
     return yaml
 
 
-def tree_hash(root: pathlib.Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        h.update(str(p.relative_to(root)).encode())
-        h.update(p.read_bytes() if p.is_file() else b"<dir>")
-    return h.hexdigest()
 
 
 def spec_for(yaml, **changes):
