@@ -986,15 +986,37 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
                           belief_sensor=belief_sensor, thresholds=thresholds, behavior=behavior)
 
 
+def _open_checkpoints(out: pathlib.Path, spec: StudySpec, job, say):
+    """``(manager, next batch, results so far)`` of the study's orbax checkpoints (process 0 only:
+    elsewhere ``(None, 0, None)``); ``ValueError`` for checkpoints of an older sb2g_jax."""
+    if not job.is_writer:
+        return None, 0, None
+    options = ocp.CheckpointManagerOptions(max_to_keep=2, step_prefix="step", enable_async_checkpointing=False,
+                                           create=True, **job.orbax_options())
+    mngr = ocp.CheckpointManager((out / "checkpoints").resolve(), options=options)
+    latest = mngr.latest_step()
+    if latest is None:
+        return mngr, 0, None
+    restored = mngr.restore(latest, args=ocp.args.StandardRestore())
+    results = {m: jax.tree.map(np.asarray, restored["results"][m]) for m in spec.methods}  # spec order
+    missing = sorted(set(RESULT_KEYS) - set(results[spec.methods[0]]))
+    if missing:
+        raise ValueError(f"{out}: its checkpoints were written by an older sb2g_jax (no {missing}); "
+                         "use another out_dir")
+    start = int(restored["next_batch"])
+    say(f"resuming {out} at batch {start} (checkpoint step {latest})")
+    return mngr, start, results
+
+
 def _run_study(spec: StudySpec, out: pathlib.Path, job, *, progress, config, live, chunk, force,
                memory_limit, sensor, belief_sensor, thresholds, behavior) -> dict:
     spec.validate()
     config = dataclasses.replace(config or ep.EpisodeConfig(), duration=float(spec.duration)).validate()
     chunking(config.num_decisions, chunk)  # validates chunk
-    params, axes = study_params(spec, sensor=sensor, belief_sensor=belief_sensor, thresholds=thresholds,
-                                behavior=behavior)
+    given = dict(sensor=sensor, belief_sensor=belief_sensor, thresholds=thresholds, behavior=behavior)
+    params, axes = study_params(spec, **given)
     record = _spec_record(spec, config)
-    if any(v is not None for v in (sensor, belief_sensor, thresholds, behavior)):
+    if any(v is not None for v in given.values()):
         record["parameters"] = _params_fingerprint(params)
     job.check_study({**record, "chunk": chunk})  # the same study (worlds' fingerprints included) everywhere
     if job.is_writer:  # only process 0 touches out_dir
@@ -1018,20 +1040,7 @@ def _run_study(spec: StudySpec, out: pathlib.Path, job, *, progress, config, liv
     if live is None:
         live = ProgressLine() if progress is not None else (lambda text, done=False: None)
 
-    options = ocp.CheckpointManagerOptions(max_to_keep=2, step_prefix="step", enable_async_checkpointing=False,
-                                           create=True, **job.orbax_options())
-    mngr = ocp.CheckpointManager((out / "checkpoints").resolve(), options=options) if job.is_writer else None
-    start, results = 0, None
-    latest = mngr.latest_step() if job.is_writer else None
-    if latest is not None:
-        restored = mngr.restore(latest, args=ocp.args.StandardRestore())
-        start = int(restored["next_batch"])
-        results = {m: jax.tree.map(np.asarray, restored["results"][m]) for m in spec.methods}  # spec order
-        missing = sorted(set(RESULT_KEYS) - set(results[spec.methods[0]]))
-        if missing:
-            raise ValueError(f"{out}: its checkpoints were written by an older sb2g_jax (no {missing}); "
-                             "use another out_dir")
-        say(f"resuming {out} at batch {start} (checkpoint step {latest})")
+    mngr, start, results = _open_checkpoints(out, spec, job, say)
     start = int(job.broadcast("resume point", str(start) if job.is_writer else None))
 
     if start < total:
