@@ -130,7 +130,7 @@ def passes(world, metrics: Metrics, objects: bel.ObjectBelief, passing, floor, t
 
 def step(world, metrics: Metrics, true_before, sensor) -> Metrics:
     """Path length, closest distances (objects of interest on the robot's true floor) and failure
-    after one simulator step (``sensor``: its ``sim.SensorOutput``)."""
+    after one simulator step (``sensor``: its ``sim.SensorData``)."""
     true_after = sensor.true_pose
     step_len = jnp.where(sensor.climbing, 0.0, jnp.linalg.norm(true_after[:2] - true_before[:2]))
     f_true = floor_index(true_after[2], world.floor_height)

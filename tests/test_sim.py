@@ -15,6 +15,7 @@ import pytest
 
 from sb2g_jax import grid as gridlib
 from sb2g_jax import mapping, raster, sim, world
+from sb2g_jax import observation as obs
 from sb2g_jax.config import NUM_CLASSES, SensorParams
 
 CONFIG = sim.SimConfig()
@@ -146,7 +147,7 @@ def test_no_detection_outside_view_or_behind_walls(clean_detector_run):
                 oid = det.object_id[i, t, j]
                 assert oid >= 0  # clutter is off
                 obj = np.asarray(w.obj_pos[oid])
-                geo = sim.obs.geometry(params, jnp.asarray(pose), jnp.asarray(obj))
+                geo = obs.geometry(params, jnp.asarray(pose), jnp.asarray(obj))
                 assert bool(geo.in_cone), (i, t, oid)
                 assert int(w.obj_floor[oid]) == int(sim.floor_of(w, jnp.asarray(pose)))
                 assert det.label[i, t, j] == w.obj_class[oid]  # confusion is off
@@ -174,7 +175,7 @@ def test_detection_noise_follows_the_observation_model(clean_detector_run):
             true_p, odom_p = sensor.true_pose[i, t], sensor.odom_pose[i, t]
             pos, _ = sim.to_odom_frame(jnp.asarray(odom_p), jnp.asarray(true_p), jnp.asarray(det.pos[i, t, j]), 0.0)
             errs.append(np.asarray(pos) - np.asarray(w.obj_pos[oid]))
-            sigmas.append(float(jnp.sqrt(sim.obs.position_covariance(params, jnp.asarray(true_p), w.obj_pos[oid],
+            sigmas.append(float(jnp.sqrt(obs.position_covariance(params, jnp.asarray(true_p), w.obj_pos[oid],
                                                                     det.label[i, t, j])[0, 0])))
     z = np.asarray(errs) / np.asarray(sigmas)[:, None]
     # Standardised errors are N(0, 1): their variance is 1 within sampling error.
