@@ -372,6 +372,32 @@ def _write_slot(objs: ObjectBelief, slot, write, do_join, *, joined, opened, oid
     )
 
 
+def _joined_slot(objs: ObjectBelief, slot, params: SensorParams, robot, det, noise, noise_yaw):
+    """A detection joined to ``slot``: the full update of the slot at its prior mean. Returns
+    ``((mean, cov, yaw, yaw_var, class_probs), label_ok)``; a label outside ``[0, L)`` gives NaN
+    class probabilities, not a clamped class (``sb2g_jax.checks``)."""
+    z, z_yaw, z_label, z_score = det[:4]
+    m0, c0, p0 = objs.mean[slot], objs.cov[slot], objs.class_probs[slot]
+    dist = obs.geometry(params, robot.mean, m0).distance
+    loglik = detection_log_likelihood(params, dist, z_label, z_score)
+    m_j, c_j = _kalman(m0, c0, z, noise[slot])
+    label_ok = (z_label >= 0) & (z_label < objs.class_probs.shape[-1])
+    p_j = jnp.where(label_ok, _bayes(p0, loglik), jnp.nan)
+    yaw_j, yaw_var_j = yaw_update(objs.yaw[slot], objs.yaw_var[slot], z_yaw, noise_yaw[slot])
+    return (m_j, c_j, yaw_j, yaw_var_j, p_j), label_ok
+
+
+def _opened_slot(params: SensorParams, robot, det, prior, label_ok):
+    """A detection that opens a slot: the detection itself is the position belief (its noise the
+    covariance), the class prior times its likelihood the class belief. Returns
+    ``(mean, cov, yaw, yaw_var, class_probs)``."""
+    z, z_yaw, z_label, z_score = det[:4]
+    noise_new, noise_yaw_new = detection_noise(params, robot, z, z, z_label)
+    dist_new = obs.geometry(params, robot.mean, z).distance
+    p_new = jnp.where(label_ok, _bayes(prior, detection_log_likelihood(params, dist_new, z_label, z_score)), jnp.nan)
+    return z, noise_new, obs.wrap_angle(z_yaw), noise_yaw_new, p_new
+
+
 def update(belief: Belief, detections: Detections, params: SensorParams, grid: Optional[OccupancyGrid] = None,
            *, association: str = "gated", floor_height=DEFAULT_FLOOR_HEIGHT, gate=CHI2_3DOF_99,
            class_prior: Optional[chex.Array] = None, recycle_prob=None) -> Belief:
@@ -411,7 +437,6 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
     """
     prior = _check_update_inputs(belief, detections, params, association, gate, floor_height, class_prior)
     objects = belief.objects
-    num_classes = objects.class_probs.shape[-1]
     robot = belief.robot
     robot_floor = floor_index(jnp.asarray(robot.mean[2]), floor_height)
     known = association == "known"
@@ -427,24 +452,10 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
         do_drop = real & ~found & ~can_open
         slot = jnp.where(do_join, best, new_slot)
 
-        # Joined: full update of the slot at its prior mean.
-        m0, c0, p0 = objs.mean[slot], objs.cov[slot], objs.class_probs[slot]
-        dist = obs.geometry(params, robot.mean, m0).distance
-        loglik = detection_log_likelihood(params, dist, z_label, z_score)
-        m_j, c_j = _kalman(m0, c0, z, noise[slot])
-        label_ok = (z_label >= 0) & (z_label < num_classes)  # else NaN, not a clamped class (checks)
-        p_j = jnp.where(label_ok, _bayes(p0, loglik), jnp.nan)
-        yaw_j, yaw_var_j = yaw_update(objs.yaw[slot], objs.yaw_var[slot], z_yaw, noise_yaw[slot])
-
-        # Opened: the detection itself is the position belief; class prior times its likelihood.
-        noise_new, noise_yaw_new = detection_noise(params, robot, z, z, z_label)
-        dist_new = obs.geometry(params, robot.mean, z).distance
-        p_new = jnp.where(label_ok, _bayes(prior, detection_log_likelihood(params, dist_new, z_label, z_score)), jnp.nan)
-
+        joined, label_ok = _joined_slot(objs, slot, params, robot, det, noise, noise_yaw)
+        opened = _opened_slot(params, robot, det, prior, label_ok)
         write = do_join | do_open
-        objs = _write_slot(objs, slot, write, do_join, joined=(m_j, c_j, yaw_j, yaw_var_j, p_j),
-                           opened=(z, noise_new, obs.wrap_angle(z_yaw), noise_yaw_new, p_new), oid=oid,
-                           floor=robot_floor)
+        objs = _write_slot(objs, slot, write, do_join, joined=joined, opened=opened, oid=oid, floor=robot_floor)
         joined = carry.joined.at[slot].set(carry.joined[slot] | write)
         return _ScanCarry(objs, carry.dropped + do_drop.astype(jnp.int32), joined), None
 
