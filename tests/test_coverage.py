@@ -1,0 +1,208 @@
+"""The coverage behaviour's bookkeeping (``sb2g_jax.coverage``): targets near the robot and where it
+has been, on a small synthetic floor; a blocked goal dropped with the targets it served; the stall
+rules (no motion, no progress to the goal)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sb2g_jax import behaviors as beh
+from sb2g_jax import coverage
+from sb2g_jax import episode as ep
+from sb2g_jax import navigation as nav
+from sb2g_jax.grid import FREE, OCCUPIED, OccupancyGrid, world_to_cell
+
+RES = 0.25
+H, W = 14, 60
+REACH = 4  # EpisodeConfig.frontier_reach_cells
+
+
+def corridor_floor():
+    """A 1.5 m corridor (rows 0-5) under a wall (row 6); behind it two pockets of free space the
+    cameras have not covered (rows 7-10, columns 4-13 and 44-53): free on the map, out of the
+    robot's reach and sight, as where a drifted map lacks a wall."""
+    data = np.full((H, W), FREE, np.int8)
+    data[6, :] = OCCUPIED
+    data[11:, :] = OCCUPIED
+    targets = np.zeros((H, W), bool)
+    targets[7:11, 4:14] = True
+    targets[7:11, 44:54] = True
+    return OccupancyGrid.create(data, RES), jnp.asarray(targets)
+
+
+def pocket(goal):
+    """Which pocket a goal mask serves (0 left, 1 right)."""
+    cols = np.nonzero(np.asarray(goal).any(0))[0]
+    return int(cols.mean() > W / 2)
+
+
+def run_coverage(visit_radius, decisions=80, min_dist=2.0):
+    """Toy coverage loop: each decision drops targets as ``_decide`` does, picks the nearest
+    target's approach cells (``nav.frontier_goal``) and walks up to 1 m straight to their centre.
+    Returns the pocket served at each decision that had a goal."""
+    grid, targets = corridor_floor()
+    passable = nav.traversable(grid, clearance=0.3, radius_cells=1)
+
+    @jax.jit
+    def decide(visited, pose):
+        visited, excluded = coverage.coverage_exclusion(visited, world_to_cell(grid, pose[:2]), grid.resolution,
+                                                  min_dist=min_dist, visit_radius=visit_radius)
+        goal, has = nav.frontier_goal(grid, pose, passable, targets & ~excluded, max_iters=120, reach_cells=REACH)
+        step = beh.mask_centre(grid, goal) - pose[:2]
+        step = step * jnp.minimum(1.0, 1.0 / jnp.maximum(jnp.linalg.norm(step), 1e-9))
+        return visited, pose.at[:2].add(jnp.where(has, step, 0.0)), goal, has
+
+    visited = jnp.zeros((H, W), bool)
+    pose = jnp.array([7.5, 0.75, 0.0, 0.0])  # corridor centre, between the pockets
+    served = []
+    for _ in range(decisions):
+        visited, pose, goal, has = decide(visited, pose)
+        if not bool(has):
+            break
+        served.append(pocket(goal))
+    return served
+
+
+def switches(served):
+    return sum(a != b for a, b in zip(served, served[1:]))
+
+
+def test_the_default_visits_each_pocket_once_and_then_has_no_target():
+    cfg = ep.EpisodeConfig()
+    served = run_coverage(cfg.visit_radius, min_dist=cfg.frontier_min_dist)
+    assert len(served) < 80, "coverage still had a goal after 80 decisions"
+    assert set(served) == {0, 1}
+    assert switches(served) == 1
+
+
+def test_a_visit_radius_below_the_near_radius_walks_back_and_forth():
+    # Evidence (benchmarks/RESULTS.md, "Incidents behind the closed loop's rules"): at 1 m, 4 of 20
+    # coverage_inspect episodes lost 110-350 s walking between two clusters.
+    # The rule the default replaced: the far rows of each pocket (1-2 m from the corridor) are
+    # ignored only while the robot stands near them.
+    served = run_coverage(1.0)
+    assert len(served) == 80
+    assert switches(served) >= 6
+
+
+@settings(max_examples=40, deadline=None)
+@given(r=st.integers(0, 13), c=st.integers(-3, 62), radius=st.floats(0.0, 3.0), near=st.floats(0.0, 3.0),
+       seed=st.integers(0, 2 ** 16))
+def test_exclusion_matches_brute_force(r, c, radius, near, seed):
+    before = np.random.default_rng(seed).random((H, W)) < 0.2
+    visited, excluded = coverage.coverage_exclusion(jnp.asarray(before), jnp.array([r, c]), RES, min_dist=near,
+                                              visit_radius=radius)
+    ref_v = before.copy()
+    ref_e = before.copy()
+    for i in range(H):
+        for j in range(W):
+            d = RES * np.hypot(i - r, j - c)
+            ref_v[i, j] |= d <= radius + 1e-9
+            ref_e[i, j] |= d <= radius + 1e-9 or d <= near + 1e-9
+    # Cells exactly on a radius may round either way in float32: compare away from the boundary.
+    d = RES * np.hypot(*np.meshgrid(np.arange(H) - r, np.arange(W) - c, indexing="ij"))
+    safe = (np.abs(d - radius) > 1e-4) & (np.abs(d - near) > 1e-4)
+    np.testing.assert_array_equal(np.asarray(visited)[safe], ref_v[safe])
+    np.testing.assert_array_equal(np.asarray(excluded)[safe], ref_e[safe])
+    assert np.all(np.asarray(visited) >= before) and np.all(np.asarray(excluded) >= np.asarray(visited))
+
+
+@pytest.mark.parametrize("field,value", [("visit_radius", -0.5), ("frontier_min_dist", -1.0)])
+def test_negative_radii_are_refused(field, value):
+    with pytest.raises(ValueError, match=field):
+        ep.EpisodeConfig(**{field: value}).validate()
+
+
+def test_blocked_coverage_goal_drops_the_targets_it_served():
+    # Evidence (benchmarks/RESULTS.md, "Incidents behind the closed loop's rules"): the same frontier kept
+    # regenerating a dropped goal.
+
+    visited = jnp.zeros((9, 9), bool)
+    goal = jnp.zeros((9, 9), bool).at[4, 4].set(True)
+    dropped = coverage.drop_blocked_goal(visited, goal, jnp.asarray(True), 2)
+    # The goal and every cell within 2 (Chebyshev) of it: the frontier cells it was the approach of.
+    rr, cc = np.meshgrid(np.arange(9), np.arange(9), indexing="ij")
+    np.testing.assert_array_equal(np.asarray(dropped), (np.abs(rr - 4) <= 2) & (np.abs(cc - 4) <= 2))
+    assert not bool(jnp.any(coverage.drop_blocked_goal(visited, goal, jnp.asarray(False), 2)))
+    # Visited cells stay visited.
+    assert bool(coverage.drop_blocked_goal(visited.at[0, 0].set(True), goal, jnp.asarray(False), 2)[0, 0])
+
+
+def test_no_motion_is_neither_moving_nor_turning():
+    # Evidence (benchmarks/RESULTS.md, "Incidents behind the closed loop's rules"): a robot caught on a wall
+    # corner pushed against it for 460 s.
+
+    before = jnp.array([1.0, 1.0, 0.0, 0.3])
+    still = lambda after: bool(coverage.no_motion(before, jnp.asarray(after), 0.05, 0.1))  # noqa: E731
+    assert still([1.01, 1.0, 0.0, 0.32])  # caught on a corner
+    assert not still([1.3, 1.0, 0.0, 0.3])  # moved
+    assert not still([1.0, 1.0, 0.0, 0.9])  # turned in place towards it
+    assert not still([1.0, 1.0, 0.0, 0.3 + 2 * np.pi - 0.5])  # turned the other way (wrapped)
+
+
+def _progress_run(distances, goals, navigating=None, progress=1.0, stall=3):
+    """Runs goal_progress over decisions whose robot cell lies ``distances[t]`` cells from the goal.
+
+    The field is one row whose value at column c is c: decision t starts at ``distances[t]`` and
+    ends at ``distances[t + 1]``. Returns the blocked flags."""
+
+    field = jnp.arange(64, dtype=jnp.float32)[None, :]
+    best, count, out = jnp.inf, jnp.int32(0), []
+    prev = jnp.full(2, jnp.nan)
+    for t in range(len(distances) - 1):
+        nav = True if navigating is None else navigating[t]
+        g = jnp.asarray(goals[t], jnp.float32)
+        best, count, blocked = coverage.goal_progress(field, jnp.array([0, distances[t]]), jnp.array([0, distances[t + 1]]),
+                                                g, prev, best, count, jnp.asarray(nav), progress_cells=progress,
+                                                stall_decisions=stall)
+        prev = jnp.where(nav, g, jnp.nan)
+        out.append(bool(blocked))
+    return out
+
+
+def test_goal_progress_catches_rocking_and_standing_but_not_creeping():
+    # Evidence (benchmarks/RESULTS.md, "Incidents behind the closed loop's rules"): against a wall missing
+    # from its map (0.8 m of drift) a robot rocked between two poses 0.45 m apart for 230 s.
+    same = [(5.0, 0.0)] * 20
+    # Rocking between two cells 2 apart: every decision moves, none gets nearer than the first.
+    rock = _progress_run([10, 8, 10, 8, 10, 8, 10, 8], same)
+    assert rock == [False, False, False, True, False, False, False]
+    # Standing at the goal's approach without the goal going away.
+    assert _progress_run([0, 0, 0, 0, 0], same) == [False, False, True, False]
+    # Creeping on at half a cell per decision (progress needs 1 cell): never dropped.
+    assert not any(_progress_run([int(20 - t // 2) for t in range(16)], same))
+    # A new goal (the centroid moved more than 1 m) starts afresh.
+    goals = [(5.0, 0.0)] * 2 + [(9.0, 0.0)] + [(5.0, 0.0)] * 5
+    assert _progress_run([10, 10, 10, 10, 10, 10, 10, 10], goals) == [False, False, False, False, False, True, False]
+    # Not navigating to a coverage goal resets the count.
+    nav = [True, True, False, True, True, True]
+    assert _progress_run([10, 10, 10, 10, 10, 10, 10], same, navigating=nav) == [False, False, False, False, False, True]
+    # Ending off the field (a cell no path reaches: inf) is no progress, even from an inf start.
+
+    field = jnp.full((1, 4), jnp.inf)
+    best, count, blocked = coverage.goal_progress(field, jnp.array([0, 1]), jnp.array([0, 2]), jnp.zeros(2), jnp.zeros(2),
+                                            jnp.inf, jnp.int32(0), jnp.asarray(True), progress_cells=1.0,
+                                            stall_decisions=1)
+    assert bool(blocked)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.integers(0, 40), min_size=2, max_size=25), st.integers(1, 4))
+def test_goal_progress_blocks_only_after_stall_decisions_without_a_new_best(distances, stall):
+    """Brute force: blocked at t iff none of the last ``stall`` decisions (since the last block)
+    ended a cell nearer than the best reached since the goal was set or last blocked."""
+    blocked = _progress_run(distances, [(5.0, 0.0)] * len(distances), stall=stall)
+    best, count = float(distances[0]), 0
+    for t, b in enumerate(blocked):
+        end = distances[t + 1]
+        if end <= best - 1.0:
+            best, count = end, 0
+        else:
+            count += 1
+        want = count >= stall
+        assert b == want, (t, distances, stall)
+        if want:  # dropped: the next decision starts afresh from where it stands
+            best, count = float(end), 0
