@@ -174,10 +174,9 @@ def perceive(b: bel.Belief, maps: mapping.MapState, sensor, odom_cov_at_decision
     belief (``update_belief``) and the LIDAR and cameras the floor's maps (``update_maps``).
     """
     # What a detection's robot-pose uncertainty adds (belief.update's R + J P J^T) is the
-    # odometry's drift since the decision started, not since the episode started: that one
-    # double-counts the drift, reaches square metres after a few hundred seconds, and then no
-    # staircase got known to the 0.1 m its climb needs (robots stood up to 150 s at a staircase's
-    # viewpoint).
+    # odometry's drift since the decision started, not since the episode started: the belief is
+    # already moved to the present by drift_growth, so the episode's drift would count twice
+    # (benchmarks/RESULTS.md, "Incidents behind the closed loop's rules").
     drift = jnp.diag(jnp.maximum(jnp.diag(sensor.odom_cov - odom_cov_at_decision), 0.0))
     b = b.replace(robot=bel.RobotBelief(mean=sensor.odom_pose, cov=drift))
     if not sense_step:

@@ -81,11 +81,10 @@ class BehaviorParams:
     # Once on the final approach (closer to the bottom than the viewpoint), the approach goes on,
     # and the climb may start, while the belief stays within this factor of the precision that
     # started it: the covariance grows with the odometry as the robot moves, and without the
-    # margin it would hover around the threshold and the robot shuttle between viewpoint and
-    # approach (seen: stalls of 300 s). The climb needs the band too: at the bottom the cameras no
-    # longer see the staircase, so a belief just above the strict precision never got below it
-    # again (seen: robots holding the bottom pose for up to 360 s). Outside the band the robot
-    # goes back to the viewpoint, where its detections refine the belief.
+    # margin it hovers around the threshold and the robot shuttles between viewpoint and approach.
+    # The climb needs the band too: at the bottom the cameras no longer see the staircase, so a
+    # belief just above the strict precision never gets below it again. Outside the band the
+    # robot goes back to the viewpoint, where its detections refine the belief.
     stair_std_hysteresis: float = 1.25
     # m: a staircase starts and ends at a floor, so its believed height must be this close to the
     # floor's (a door or extinguisher taken for a staircase hangs about 1 m higher: climbs at doors
@@ -325,13 +324,12 @@ def inspection(label: int, params: BehaviorParams = BehaviorParams()) -> Behavio
         goal, _ = _standoff(ctx, target, standoff, params)
         # Turn to the object from where the robot stands (what ``at_standoff`` tests), not to the
         # stand-off's nominal yaw: from a goal cell off the nominal one the two differ by more than
-        # ``yaw_tol``, and the robot stood facing past the object until the episode ended (seen:
-        # 210 s in 2 of 20 episodes).
+        # ``yaw_tol``, and a robot facing past the object never finishes the inspection.
         yaw = _bearing(ctx, target)
         nav_plan = plan_of(goal.shape, NAVIGATE, goal=goal, goal_yaw=yaw)
         # Next to the goal cells (where ``at_standoff`` already accepts it), hold the position and
-        # turn: path following turns to the goal yaw only once inside a goal cell, and a robot held
-        # off a goal cell by a wall pushed towards it facing away for 250 s.
+        # turn: path following turns to the goal yaw only once inside a goal cell, which a wall
+        # can keep the robot out of.
         hold = plan_of(goal.shape, APPROACH, goal=goal, goal_yaw=yaw, point=ctx.robot_pose[:2])
         near = _near_goal(data.grid, goal, ctx.robot_pose, params.near_goal_cells) & jnp.any(goal)
         return jax.tree.map(lambda a, b: jnp.where(near, a, b), hold, nav_plan)
@@ -409,8 +407,8 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
         view_xy = o.mean[t, :2] - params.stair_view * heading
         view = _stair_goal(data.grid, jnp.concatenate([view_xy, o.mean[t, 2:]]))
         # A viewpoint the robot's body does not fit (a top landing by the building's wall): the
-        # passable cell nearest to it. (The staircase's own cell, used before, is where its cameras
-        # cannot see it, and the robot stood on a top landing waiting for a precision that never came.)
+        # passable cell nearest to it, not the staircase's own cell, from which its cameras cannot
+        # see the staircase and the precision the climb needs never comes.
         view = jnp.where(jnp.any(view & data.passable), view, _nearest_cell(data.grid, data.passable, view_xy))
         view_centre = mask_centre(data.grid, view)
         to_bottom = jnp.linalg.norm(ctx.robot_pose[:2] - o.mean[t, :2])

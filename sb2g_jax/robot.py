@@ -12,9 +12,8 @@ Three distances, each with its job (Spot is about 1.1 m x 0.5 m):
 
 * ``radius`` 0.3 m: the body as a disc, Spot's half width plus 5 cm. It is the simulator's contact
   sphere and the least clearance a planned path may keep from mapped walls
-  (``EpisodeConfig.clearance`` defaults to it and must not be smaller). A 0.4 m sphere did not
-  pass the 0.7-0.8 m doorways that the world counted as reachable, and on real floor plans robots
-  stood pushing at them.
+  (``EpisodeConfig.clearance`` defaults to it and must not be smaller): a wider body would not
+  pass doorways the world counts as reachable.
 * ``clearance`` 0.35 m (>= ``radius``): the disc a world's reachability assumes when it decides
   which objects a robot can reach (``world.reachability``, the generators' placement, the
   study's episode length); 5 cm more than the body so that what counts as reachable is

@@ -140,8 +140,7 @@ def build_graph(config=None) -> gr.Graph:
         if label == STAIRS:
             # A traversal that ended is done before anything else: on the new floor the staircase's
             # far end lies a floor away and the off-level edge below would reject it, after which
-            # reopen_rejected gave it back on the robot's return and the robot climbed it again
-            # (6 of 20 episodes traversed the same staircase twice; one left an extinguisher).
+            # reopen_rejected would give it back on the robot's return and the robot climb it again.
             edges.append(gr.Edge(node, "coverage", gr.behavior_done, effect=gr.mark_inspected))
         edges.append(gr.Edge(node, "coverage", gr.target_lost))
         if label == STAIRS:
