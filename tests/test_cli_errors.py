@@ -250,11 +250,11 @@ def test_ctrl_c_prints_how_to_resume(place):
     # non-interactive shell inherits SIGINT ignored, and would sleep through the signal.
     prelude = ("import os, signal, time\n"
                "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
-               "from sb2g_jax import cli\n"
+               "from sb2g_jax import cli_study\n"
                "def interrupted(args):\n"
                "    os.kill(os.getpid(), signal.SIGINT)\n"
                "    time.sleep(30)\n"
-               "cli._study_spec = interrupted\n")
+               "cli_study._study_spec = interrupted\n")
     r = sb2g(["study", "--episodes", "1", "--duration", "2", "--out", place / "new"], place, prelude=prelude)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 130, r.stderr[-2000:]
