@@ -28,6 +28,7 @@ import textwrap
 import zipfile
 import zlib
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 from matplotlib.collections import LineCollection
@@ -232,29 +233,25 @@ def paths_layout(aspect: float, num_methods: int, num_floors: int, num_behaviour
     return best[1]
 
 
-def paths_figure(data: StudyData, episode: int = 0) -> Figure:
-    """Robot paths of one traced episode over the floor plan, coloured by behaviour: one panel per
-    method and floor, laid out by ``paths_layout`` (methods in rows for wide maps, in columns for
-    tall ones)."""
-    d = data.details
-    k = d["world/occupancy"].shape[0]
-    if not 0 <= episode < k:
-        raise ValueError(f"episode must be in 0..{k - 1} (the traced episodes), got {episode}")
+def _episode_world(d, episode: int) -> SimpleNamespace:
+    """The traced episode's world as the paths figure draws it: the floor plans of the floors in use,
+    their extent, the behaviour names and the objects."""
     occ = d["world/occupancy"][episode]
-    floors = [f for f in range(occ.shape[0]) if bool(d["world/floor_mask"][episode][f])]
     res = float(d["world/resolution"][episode])
     ox, oy = (float(v) for v in d["world/origin"][episode])
-    fh = float(d["world/floor_height"][episode])
     h, w = occ.shape[1:]
     extent = (ox, ox + w * res, oy, oy + h * res)
-    nodes = [str(n) for n in d["nodes"]]
-    obj_pos, obj_cls = d["world/obj_pos"][episode], d["world/obj_class"][episode]
-    obj_floor, obj_mask = d["world/obj_floor"][episode], d["world/obj_mask"][episode]
-    stair_top = d["world/stair_top"][episode] if "world/stair_top" in d else None
-    start = d["world/start_pose"][episode]
-    methods = data.methods
+    return SimpleNamespace(
+        occ=occ, floors=[f for f in range(occ.shape[0]) if bool(d["world/floor_mask"][episode][f])],
+        fh=float(d["world/floor_height"][episode]), extent=extent, nodes=[str(n) for n in d["nodes"]],
+        obj_pos=d["world/obj_pos"][episode], obj_cls=d["world/obj_class"][episode],
+        obj_floor=d["world/obj_floor"][episode], obj_mask=d["world/obj_mask"][episode],
+        stair_top=d["world/stair_top"][episode] if "world/stair_top" in d else None,
+        start=d["world/start_pose"][episode])
 
-    aspect = (extent[3] - extent[2]) / max(extent[1] - extent[0], 1e-9)
+
+def _paths_handles(d, episode: int, methods, nodes) -> tuple[list, list]:
+    """The legend entries: the behaviours the paths show (their colours), then the object markers."""
     used = sorted({int(n) for m in methods for n in d[f"{m}/node"][episode]})
     behaviour = [Line2D([], [], color=NODE_COLOR.get(nodes[i], "k"), lw=3, label=NODE_LABEL.get(nodes[i], nodes[i]))
                  for i in used]
@@ -267,65 +264,99 @@ def paths_figure(data: StudyData, episode: int = 0) -> Figure:
                 Line2D([], [], marker="*", color="k", linestyle="none", markersize=12, label="start"),
                 Line2D([], [], marker="o", color="k", markerfacecolor="white", linestyle="none", markersize=8,
                        label="end")]
-    lay = paths_layout(aspect, len(methods), len(floors), max(len(behaviour), 1), len(objects))
-    fig = _figure(lay.width, lay.height, data)
-    gs = fig.add_gridspec(lay.rows + 1, lay.cols, height_ratios=[lay.panel_h] * lay.rows + [lay.legend_h])
-    cells = {(r, c): lay.cell(r, c) for r in range(len(methods)) for c in range(len(floors))}
+    return behaviour, objects
+
+
+def _paths_panel(ax, wd: SimpleNamespace, f: int, pose, xy, fl, node, inspected) -> None:
+    """One floor's panel of one method: the floor plan, the path on that floor coloured by behaviour,
+    the start and end, the objects (and the staircases' top landings)."""
+    extent = wd.extent
+    ax.imshow(np.where(wd.occ[f] == 1, 1.0, 0.0), cmap="Greys", vmin=0.0, vmax=1.4, origin="lower",
+              extent=extent, interpolation="nearest")
+    seg_ok = (fl[:-1] == f) & (fl[1:] == f)
+    segs = np.stack([xy[:-1], xy[1:]], axis=1)[seg_ok]
+    colors = [NODE_COLOR.get(wd.nodes[int(n)], "k") for n in node[seg_ok]]
+    ax.add_collection(LineCollection(segs, colors=colors, linewidths=2.4, capstyle="round", zorder=4))
+    if f == fl[0]:
+        ax.plot(wd.start[0], wd.start[1], marker="*", color="k", markersize=14, linestyle="none", zorder=7)
+    if len(pose) and fl[-1] == f:
+        ax.plot(xy[-1, 0], xy[-1, 1], marker="o", markerfacecolor="white", markeredgecolor="k",
+                markersize=8, mew=1.5, linestyle="none", zorder=7)
+    for j in np.flatnonzero(wd.obj_mask & (wd.obj_floor == f)):
+        _object_marker(ax, wd.obj_pos[j, :2], int(wd.obj_cls[j]), bool(inspected[j]))
+    if wd.stair_top is not None:  # a staircase also shows at its top landing, one floor up
+        for j in np.flatnonzero(wd.obj_mask & (wd.obj_cls == 2) & (wd.obj_floor + 1 == f)):
+            _object_marker(ax, wd.stair_top[j, :2], 2, bool(inspected[j]), size=8.0)
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
+    ax.set_aspect("equal")
+
+
+def _paths_method(d, episode: int, wd: SimpleNamespace, m: str, r: int, axes: dict, cells: dict,
+                  lay: PathsLayout) -> None:
+    """Method ``m``'s block (row ``r`` of ``cells``): a panel per floor, titled with the objects it
+    inspected; axis labels on the figure's outer panels only."""
+    pose = d[f"{m}/pose"][episode]
+    node = d[f"{m}/node"][episode]
+    inspected = np.isfinite(d[f"{m}/inspect_time"][episode][: wd.obj_mask.shape[0]])
+    xy = np.concatenate([wd.start[None, :2], pose[:, :2]])
+    fl = floor_index(np.concatenate([wd.start[None, 2], pose[:, 2]]), wd.fh)
+    real = wd.obj_mask & (wd.obj_cls != 3)
+    count, total = int(np.sum(inspected & real)), int(np.sum(real))
     taken = set(cells.values())
-    axes = {}
-    for (r, c), (gr, gc) in cells.items():
-        axes[r, c] = fig.add_subplot(gs[gr, gc], sharex=axes.get((0, 0)), sharey=axes.get((0, 0)))
-    for r, m in enumerate(methods):
-        pose = d[f"{m}/pose"][episode]
-        node = d[f"{m}/node"][episode]
-        inspected = np.isfinite(d[f"{m}/inspect_time"][episode][: obj_mask.shape[0]])
-        xy = np.concatenate([start[None, :2], pose[:, :2]])
-        fl = floor_index(np.concatenate([start[None, 2], pose[:, 2]]), fh)
-        real = obj_mask & (obj_cls != 3)
-        count, total = int(np.sum(inspected & real)), int(np.sum(real))
-        for c, f in enumerate(floors):
-            ax = axes[r, c]
-            ax.imshow(np.where(occ[f] == 1, 1.0, 0.0), cmap="Greys", vmin=0.0, vmax=1.4, origin="lower",
-                      extent=extent, interpolation="nearest")
-            seg_ok = (fl[:-1] == f) & (fl[1:] == f)
-            segs = np.stack([xy[:-1], xy[1:]], axis=1)[seg_ok]
-            colors = [NODE_COLOR.get(nodes[int(n)], "k") for n in node[seg_ok]]
-            ax.add_collection(LineCollection(segs, colors=colors, linewidths=2.4, capstyle="round", zorder=4))
-            if f == fl[0]:
-                ax.plot(start[0], start[1], marker="*", color="k", markersize=14, linestyle="none", zorder=7)
-            if len(pose) and fl[-1] == f:
-                ax.plot(xy[-1, 0], xy[-1, 1], marker="o", markerfacecolor="white", markeredgecolor="k",
-                        markersize=8, mew=1.5, linestyle="none", zorder=7)
-            for j in np.flatnonzero(obj_mask & (obj_floor == f)):
-                _object_marker(ax, obj_pos[j, :2], int(obj_cls[j]), bool(inspected[j]))
-            if stair_top is not None:  # a staircase also shows at its top landing, one floor up
-                for j in np.flatnonzero(obj_mask & (obj_cls == 2) & (obj_floor + 1 == f)):
-                    _object_marker(ax, stair_top[j, :2], 2, bool(inspected[j]), size=8.0)
-            ax.set_xlim(extent[0], extent[1])
-            ax.set_ylim(extent[2], extent[3])
-            ax.set_aspect("equal")
-            ax.tick_params(labelsize=8)
-            floor = f", floor {f}" if len(floors) > 1 else ""
-            # At most two lines within the panel's width (about 14 characters of 9 pt text an inch).
-            title = textwrap.wrap(f"{_label(m)}{floor}: inspected {count}/{total}", max(12, int(lay.panel_w * 14)))
-            ax.set_title("\n".join(title[:2]), fontsize=9)
-            gr, gc = cells[r, c]
-            # Axis labels on the outer panels only (the maps share their axes).
-            if gc == 0:
-                ax.set_ylabel("y (m)", fontsize=9)
-            else:
-                ax.tick_params(labelleft=False)
-            if (gr + 1, gc) not in taken:
-                ax.set_xlabel("x (m)", fontsize=9)
-            else:
-                ax.tick_params(labelbottom=False)
-    lax = fig.add_subplot(gs[lay.rows, :])
+    for c, f in enumerate(wd.floors):
+        ax = axes[r, c]
+        _paths_panel(ax, wd, f, pose, xy, fl, node, inspected)
+        ax.tick_params(labelsize=8)
+        floor = f", floor {f}" if len(wd.floors) > 1 else ""
+        # At most two lines within the panel's width (about 14 characters of 9 pt text an inch).
+        title = textwrap.wrap(f"{_label(m)}{floor}: inspected {count}/{total}", max(12, int(lay.panel_w * 14)))
+        ax.set_title("\n".join(title[:2]), fontsize=9)
+        gr, gc = cells[r, c]
+        # Axis labels on the outer panels only (the maps share their axes).
+        if gc == 0:
+            ax.set_ylabel("y (m)", fontsize=9)
+        else:
+            ax.tick_params(labelleft=False)
+        if (gr + 1, gc) not in taken:
+            ax.set_xlabel("x (m)", fontsize=9)
+        else:
+            ax.tick_params(labelbottom=False)
+
+
+def _paths_legend(fig, spec, lay: PathsLayout, behaviour: list, objects: list) -> None:
+    """The band under the panels: the behaviours' colours above, the object markers below."""
+    lax = fig.add_subplot(spec)
     lax.axis("off")
     first = lax.legend(handles=behaviour, loc="upper center", ncol=lay.behaviour_cols, fontsize=9, frameon=False,
                        title="path colour: active behaviour", title_fontsize=9)
     lax.add_artist(first)
     lax.legend(handles=objects, loc="lower center", ncol=lay.object_cols, fontsize=9, frameon=False,
                title="objects (filled: inspected by that method)", title_fontsize=9)
+
+
+def paths_figure(data: StudyData, episode: int = 0) -> Figure:
+    """Robot paths of one traced episode over the floor plan, coloured by behaviour: one panel per
+    method and floor, laid out by ``paths_layout`` (methods in rows for wide maps, in columns for
+    tall ones)."""
+    d = data.details
+    k = d["world/occupancy"].shape[0]
+    if not 0 <= episode < k:
+        raise ValueError(f"episode must be in 0..{k - 1} (the traced episodes), got {episode}")
+    wd = _episode_world(d, episode)
+    methods = data.methods
+    aspect = (wd.extent[3] - wd.extent[2]) / max(wd.extent[1] - wd.extent[0], 1e-9)
+    behaviour, objects = _paths_handles(d, episode, methods, wd.nodes)
+    lay = paths_layout(aspect, len(methods), len(wd.floors), max(len(behaviour), 1), len(objects))
+    fig = _figure(lay.width, lay.height, data)
+    gs = fig.add_gridspec(lay.rows + 1, lay.cols, height_ratios=[lay.panel_h] * lay.rows + [lay.legend_h])
+    cells = {(r, c): lay.cell(r, c) for r in range(len(methods)) for c in range(len(wd.floors))}
+    axes = {}
+    for (r, c), (gr, gc) in cells.items():
+        axes[r, c] = fig.add_subplot(gs[gr, gc], sharex=axes.get((0, 0)), sharey=axes.get((0, 0)))
+    for r, m in enumerate(methods):
+        _paths_method(d, episode, wd, m, r, axes, cells, lay)
+    _paths_legend(fig, gs[lay.rows, :], lay, behaviour, objects)
     name = pathlib.Path(str(d["world/name"][episode])).name
     fig.suptitle(textwrap.fill(f"Robot paths per method (episode {episode}, {name})", int(lay.width * 7)),
                  fontsize=13)
