@@ -354,7 +354,8 @@ def _slot_to_open(objs: ObjectBelief, joined, recycle_prob):
 def _write_slot(objs: ObjectBelief, slot, write, do_join, *, joined, opened, oid, floor) -> ObjectBelief:
     """Slot ``slot`` after a detection, where ``write``: the joined slot's posterior (``do_join``) or a
     slot opened at the detection; each of ``joined`` / ``opened`` is ``(mean, cov, yaw, yaw_var,
-    class_probs)``."""
+    class_probs)`` (the opened yaw is the detection's, wrapped here)."""
+    opened = (opened[0], opened[1], obs.wrap_angle(opened[2]), *opened[3:])
     sel = lambda a, b: jnp.where(do_join, a, b)  # noqa: E731
     upd = lambda arr, val: arr.at[slot].set(jnp.where(write, val, arr[slot]))  # noqa: E731
     (m_j, c_j, yaw_j, yaw_var_j, p_j), (m_o, c_o, yaw_o, yaw_var_o, p_o) = joined, opened
@@ -390,12 +391,13 @@ def _joined_slot(objs: ObjectBelief, slot, params: SensorParams, robot, det, noi
 def _opened_slot(params: SensorParams, robot, det, prior, label_ok):
     """A detection that opens a slot: the detection itself is the position belief (its noise the
     covariance), the class prior times its likelihood the class belief. Returns
-    ``(mean, cov, yaw, yaw_var, class_probs)``."""
+    ``(mean, cov, yaw, yaw_var, class_probs)`` with the detection's yaw as it came (``_write_slot``
+    wraps it)."""
     z, z_yaw, z_label, z_score = det[:4]
     noise_new, noise_yaw_new = detection_noise(params, robot, z, z, z_label)
     dist_new = obs.geometry(params, robot.mean, z).distance
     p_new = jnp.where(label_ok, _bayes(prior, detection_log_likelihood(params, dist_new, z_label, z_score)), jnp.nan)
-    return z, noise_new, obs.wrap_angle(z_yaw), noise_yaw_new, p_new
+    return z, noise_new, z_yaw, noise_yaw_new, p_new
 
 
 def update(belief: Belief, detections: Detections, params: SensorParams, grid: Optional[OccupancyGrid] = None,

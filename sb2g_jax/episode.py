@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import Any, Callable, NamedTuple
 
 import chex
@@ -50,11 +49,11 @@ from sb2g_jax import coverage as cov
 from sb2g_jax import graph as gr
 from sb2g_jax import navigation as nav
 from sb2g_jax.agent import drift_growth, mark_arrival, reopen_rejected, traversal_allowed
-from sb2g_jax.config import NUM_CLASSES, STAIRS, PlannerConfig, SensorParams, TransitionThresholds
+from sb2g_jax.config import NUM_CLASSES, STAIRS, SensorParams, TransitionThresholds
 from sb2g_jax.coverage import coverage_exclusion, drop_blocked_goal, goal_progress, no_motion
 from sb2g_jax.grid import world_to_cell
 from sb2g_jax.observation import wrap_angle
-from sb2g_jax.robot import ROBOT
+from sb2g_jax.episode_config import EPISODE_PARAMS, EpisodeConfig, EpisodeParams, config_for
 from sb2g_jax.referee import CLOSEST_CAP, Metrics, Trace, interest_mask
 from sb2g_jax.sb2g_graph import NODES, build_graph
 
@@ -103,168 +102,6 @@ def method_flags(method: str, *, traverse_coverage: float = TRAVERSE_COVERAGE,
     if not float(traverse_frontier) >= 0.0:
         raise ValueError(f"traverse_frontier must be >= 0 m (inf: off), got {traverse_frontier}")
     return flags.replace(traverse_coverage=jnp.float32(traverse_coverage), traverse_frontier=jnp.float32(traverse_frontier))
-
-
-@dataclasses.dataclass(frozen=True)
-class EpisodeConfig:
-    """Static episode settings. ``planner.dt`` is the decision period."""
-
-    duration: float = 700.0  # s (DESIGN section 8)
-    num_slots: int = 32  # object slots of the belief
-    # Sensing at 5 Hz. Odometry: the yaw drift of a legged robot's visual-inertial odometry (about
-    # 1 degree over an episode); SimConfig's default (10x more) is a wheel-odometry worst case.
-    sim: sim.SimConfig = sim.SimConfig(sense_every=2, lidar_beams=128, odom_floor_noise=2e-4)
-    planner: PlannerConfig = PlannerConfig(horizon=4, num_primitives=12, num_samples=16, node_budget=256,
-                                           expansion_batch=32, frontier_capacity=2048, beam_width=4)
-    behavior: beh.BehaviorParams = beh.BehaviorParams()
-    clearance: float = ROBOT.radius  # m: planned paths keep cell centres this far from mapped walls (see decide)
-    clearance_cells: int = 1  # static dilation half-width (cells); exact for clearance <= 1.5 cells
-    # m: the world resolution the cell counts above and in behavior are meant for, and the ray
-    # sampling density (every cell a LIDAR or coverage ray crosses is sampled); config_for fits a
-    # config to a finer world.
-    cell_size: float = 0.25
-    escape_cells: int = 2  # free cells this close to the robot stay passable (it may stand in a margin)
-    frontier_min_cells: int = 4  # frontier cells a 5x5 window needs to count (mapping.informative_frontier)
-    uncovered_window: int = 2  # camera-uncovered free cells count as coverage targets where a
-    uncovered_min_cells: int = 12  # (2 w + 1)^2 window holds at least this many of them
-    # m: coverage targets this close to any decision pose so far are dropped (coverage_exclusion).
-    # As far as frontier_min_dist: a target the robot stood this close to without its cameras
-    # covering it (behind a wall its drifted map lacks) is not covered by coming back. At 1 m,
-    # targets 1-2 m away were ignored only while the robot stood near them, and it walked back and
-    # forth between two such clusters (4 of 20 coverage_inspect episodes lost 110-350 s).
-    visit_radius: float = 2.0
-    # A coverage goal the robot made no progress to in a whole decision (odometry moved less than
-    # this and turned less than stuck_turn) is dropped too: a robot caught on a wall corner had
-    # pushed against it for 460 s.
-    stuck_move: float = 0.05  # m
-    stuck_turn: float = 0.1  # rad
-    # A coverage goal the robot got no closer to (geodesically, by stuck_progress m beyond the best
-    # it reached) in stuck_decisions decisions in a row is dropped as well: against a wall missing
-    # from its map (the odometry had drifted 0.8 m) a robot rocked between two poses 0.45 m apart
-    # for 230 s, moving and turning in every decision.
-    stuck_progress: float = 0.25  # m
-    stuck_decisions: int = 5
-    # A search, inspection or stair goal the robot got no closer to in this many decisions in a row
-    # is unreachable (the graph gives the target up; reopen_rejected may give it back): on real
-    # floor plans robots stood in NAVIGATE against a passage their body did not fit for the rest of
-    # the episode, the oracle too (2 of 6 oracle episodes on small SLAM maps, 250 s each).
-    stuck_target_decisions: int = 10
-    nav_iters: int = 48  # distance-field sweeps per decision
-    # rad: heading error above which path following stops to turn before it moves on. pi: never;
-    # the legged robot walks sideways and backwards while it turns (within the velocity limits),
-    # where stopping to turn had taken 16% of the coverage behaviour's time.
-    turn_in_place: float = float(np.pi)
-    lookahead_cells: int = 4
-    frontier_reach_cells: int = 4
-    frontier_min_dist: float = 2.0  # m: frontier cells closer to the robot are ignored by coverage
-    # m: cameras "cover" free cells this close. 6 m: the detector's per-frame probability there is
-    # still >= 1/3 for each class of interest (FE 0.33, door 0.57, stairs 0.42 by DESIGN's
-    # defaults), so a few frames find what is there; a room is covered from its doorway and the
-    # robot need not walk to its far end (on four offices, 700 s: sb2g inspected 3.0 of 10 with
-    # 4 m, 4.5 with 6 m).
-    coverage_range: float = 6.0
-    coverage_rays: int = 13  # rays per camera for coverage (about 0.7 m apart at 6 m)
-    inspect_tolerance: float = 1.0  # m: a true object this close to the inspected slot is the one read
-    arrival_radius: float = 2.0  # m: stair slots this close to where a traversal ends are that staircase
-    association: str = "gated"
-    recycle_prob: float | None = 0.95  # a full belief reuses slots this certainly OTHER (belief.update)
-    # Duplicate slots of one object (bel.merge_duplicates, once per decision): m per class
-    # (extinguisher, door, stairs, other), below the 2 m the world keeps wall objects apart; a
-    # staircase's twin slot had sent the climb 0.5 m off.
-    merge_radius: tuple = (1.0, 1.0, 1.5, 0.0)
-    merge_prob: float = 0.7  # both slots this certain of the class
-    max_rejections: int = 2  # a slot is given up as one class at most this often (reopen_rejected)
-    # Under vmap the planner runs on sub-batches of this fraction of the batch, holding the
-    # episodes that search at that decision (bnb.search_where); speed only, not results.
-    search_fraction: float = 0.25
-
-    @property
-    def decision_steps(self) -> int:
-        return int(round(self.planner.dt / self.sim.control_dt))
-
-    @property
-    def num_decisions(self) -> int:
-        return int(round(self.duration / self.planner.dt))
-
-    def validate(self) -> "EpisodeConfig":
-        """Raises ``ValueError`` naming the field when a setting is inconsistent."""
-        self.sim.validate()
-        self.planner.validate()
-        if not self.sim.robot_radius <= self.clearance:
-            raise ValueError(f"EpisodeConfig.clearance ({self.clearance} m) must be at least sim.robot_radius "
-                             f"({self.sim.robot_radius} m): planned paths must keep the robot's body off the walls")
-        if not (self.cell_size > 0 and math.isfinite(self.cell_size)):
-            raise ValueError(f"EpisodeConfig.cell_size must be > 0 m, got {self.cell_size}")
-        if not self.duration > 0:
-            raise ValueError(f"EpisodeConfig.duration must be > 0 seconds, got {self.duration}")
-        ratio = self.planner.dt / self.sim.control_dt
-        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
-            raise ValueError(f"EpisodeConfig.planner.dt ({self.planner.dt}) must be a multiple of "
-                             f"sim.control_dt ({self.sim.control_dt})")
-        if self.num_slots < 1:
-            raise ValueError(f"EpisodeConfig.num_slots must be >= 1, got {self.num_slots}")
-        if self.frontier_reach_cells <= self.clearance_cells:
-            raise ValueError("EpisodeConfig.frontier_reach_cells must exceed clearance_cells")
-        if len(self.merge_radius) != NUM_CLASSES or any(not r >= 0 for r in self.merge_radius):
-            raise ValueError(f"EpisodeConfig.merge_radius must be {NUM_CLASSES} radii >= 0 m (one per class), "
-                             f"got {self.merge_radius}")
-        if not 0.5 <= self.merge_prob < 1:
-            raise ValueError(f"EpisodeConfig.merge_prob must be in [0.5, 1), got {self.merge_prob}")
-        if not (self.visit_radius >= 0 and self.frontier_min_dist >= 0):
-            raise ValueError(f"EpisodeConfig.visit_radius and frontier_min_dist must be >= 0 m, got {self.visit_radius}, "
-                             f"{self.frontier_min_dist}")
-        if not (self.stuck_move >= 0 and self.stuck_turn >= 0):
-            raise ValueError(f"EpisodeConfig.stuck_move and stuck_turn must be >= 0, got {self.stuck_move}, "
-                             f"{self.stuck_turn}")
-        if not self.stuck_progress > 0:
-            raise ValueError(f"EpisodeConfig.stuck_progress must be > 0 m, got {self.stuck_progress}")
-        if not (isinstance(self.stuck_target_decisions, int) and self.stuck_target_decisions >= 1):
-            raise ValueError(f"EpisodeConfig.stuck_target_decisions must be an int >= 1, got "
-                             f"{self.stuck_target_decisions!r}")
-        if not (isinstance(self.stuck_decisions, int) and self.stuck_decisions >= 1):
-            raise ValueError(f"EpisodeConfig.stuck_decisions must be an int >= 1, got {self.stuck_decisions!r}")
-        if not (isinstance(self.max_rejections, int) and self.max_rejections >= 1):
-            raise ValueError(f"EpisodeConfig.max_rejections must be an int >= 1, got {self.max_rejections!r}")
-        if not 0 <= self.turn_in_place <= np.pi:
-            raise ValueError(f"EpisodeConfig.turn_in_place must be in [0, pi] rad, got {self.turn_in_place}")
-        if not 0 < self.search_fraction <= 1:
-            raise ValueError(f"EpisodeConfig.search_fraction must be in (0, 1], got {self.search_fraction}")
-        if self.association not in bel.ASSOCIATIONS:
-            raise ValueError(f"EpisodeConfig.association must be one of {bel.ASSOCIATIONS}")
-        return self
-
-
-def config_for(config: EpisodeConfig, world) -> EpisodeConfig:
-    """``config`` with its resolution-dependent static sizes fitted to ``world`` (a concrete ``World``
-    or a stacked batch: its finest resolution ``res``; or ``res`` itself, in m).
-
-    The cell counts of a config mean metres at ``config.cell_size`` (0.25 m, the office's cells they
-    were tuned on). On a finer world each is scaled by ``cell_size / res`` (rounded up; areas by its
-    square): ``escape_cells``, ``uncovered_window`` / ``uncovered_min_cells``, ``lookahead_cells``,
-    ``frontier_reach_cells``, and the behaviours' ``standoff_window`` and ``near_goal_cells``;
-    ``clearance_cells`` becomes at least ``navigation.clearance_cells(clearance, res)`` (exact
-    clearance); ``cell_size`` becomes ``res`` (the rays then sample every cell they cross). Kept at
-    0.25 m counts on 0.1 m cells, planned paths kept 0.15 m from walls (the robot's sphere hit them),
-    the stand-off ring of 1.5 m lay outside the 1.2 m search window (the robot pushed against the wall
-    next to an extinguisher for 200 s) and "at the stand-off" meant within 0.1 m. A world no finer
-    than ``cell_size`` returns ``config`` unchanged (the office keeps its compiled program).
-    """
-    res = float(np.min(np.asarray(getattr(world, "resolution", world))))
-    if not (math.isfinite(res) and res > 0):
-        raise ValueError(f"config_for: the world's resolution must be > 0 m, got {res}")
-    cells = max(config.clearance_cells, nav.clearance_cells(config.clearance, res))
-    if res >= config.cell_size * (1 - 1e-6):
-        return config if cells == config.clearance_cells else dataclasses.replace(config, clearance_cells=cells)
-    f = config.cell_size / res
-    up = lambda n: int(math.ceil(n * f - 1e-6))  # noqa: E731
-    behavior = dataclasses.replace(config.behavior, standoff_window=up(config.behavior.standoff_window),
-                                   near_goal_cells=up(config.behavior.near_goal_cells))
-    return dataclasses.replace(
-        config, clearance_cells=cells, cell_size=res, escape_cells=up(config.escape_cells),
-        uncovered_window=up(config.uncovered_window),
-        uncovered_min_cells=int(math.ceil(config.uncovered_min_cells * f * f - 1e-6)),
-        lookahead_cells=up(config.lookahead_cells),
-        frontier_reach_cells=max(up(config.frontier_reach_cells), cells + 1), behavior=behavior)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -356,7 +193,8 @@ def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig, graph: C
                         metrics=referee.init_metrics(world), key=k_ep)
 
 
-def _check_episode_inputs(world, flags, params, belief_params, thresholds, config, behavior=None) -> None:
+def _check_episode_inputs(world, flags, params, belief_params, thresholds, config, behavior=None,
+                          episode_params=None) -> None:
     where = "episode.run_episode"
     checks.validated(where, "config", config, EpisodeConfig)
     if not isinstance(flags, MethodFlags):
@@ -384,12 +222,21 @@ def _check_episode_inputs(world, flags, params, belief_params, thresholds, confi
                 behavior.validate()
             except ValueError as err:
                 raise ValueError(f"{where}: behavior: {err}") from None
+    if episode_params is not None:
+        if not isinstance(episode_params, EpisodeParams):
+            raise TypeError(f"{where}: episode_params must be EpisodeParams (EpisodeConfig.params()), got "
+                            f"{type(episode_params).__name__}")
+        if not checks.is_traced(episode_params):
+            try:
+                episode_params.validate()
+            except ValueError as err:
+                raise ValueError(f"{where}: episode_params: {err}") from None
 
 
 def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None = None,
                 belief_params: SensorParams | None = None, thresholds: TransitionThresholds | None = None,
                 config: EpisodeConfig = EpisodeConfig(), stages: Stages = STAGES, graph: Callable = build_graph,
-                behavior: beh.BehaviorParams | None = None):
+                behavior: beh.BehaviorParams | None = None, episode_params: EpisodeParams | None = None):
     """Runs one episode (Algorithm 1) and returns ``(final EpisodeState, Trace)``. Consumes ``key``.
 
     Args:
@@ -407,6 +254,9 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
       behavior: traced behaviour settings replacing ``config.behavior`` (``BehaviorParams``: its
         floats traced, e.g. one stand-off distance per episode of a vmapped sweep, compiled once;
         its cell counts must equal ``config.behavior``'s); default ``config.behavior`` as constants.
+      episode_params: traced episode settings replacing ``config``'s fields of the same names
+        (``EpisodeParams``, e.g. ``config.params()`` with one visit radius per episode of a vmapped
+        sweep, compiled once); default ``config``'s values as constants.
 
     Equivalent to ``init_episode`` followed by ``config.num_decisions`` calls of ``decide`` (a
     ``lax.scan``); call those two directly to run an episode in chunks (e.g. to report progress).
@@ -417,17 +267,18 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
       over a stacked World for a batch), ``flags`` not ``MethodFlags``, or concrete sensor models or
       thresholds out of range.
     """
-    _check_episode_inputs(world, flags, params, belief_params, thresholds, config, behavior)
+    _check_episode_inputs(world, flags, params, belief_params, thresholds, config, behavior, episode_params)
     state = init_episode(world, key, flags, config, graph)
     step = functools.partial(decide, world, flags=flags, params=params, belief_params=belief_params,
-                             thresholds=thresholds, config=config, stages=stages, graph=graph, behavior=behavior)
+                             thresholds=thresholds, config=config, stages=stages, graph=graph, behavior=behavior,
+                             episode_params=episode_params)
     return jax.lax.scan(lambda s, _: step(s), state, None, length=config.num_decisions)
 
 
 def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorParams | None = None,
            belief_params: SensorParams | None = None, thresholds: TransitionThresholds | None = None,
            config: EpisodeConfig = EpisodeConfig(), stages: Stages = STAGES, graph: Callable = build_graph,
-           behavior: beh.BehaviorParams | None = None):
+           behavior: beh.BehaviorParams | None = None, episode_params: EpisodeParams | None = None):
     """One decision period of Algorithm 1: the stages of the module docstring, in order.
 
     Returns ``(next EpisodeState, Trace record of this decision)`` (the record's fields without the
@@ -443,6 +294,8 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     thresholds = TransitionThresholds.default() if thresholds is None else thresholds
     if behavior is not None:  # traced settings in place of the config's constants
         config = dataclasses.replace(config, behavior=behavior)
+    if episode_params is not None:
+        config = episode_params.apply(config)
     with jax.default_matmul_precision("highest"):
         return _decide(world, state, flags, params, belief_params, thresholds, config, stages, graph(config))
 
@@ -543,6 +396,6 @@ def _simulate(world, state: EpisodeState, belief, metrics, plan, field, v: beh.A
 
 
 __all__ = ["METHODS", "MethodFlags", "method_flags", "TRAVERSE_COVERAGE", "TRAVERSE_FRONTIER", "traversal_allowed",
-           "EpisodeConfig", "config_for", "Stages", "STAGES", "NODES", "build_graph", "Metrics", "EpisodeState", "Trace", "interest_mask",
+           "EpisodeConfig", "EpisodeParams", "EPISODE_PARAMS", "config_for", "Stages", "STAGES", "NODES", "build_graph", "Metrics", "EpisodeState", "Trace", "interest_mask",
            "init_episode", "run_episode", "decide", "mark_arrival", "drift_growth", "reopen_rejected",
            "coverage_exclusion", "drop_blocked_goal", "no_motion", "goal_progress", "CLOSEST_CAP"]

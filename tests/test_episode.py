@@ -102,3 +102,21 @@ def test_traversal_rule():
                 dict(traverse_frontier=float("nan"))):
         with pytest.raises(ValueError, match="traverse_"):
             ep.method_flags("sb2g", **bad)
+
+
+def test_episode_params_are_the_config_floats_as_leaves_and_checked():
+    cfg = ep.EpisodeConfig()
+    p = cfg.params().validate()
+    assert set(dataclasses.asdict(p)) == set(ep.EPISODE_PARAMS)
+    assert len(jax.tree.leaves(p)) == len(ep.EPISODE_PARAMS)  # every field a traced leaf
+    np.testing.assert_allclose(np.asarray(p.merge_radius), cfg.merge_radius)
+    swept = jax.tree.map(lambda x: np.stack([x, x]), p)  # one value per episode: a leading axis
+    assert np.shape(swept.visit_radius) == (2,) and np.shape(swept.merge_radius) == (2, 4)
+    applied = dataclasses.replace(p, visit_radius=np.float32(3.5)).apply(cfg)
+    assert float(applied.visit_radius) == 3.5 and applied.num_slots == cfg.num_slots
+    for field, value in (("merge_prob", 1.5), ("visit_radius", -1.0), ("turn_in_place", 4.0), ("stuck_progress", 0.0)):
+        with pytest.raises(ValueError, match=f"EpisodeParams.*{field}"):
+            dataclasses.replace(p, **{field: np.float32(value)}).validate()
+    with pytest.raises(TypeError, match="episode_params must be EpisodeParams"):
+        ep._check_episode_inputs(world.office(jax.random.PRNGKey(0)), ep.method_flags("sb2g"), None, None, None, cfg,
+                                 episode_params=dataclasses.asdict(p))
