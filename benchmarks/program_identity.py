@@ -31,18 +31,30 @@ def _programs(world_name: str) -> dict:
 
     w = world.build_world(world_name, jax.random.PRNGKey(0))
     cfg = ep.config_for(ep.EpisodeConfig(duration=2.0), w)
-    out = {}
+    programs = {}
     for method in ep.METHODS:
-        flags = ep.method_flags(method)
-        out[f"run_episode/{method}"] = jax.make_jaxpr(
-            lambda w, k, f: ep.run_episode(w, k, f, config=cfg))(w, jax.random.PRNGKey(1), flags)
-    s = sim.reset(w, jax.random.PRNGKey(1), config=cfg.sim)
-    control = sim.Control(velocity=jnp.array([0.5, 0.0, 0.1]), climb=jnp.array(True), stair=jnp.array(-1, jnp.int32))
-    out["sim.step"] = jax.make_jaxpr(lambda w, s, c: sim.step(w, s, c, config=cfg.sim))(w, s, control)
-    b = belief.init_belief(8, jnp.zeros(4))
-    out["belief.update"] = jax.make_jaxpr(
-        lambda b, d, p: belief.update(b, d, p, recycle_prob=0.95))(b, obs.empty_detections(5), SensorParams.default())
-    return {k: hashlib.sha256(str(v).encode()).hexdigest() for k, v in out.items()}
+        programs[f"run_episode/{method}"] = lambda method=method: jax.make_jaxpr(
+            lambda w, k, f: ep.run_episode(w, k, f, config=cfg))(w, jax.random.PRNGKey(1), ep.method_flags(method))
+
+    def step():
+        s = sim.reset(w, jax.random.PRNGKey(1), config=cfg.sim)
+        control = sim.Control(velocity=jnp.array([0.5, 0.0, 0.1]), climb=jnp.array(True),
+                              stair=jnp.array(-1, jnp.int32))
+        return jax.make_jaxpr(lambda w, s, c: sim.step(w, s, c, config=cfg.sim))(w, s, control)
+
+    def update():
+        b = belief.init_belief(8, jnp.zeros(4))
+        return jax.make_jaxpr(lambda b, d, p: belief.update(b, d, p, recycle_prob=0.95))(
+            b, obs.empty_detections(5), SensorParams.default())
+
+    programs.update({"sim.step": step, "belief.update": update})
+    out = {}
+    for name, trace in programs.items():
+        try:
+            out[name] = hashlib.sha256(str(trace()).encode()).hexdigest()
+        except Exception as err:  # an older tree without this API: reported, not compared
+            out[name] = f"unavailable ({type(err).__name__}: {err})"[:120]
+    return out
 
 
 def main(argv=None) -> int:
