@@ -3,7 +3,7 @@ analysis of the compiled chunk program, on this machine's device.
 
 For each world it compiles ``study._programs``' chunk program for a batch of 1 (and, with
 ``--batch 2``, also 2), and prints arguments + outputs + temporaries of the compiled program next to
-the estimate ``_BATCH_BYTES_FIXED + batch * episode_bytes``. The constants in study.py were fitted
+the estimate ``_BATCH_BYTES_FIXED + batch * episode_bytes``. The constants in study_memory.py were fitted
 to this on a 2-core CPU (two offices, aws_small_house, intel_lab_seattle); run it on a GPU to see
 whether its temporaries differ:
 

@@ -229,7 +229,7 @@ def _enable_cache(args) -> None:
 
 
 def _clock(seconds: float) -> str:
-    from sb2g_jax.study import _clock as clock
+    from sb2g_jax.study_progress import _clock as clock
 
     return clock(seconds)
 

@@ -11,7 +11,7 @@ How the work is split (``Cluster``):
   first. With ``P`` processes of ``L`` devices each (every process must have the same ``L``), a batch
   of ``B`` episodes (``B`` a multiple of ``P * L``) gives process ``p`` the contiguous rows
   ``[p B / P, (p + 1) B / P)`` (``Cluster.rows``), ``B / (P L)`` per device.
-* Each process builds only the worlds of its own rows, over all batches (``study._build_worlds``),
+* Each process builds only the worlds of its own rows, over all batches (``study_spec._build_worlds``),
   padded to sizes that the processes agree on (the element-wise maximum of theirs,
   ``world.stack_sizes``), which are the sizes of the single-process study; the finest resolution,
   which fits the episode settings (``episode.config_for``), is agreed the same way. Keys and flags
@@ -21,7 +21,7 @@ How the work is split (``Cluster``):
   sorts and gathers the batch's searching episodes at every decision, which crosses devices and
   processes once the batch is split.
 * Once per batch each process sends its rows' results (the per-episode reductions of
-  ``study._reduce``, and the paths of the traced episodes) to process 0 through the runtime's
+  ``study_results._reduce``, and the paths of the traced episodes) to process 0 through the runtime's
   coordination service (``Cluster.gather``), process 0 writes the checkpoint, and all meet at a
   barrier. So the results equal those of one process running the same spec on as many devices
   (the per-device programs are the same); see tests/test_distributed.py.
@@ -512,7 +512,7 @@ class Cluster:
 
     def gather_batch(self, name: str, reduced: dict, trace: dict, items: list):
         """Process 0 gets the whole batch: ``(reduced, {"pose", "node"})`` with leading axis ``B`` from
-        every process's rows (``reduced``: ``study._reduce``'s dict; ``trace``: this process's ``run_batch``
+        every process's rows (``reduced``: ``study_results._reduce``'s dict; ``trace``: this process's ``run_batch``
         trace; ``items``: its rows' ``(method, episode)``); only the traced episodes' paths travel (the
         others' rows are zeros). The other processes send theirs and get ``(None, None)``."""
         from sb2g_jax.study import TRACED_EPISODES

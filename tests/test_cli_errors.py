@@ -233,8 +233,8 @@ def test_full_output_folder_is_refused_before_the_work(place, args):
 
 
 def test_memory_over_the_device_is_refused_with_a_batch_size(place):
-    prelude = ("from sb2g_jax import study\n"
-               "study.available_memory = lambda: (100 * 2**20, 'test memory')\n")
+    prelude = ("from sb2g_jax import study_memory\n"  # where memory_plan reads it
+               "study_memory.available_memory = lambda: (100 * 2**20, 'test memory')\n")
     before = tree_hash(place)
     r = sb2g(["study", "--episodes", "40", "--batch-size", "40", "--out", place / "new"], place, prelude=prelude)
     assert_refused(r, "--batch-size 40", "a batch needs about", "per episode", "80 MiB", "use a batch size of")
