@@ -250,11 +250,18 @@ def _episode_world(d, episode: int) -> SimpleNamespace:
         start=d["world/start_pose"][episode])
 
 
-def _paths_handles(d, episode: int, methods, nodes) -> tuple[list, list]:
+def node_names(d, m: str) -> list[str]:
+    """The behaviour names that method ``m``'s trace indexes (its graph's; older study folders hold
+    only the SB2G graph's ``nodes``)."""
+    return [str(n) for n in d[f"{m}/nodes"]] if f"{m}/nodes" in d else [str(n) for n in d["nodes"]]
+
+
+def _paths_handles(d, episode: int, methods) -> tuple[list, list]:
     """The legend entries: the behaviours the paths show (their colours), then the object markers."""
-    used = sorted({int(n) for m in methods for n in d[f"{m}/node"][episode]})
-    behaviour = [Line2D([], [], color=NODE_COLOR.get(nodes[i], "k"), lw=3, label=NODE_LABEL.get(nodes[i], nodes[i]))
-                 for i in used]
+    used = list(dict.fromkeys(node_names(d, m)[int(n)] for m in methods for n in np.unique(d[f"{m}/node"][episode])))
+    order = {n: i for i, n in enumerate(str(n) for n in d["nodes"])}  # the SB2G graph's order first
+    used.sort(key=lambda n: (order.get(n, len(order)), n))
+    behaviour = [Line2D([], [], color=NODE_COLOR.get(n, "k"), lw=3, label=NODE_LABEL.get(n, n)) for n in used]
     objects = [Line2D([], [], marker=CLASS_STYLE[c][0], color=CLASS_STYLE[c][1], linestyle="none", markersize=9,
                       mew=1.8, markeredgecolor="black", label=CLASS_STYLE[c][2]) for c in (0, 1, 2)]
     objects += [Line2D([], [], marker="o", color="#d62728", markerfacecolor="white", mew=1.8, linestyle="none",
@@ -275,7 +282,7 @@ def _paths_panel(ax, wd: SimpleNamespace, f: int, pose, xy, fl, node, inspected)
               extent=extent, interpolation="nearest")
     seg_ok = (fl[:-1] == f) & (fl[1:] == f)
     segs = np.stack([xy[:-1], xy[1:]], axis=1)[seg_ok]
-    colors = [NODE_COLOR.get(wd.nodes[int(n)], "k") for n in node[seg_ok]]
+    colors = [NODE_COLOR.get(wd.nodes[int(n)], "k") for n in node[seg_ok]]  # wd.nodes: this method's
     ax.add_collection(LineCollection(segs, colors=colors, linewidths=2.4, capstyle="round", zorder=4))
     if f == fl[0]:
         ax.plot(wd.start[0], wd.start[1], marker="*", color="k", markersize=14, linestyle="none", zorder=7)
@@ -298,6 +305,7 @@ def _paths_method(d, episode: int, wd: SimpleNamespace, m: str, r: int, axes: di
     inspected; axis labels on the figure's outer panels only."""
     pose = d[f"{m}/pose"][episode]
     node = d[f"{m}/node"][episode]
+    wd = SimpleNamespace(**{**vars(wd), "nodes": node_names(d, m)})  # the colours of this method's graph
     inspected = np.isfinite(d[f"{m}/inspect_time"][episode][: wd.obj_mask.shape[0]])
     xy = np.concatenate([wd.start[None, :2], pose[:, :2]])
     fl = floor_index(np.concatenate([wd.start[None, 2], pose[:, 2]]), wd.fh)
@@ -346,7 +354,7 @@ def paths_figure(data: StudyData, episode: int = 0) -> Figure:
     wd = _episode_world(d, episode)
     methods = data.methods
     aspect = (wd.extent[3] - wd.extent[2]) / max(wd.extent[1] - wd.extent[0], 1e-9)
-    behaviour, objects = _paths_handles(d, episode, methods, wd.nodes)
+    behaviour, objects = _paths_handles(d, episode, methods)
     lay = paths_layout(aspect, len(methods), len(wd.floors), max(len(behaviour), 1), len(objects))
     fig = _figure(lay.width, lay.height, data)
     gs = fig.add_gridspec(lay.rows + 1, lay.cols, height_ratios=[lay.panel_h] * lay.rows + [lay.legend_h])

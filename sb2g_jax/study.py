@@ -32,7 +32,8 @@ chunks a progress line (bar, episodes, simulated seconds, wall time, ETA) goes t
       "obj_class" [E, O] int32, "obj_interest" [E, O] bool (episode.interest_mask) per episode and
       object slot; per method "<method>/inspect_time" [E, O] (s) and "<method>/inspect_path" [E, O]
       (m travelled) when each object was inspected (inf: never), "<method>/pose" [K, D, 4] (true pose
-      after each decision) and "<method>/node" [K, D] (index into "nodes") of episodes 0..K-1,
+      after each decision) and "<method>/node" [K, D] (index into "<method>/nodes", the names of
+      that method's graph's behaviours; "nodes" is the SB2G graph's) of episodes 0..K-1,
       K = min(TRACED_EPISODES, episodes) = 2 at most; the floor plans of those K episodes:
       "world/occupancy" [K, F, H, W] int8 (0 free, 1 occupied), "world/floor_mask" [K, F],
       "world/resolution" [K], "world/origin" [K, 2], "world/floor_height" [K], "world/start_pose" [K, 4],
@@ -164,24 +165,37 @@ def stack_flags(methods) -> ep.MethodFlags:
 class StudyParams(NamedTuple):
     """The traced settings of a study's episodes: shared by all, or one value per episode (sweeps,
     domain randomisation). A field ``None`` is the episode's default, compiled in as a constant
-    (``SensorParams.default()``, ``sensor`` for the belief, Table I, ``EpisodeConfig.behavior``)."""
+    (``SensorParams.default()``, ``sensor`` for the belief, Table I, ``EpisodeConfig.behavior``, the
+    config's ``EpisodeParams``)."""
 
     sensor: SensorParams | None = None  # the simulated detector (episode.run_episode's params)
     belief_sensor: SensorParams | None = None  # the model the robot believes in (belief_params)
     thresholds: TransitionThresholds | None = None
     behavior: beh.BehaviorParams | None = None
+    episode: ep.EpisodeParams | None = None  # the episode's tunable floats (run_episode's episode_params)
 
 
-def study_params(spec: StudySpec, *, sensor=None, belief_sensor=None, thresholds=None, behavior=None):
+# Fields added after studies were first written: hashed only when given, so that the fingerprint of
+# an older spec.json (which hashed every other field's name) still matches on resume.
+_LATER_FIELDS = ("episode",)
+NO_AXES = (None,) * len(StudyParams._fields)
+
+
+def study_params(spec: StudySpec, *, sensor=None, belief_sensor=None, thresholds=None, behavior=None,
+                 episode=None, config: ep.EpisodeConfig | None = None):
     """``(StudyParams, axes)``: the given settings (``None`` where not given: the default), and per
     field ``0`` where it holds one value per episode (every leaf with a leading axis of ``spec.episodes``, the same for
     every method) or ``None`` where it is shared. Concrete values are validated (each episode's).
 
+    ``config`` (default ``EpisodeConfig()``) gives the reference an ``episode`` must match in shape.
+
     Raises ``SpecError`` naming the field for a wrong type, shape or value.
     """
-    params = StudyParams(sensor=sensor, belief_sensor=belief_sensor, thresholds=thresholds, behavior=behavior)
+    params = StudyParams(sensor=sensor, belief_sensor=belief_sensor, thresholds=thresholds, behavior=behavior,
+                         episode=episode)
     refs = StudyParams(sensor=SensorParams.default(), belief_sensor=SensorParams.default(),
-                       thresholds=TransitionThresholds.default(), behavior=beh.BehaviorParams())
+                       thresholds=TransitionThresholds.default(), behavior=beh.BehaviorParams(),
+                       episode=(config or ep.EpisodeConfig()).params())
     axes = []
     for name, value, ref in zip(StudyParams._fields, params, refs):
         if value is None:
@@ -216,6 +230,8 @@ def _params_fingerprint(params: StudyParams) -> str:
     """SHA-256 of the settings' values (spec.json, so that a resumed study runs with the same ones)."""
     h = hashlib.sha256()
     for name, value in zip(StudyParams._fields, params):
+        if value is None and name in _LATER_FIELDS:
+            continue
         h.update(name.encode())
         for leaf in jax.tree.leaves(value):
             a = np.ascontiguousarray(np.asarray(leaf, np.float64))
@@ -224,7 +240,7 @@ def _params_fingerprint(params: StudyParams) -> str:
 
 
 @functools.lru_cache(maxsize=8)
-def _programs(config: ep.EpisodeConfig, length: int, graph=ep.build_graph, axes=(None, None, None, None)):
+def _programs(config: ep.EpisodeConfig, length: int, graph=ep.build_graph, axes=NO_AXES):
     """The jitted ``(init, chunk)`` batch functions of one EpisodeConfig, chunk length, graph builder
     and ``StudyParams`` batch axes (``study_params``; the settings' values are traced).
 
@@ -247,7 +263,8 @@ def _programs(config: ep.EpisodeConfig, length: int, graph=ep.build_graph, axes=
         def one(world, state, f, p):
             def body(s, i):
                 new, rec = ep.decide(world, s, flags=f, params=p.sensor, belief_params=p.belief_sensor,
-                                     thresholds=p.thresholds, config=config, graph=graph, behavior=p.behavior)
+                                     thresholds=p.thresholds, config=config, graph=graph, behavior=p.behavior,
+                                     episode_params=p.episode)
                 # Decisions past the episode's end (the last chunk's padding) leave the state as it is.
                 s = jax.tree.map(lambda a, b: jnp.where(i < valid, a, b), new, s)
                 return s, {k: getattr(rec, k) for k in TRACE_FIELDS}
@@ -259,7 +276,7 @@ def _programs(config: ep.EpisodeConfig, length: int, graph=ep.build_graph, axes=
 
 def run_batch(config: ep.EpisodeConfig, worlds, keys, flags: ep.MethodFlags, *, chunk: int = CHUNK_DECISIONS,
               on_chunk: Callable[[int, int], None] | None = None, graph: Callable = ep.build_graph,
-              params: StudyParams | None = None, axes: tuple = (None, None, None, None), cluster=None):
+              params: StudyParams | None = None, axes: tuple = NO_AXES, cluster=None):
     """Runs a batch of episodes in chunks of decisions; returns ``(final Metrics, trace)`` as numpy.
 
     Equal to ``jax.vmap(run_episode)(worlds, keys, flags)`` (the same ``init_episode`` and ``decide``
@@ -315,7 +332,8 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
               config: ep.EpisodeConfig | None = None, live: Callable[..., None] | None = None,
               chunk: int = CHUNK_DECISIONS, force: bool = False, memory_limit: int | None = None,
               cluster=None, sensor: SensorParams | None = None, belief_sensor: SensorParams | None = None,
-              thresholds: TransitionThresholds | None = None, behavior: beh.BehaviorParams | None = None) -> dict:
+              thresholds: TransitionThresholds | None = None, behavior: beh.BehaviorParams | None = None,
+              episode: ep.EpisodeParams | None = None) -> dict:
     """Runs (or resumes) a study and writes its outputs to ``out_dir``; returns the summary dict.
 
     Everything is checked before anything is written: the spec, the episode settings, the worlds
@@ -342,10 +360,11 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
         processes, each calling ``run_study`` with the same arguments; default ``distributed.current()``,
         or a job of one (``distributed.Local``) in a single process. Process 0 checks and writes
         ``out_dir`` and reports progress; every process returns the summary.
-      sensor, belief_sensor, thresholds, behavior: the traced settings of the episodes
+      sensor, belief_sensor, thresholds, behavior, episode: the traced settings of the episodes
         (``study_params``): the simulated detector (e.g. one fitted by ``sb2g calibrate``), the model
-        the robot believes in (default ``sensor``), the belief-set thresholds and the behaviour
-        settings (default ``config.behavior``); each shared by all episodes or with a leading axis of
+        the robot believes in (default ``sensor``), the belief-set thresholds, the behaviour settings
+        (default ``config.behavior``) and the episode's tunable floats (``episode.EpisodeParams``,
+        default ``config.params()``); each shared by all episodes or with a leading axis of
         ``spec.episodes`` (one value per episode, the same for every method: a sweep runs in one
         compiled program). Given ones are fingerprinted in spec.json.
 
@@ -364,7 +383,7 @@ def run_study(spec: StudySpec, out_dir, *, progress: Callable[[str], None] | Non
     with job.abort_on_error():  # so that the others stop at their next sync point, not at a timeout
         return _run_study(spec, pathlib.Path(out_dir), job, progress=progress, config=config, live=live,
                           chunk=chunk, force=force, memory_limit=memory_limit, sensor=sensor,
-                          belief_sensor=belief_sensor, thresholds=thresholds, behavior=behavior)
+                          belief_sensor=belief_sensor, thresholds=thresholds, behavior=behavior, episode=episode)
 
 
 def _open_checkpoints(out: pathlib.Path, spec: StudySpec, job, say):
@@ -414,8 +433,8 @@ class _Host(NamedTuple):
 
 
 def _run_study(spec: StudySpec, out: pathlib.Path, job, *, progress, config, live, chunk, force,
-               memory_limit, sensor, belief_sensor, thresholds, behavior) -> dict:
-    given = dict(sensor=sensor, belief_sensor=belief_sensor, thresholds=thresholds, behavior=behavior)
+               memory_limit, sensor, belief_sensor, thresholds, behavior, episode) -> dict:
+    given = dict(sensor=sensor, belief_sensor=belief_sensor, thresholds=thresholds, behavior=behavior, episode=episode)
     run = _start(spec, out, job, config=config, chunk=chunk, force=force, memory_limit=memory_limit, given=given)
     say = progress or (lambda _: None)
     if live is None:
@@ -428,10 +447,15 @@ def _run_study(spec: StudySpec, out: pathlib.Path, job, *, progress, config, liv
     if not job.is_writer:  # process 0's summary, once its outputs are written
         return json.loads(job.broadcast("summary", None))
     mngr.close()
-    summary = _write_outputs(out, spec, results)
+    summary = _write_outputs(out, spec, results, node_names(spec, run.config))
     job.broadcast("summary", json.dumps(summary))
     say(f"study done: {out / 'summary.json'}")
     return summary
+
+
+def node_names(spec: StudySpec, config: ep.EpisodeConfig) -> dict:
+    """``{method: its graph's node names}`` (index order of the trace's ``node``)."""
+    return {m: tuple(b.name for b in registry.get(m).graph(config).behaviors) for m in spec.methods}
 
 
 def _start(spec: StudySpec, out: pathlib.Path, job, *, config, chunk, force, memory_limit, given) -> _Run:
@@ -441,7 +465,7 @@ def _start(spec: StudySpec, out: pathlib.Path, job, *, config, chunk, force, mem
     spec.validate()
     config = dataclasses.replace(config or ep.EpisodeConfig(), duration=float(spec.duration)).validate()
     chunking(config.num_decisions, chunk)  # validates chunk
-    params, axes = study_params(spec, **given)
+    params, axes = study_params(spec, **given, config=config)
     record = _spec_record(spec, config)
     if any(v is not None for v in given.values()):
         record["parameters"] = _params_fingerprint(params)
@@ -560,7 +584,7 @@ def _store(results: dict, items, r: dict, trace: dict) -> None:
 __all__ = ["StudySpec", "SpecError", "DifferentStudyError", "NotEmptyError", "world_fingerprint",
            "check_reachable", "check_resume", "check_memory", "memory_plan", "episode_bytes", "results_bytes",
            "output_bytes", "available_memory", "check_writable", "MAX_DURATION", "MAX_SEED", "MIN_REACHABLE_AREA",
-           "MEMORY_FRACTION", "run_study", "run_batch", "StudyParams", "study_params", "stack_flags",
+           "MEMORY_FRACTION", "run_study", "run_batch", "StudyParams", "study_params", "NO_AXES", "stack_flags",
            "batch_sharding", "batch_put", "chunking", "load_results", "ProgressLine",
            "maybe_initialize_distributed", "study_worlds", "episode_keys", "summarize", "timeseries", "details",
            "TRACED_EPISODES", "CHUNK_DECISIONS", "OFFICE", "SERIES", "SCALARS", "RESULT_KEYS"]

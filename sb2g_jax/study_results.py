@@ -90,7 +90,7 @@ def timeseries(results: dict) -> dict:
     return out
 
 
-def details(spec: StudySpec, results: dict) -> dict:
+def details(spec: StudySpec, results: dict, node_names: dict | None = None) -> dict:
     """Arrays of details.npz: per-object inspection records of every episode, and the paths and floor
     plans of the first ``TRACED_EPISODES`` episodes (``sb2g_jax.study``'s docstring lists the keys)."""
     first = next(iter(results.values()))
@@ -100,6 +100,8 @@ def details(spec: StudySpec, results: dict) -> dict:
            "time": np.asarray(first["series_time"][0], np.float64), "obj_class": first["obj_class"],
            "obj_interest": first["obj_interest"]}
     for m, r in results.items():
+        # Each method's own graph: a user's method may have other behaviours than the SB2G graph's.
+        out[f"{m}/nodes"] = np.array((node_names or {}).get(m, ep.NODES))
         out[f"{m}/inspect_time"], out[f"{m}/inspect_path"] = r["inspect_time"], r["inspect_path"]
         out[f"{m}/pose"], out[f"{m}/node"] = r["trace_pose"], r["trace_node"]
     w = jax.tree.map(np.asarray, study_worlds(spec, range(k)))
@@ -117,7 +119,7 @@ def details(spec: StudySpec, results: dict) -> dict:
     return out
 
 
-def _write_outputs(out: pathlib.Path, spec: StudySpec, results: dict) -> dict:
+def _write_outputs(out: pathlib.Path, spec: StudySpec, results: dict, node_names: dict | None = None) -> dict:
     summary = summarize(results)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
     with open(out / "episodes.csv", "w", newline="") as f:
@@ -128,7 +130,7 @@ def _write_outputs(out: pathlib.Path, spec: StudySpec, results: dict) -> dict:
                 vals = [("" if not math.isfinite(float(r[k][i])) else repr(float(r[k][i]))) for k in SCALARS]
                 w.writerow([m, i, spec.worlds[i % len(spec.worlds)], *vals])
     np.savez(out / "timeseries.npz", **timeseries(results))
-    np.savez(out / "details.npz", **details(spec, results))
+    np.savez(out / "details.npz", **details(spec, results, node_names))
     return summary
 
 

@@ -24,8 +24,14 @@ def test_study_params_are_shared_or_per_episode_and_checked():
     b = beh.BehaviorParams()
     sweep = jax.tree.map(lambda x: np.array([x, 2 * x], np.float32), b)
     params, axes = st.study_params(SPEC, behavior=sweep, thresholds=TransitionThresholds.default())
-    assert axes == (None, None, None, 0) and params.sensor is None
-    assert st.study_params(SPEC)[1] == (None, None, None, None)
+    assert axes == (None, None, None, 0, None) and params.sensor is None
+    assert st.study_params(SPEC)[1] == st.NO_AXES == (None,) * 5
+    episode = jax.tree.map(lambda x: np.stack([x, x]), CONFIG.params())
+    assert st.study_params(SPEC, episode=episode)[1] == (None, None, None, None, 0)
+    with pytest.raises(st.SpecError, match="episode.*episode 0.*EpisodeParams.merge_prob"):
+        st.study_params(SPEC, episode=dataclasses.replace(episode, merge_prob=np.array([1.5, 0.7], np.float32)))
+    with pytest.raises(st.SpecError, match="episode.*EpisodeParams"):
+        st.study_params(SPEC, episode=b)
     with pytest.raises(st.SpecError, match="behavior.*episodes"):
         st.study_params(SPEC, behavior=jax.tree.map(lambda x: np.full(3, x, np.float32), b))  # 3 != 2 episodes
     bad = dataclasses.replace(sweep, standoff_fe=np.array([1.5, -1.0], np.float32))
@@ -38,18 +44,22 @@ def test_study_params_are_shared_or_per_episode_and_checked():
 
 
 def test_a_behaviour_sweep_compiles_once(tmp_path):
-    """Two batches of a stand-off sweep (different values per episode) run in one compiled chunk
-    program, and the values reach the behaviours: the inspection's stand-off goal moves with them."""
+    """Two batches of a stand-off and visit-radius sweep (different values per episode) run in one
+    compiled chunk program, and the values reach the behaviours: the inspection's stand-off goal
+    moves with them."""
     from sb2g_jax import world
     worlds = world.stack_worlds([world.office(jax.random.PRNGKey(i)) for i in range(2)])
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     flags = ep.method_flags("coverage")
-    axes = (None, None, None, 0)
+    axes = (None, None, None, 0, 0)
     b = beh.BehaviorParams()
+    per_episode = jax.tree.map(lambda x: jnp.stack([jnp.asarray(x, jnp.float32)] * 2), CONFIG.params())
     for values in ([1.0, 1.5], [2.0, 2.5]):
         sweep = dataclasses.replace(jax.tree.map(lambda x: jnp.full(2, x, jnp.float32), b),
                                     standoff_fe=jnp.asarray(values, jnp.float32))
-        st.run_batch(CONFIG, worlds, keys, flags, chunk=2, params=st.StudyParams(behavior=sweep), axes=axes)
+        visits = dataclasses.replace(per_episode, visit_radius=jnp.asarray(values, jnp.float32))
+        st.run_batch(CONFIG, worlds, keys, flags, chunk=2, params=st.StudyParams(behavior=sweep, episode=visits),
+                     axes=axes)
     _, chunk = st._programs(dataclasses.replace(CONFIG, duration=1.0), 2, ep.build_graph, axes)
     assert chunk._cache_size() == 1
     # Traced stand-offs give each episode its own goal in one vmapped call.

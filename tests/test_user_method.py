@@ -108,6 +108,10 @@ def test_a_registered_method_runs_in_a_two_episode_study(home, tmp_path):
     assert len(by["sb2g_home"]) == 2
     for a, b in zip(by["sb2g_home"], by["sb2g"]):
         assert (a["inspected"], a["path_length"]) == (b["inspected"], b["path_length"])
+    # details.npz names each method's own behaviours (the figures colour its path by them).
+    with np.load(tmp_path / "details.npz") as d:
+        assert list(d["sb2g_home/nodes"]) == [*ep.NODES, "return_home"]
+        assert list(d["sb2g/nodes"]) == list(ep.NODES)
 
 
 def test_a_registered_world_is_a_study_world():
