@@ -9,6 +9,8 @@ Usage:
   python benchmarks/trace_identity.py save before.npz --duration 200                   # 3 default offices
   python benchmarks/trace_identity.py save before.npz --duration 200 --world MAP.yaml --floors 2
   python benchmarks/trace_identity.py compare before.npz after.npz
+  python benchmarks/trace_identity.py compare runs/before runs/after   # study_methods.py --out folders:
+                                                                      # every {method}.npz of both
 """
 
 from __future__ import annotations
@@ -56,6 +58,19 @@ def save(args) -> int:
 
 
 def compare(args) -> int:
+    import os
+    if os.path.isdir(args.first) and os.path.isdir(args.second):  # study_methods.py --out folders
+        names = sorted(f for f in os.listdir(args.first) if f.endswith(".npz"))
+        missing = [f for f in names if not os.path.exists(os.path.join(args.second, f))]
+        if not names or missing:
+            print(f"nothing to compare: {args.first} holds {names}, {args.second} lacks {missing}")
+            return 2
+        codes = []
+        for f in names:
+            print(f"{f}:")
+            codes.append(compare(argparse.Namespace(first=os.path.join(args.first, f),
+                                                    second=os.path.join(args.second, f))))
+        return max(codes)
     a, b = np.load(args.first), np.load(args.second)
     bad = sorted(set(a.files) ^ set(b.files))
     for k in sorted(set(a.files) & set(b.files)):
@@ -67,7 +82,9 @@ def compare(args) -> int:
         same = (x == y) | (np.isnan(x) & np.isnan(y)) if x.dtype.kind == "f" else (x == y)
         if not np.all(same):
             bad.append(k)
-            print(f"{k}: {int(np.sum(~same))} entries differ, first at {np.argwhere(~same)[:3].tolist()}")
+            rows = np.flatnonzero(~same.reshape(same.shape[0], -1).all(1)) if same.ndim else []
+            print(f"{k}: {int(np.sum(~same))} entries differ, first at {np.argwhere(~same)[:3].tolist()}"
+                  f" (rows, i.e. episodes: {list(rows)[:20]})")
     print("identical" if not bad else f"{len(bad)} of {len(a.files)} arrays differ", f"({len(a.files)} arrays)")
     return 1 if bad else 0
 
