@@ -2,7 +2,7 @@
 
 The runner's parts that ``test_cli.test_bench_tiny`` does not run (peak, entropy, sim), with
 ``--json``, ``--record`` (into a copy of RESULTS.md) and ``--curves``; then each benchmarks/ script
-that has a tiny mode (bench_belief, bench_planner, bench_sim) in this process. Speeds are not
+that has a tiny mode (bench_belief, bench_planner, bench_sim, bench_planner_peers) in this process. Speeds are not
 asserted (benchmarks measure them); the tests check that every part runs, that its rows are
 complete and finite where they must be, and that the files appear.
 
@@ -111,3 +111,23 @@ def test_scripts_tiny(capsys):
     assert "| 6e+01 |" in text  # bench_belief's row
     assert "expected_entropy throughput" in text and "search latency" in text
     assert "bench_sim on" in text and "| 1 |" in text
+
+
+def test_planner_peers_tiny(capsys):
+    """Every planner of bench_planner_peers at n=3, T=2 (mctx / POUCT rows only where installed)."""
+    have = {m: importlib.util.find_spec(m) is not None for m in ("mctx", "pomdp_py")}
+    _script("bench_planner_peers").main(["--configs", "3:2:4:8", "--instances", "2", "--pouct-budgets", "0.01",
+                                         "--expansion-batch", "4", "--frontier", "64", "--beam-width", "2",
+                                         "--no-beam", "--fixed-sizes", "16,8,8", "--chunk", "8"])
+    text = capsys.readouterr().out
+    assert "### Planner peers: n=3, T=2" in text and "| bnb (budget 8) | 100% |" in text, text
+    rows = [line for line in text.splitlines() if line.startswith("| ") and not line.startswith("| planner")]
+    names = ["bnb", "random shooting", "CEM", "mctx Gumbel MuZero", "POUCT"]
+    assert len(rows) == len(names), rows
+    for name in names:
+        (r,) = [r for r in rows if r[2:].startswith(name)]
+        installed = {"mctx Gumbel MuZero": have["mctx"], "POUCT": have["pomdp_py"]}.get(name, True)
+        assert ("not installed: pip install '.[bench]'" in r) != installed, r
+        if installed:  # every planner's plan is feasible, so its gap is finite
+            assert "inf" not in r.split("|")[3], r
+    assert "Exhaustive optimum (n^T = 9)" in text
