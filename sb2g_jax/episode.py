@@ -205,11 +205,7 @@ def _check_episode_inputs(world, flags, params, belief_params, thresholds, confi
     for name, p in (("params", params), ("belief_params", belief_params)):
         if p is not None:
             checks.sensor_params(f"{where}: {name}", p)
-    if thresholds is not None and not checks.is_traced(thresholds):
-        try:
-            thresholds.validate()
-        except ValueError as err:
-            raise ValueError(f"{where}: thresholds: {err}") from None
+    _validate_concrete(where, "thresholds", thresholds)
     if behavior is not None:
         if not isinstance(behavior, beh.BehaviorParams):
             raise TypeError(f"{where}: behavior must be BehaviorParams, got {type(behavior).__name__}")
@@ -217,21 +213,22 @@ def _check_episode_inputs(world, flags, params, belief_params, thresholds, confi
             if getattr(behavior, name) != getattr(config.behavior, name):
                 raise ValueError(f"{where}: behavior.{name} ({getattr(behavior, name)}) must equal "
                                  f"config.behavior.{name} ({getattr(config.behavior, name)}): cell counts are static")
-        if not checks.is_traced(behavior):
-            try:
-                behavior.validate()
-            except ValueError as err:
-                raise ValueError(f"{where}: behavior: {err}") from None
+        _validate_concrete(where, "behavior", behavior)
     if episode_params is not None:
         if not isinstance(episode_params, EpisodeParams):
             raise TypeError(f"{where}: episode_params must be EpisodeParams (EpisodeConfig.params()), got "
                             f"{type(episode_params).__name__}")
-        if not checks.is_traced(episode_params):
-            try:
-                episode_params.validate()
-            except ValueError as err:
-                raise ValueError(f"{where}: episode_params: {err}") from None
+        _validate_concrete(where, "episode_params", episode_params)
 
+
+def _validate_concrete(where: str, name: str, value) -> None:
+    """``value.validate()`` for a concrete record (traced values are not checked), the error naming
+    the argument."""
+    if value is not None and not checks.is_traced(value):
+        try:
+            value.validate()
+        except ValueError as err:
+            raise ValueError(f"{where}: {name}: {err}") from None
 
 def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None = None,
                 belief_params: SensorParams | None = None, thresholds: TransitionThresholds | None = None,
