@@ -135,6 +135,9 @@ def main(argv=None):
     ap.add_argument("--resolution", type=float, default=None, help="world cell size (m); default world.from_ros_map's")
     ap.add_argument("--duration", default="700", help="seconds, or 'auto' for world.study_duration per map")
     ap.add_argument("--methods", default=",".join(ep.METHODS))
+    ap.add_argument("--rules", default=None,
+                    help="stair traversal rules to compare, comma separated COVERAGE:FRONTIER_M (e.g. "
+                         "0.8:inf,1:inf); each method runs once per rule on the same worlds, named method@rule")
     ap.add_argument("--raw-config", action="store_true",
                     help="the default EpisodeConfig as it is, without episode.config_for (the world's resolution)")
     ap.add_argument("--seed", type=int, default=1, help="episode keys: split(PRNGKey(seed), E)")
@@ -148,9 +151,12 @@ def main(argv=None):
         saved = {m: at_duration(s, np.asarray(meta["durations"])) for m, s in saved.items()}
         print_report(saved, meta["names"], np.asarray(meta["index"]))
         return
-    methods = args.methods.split(",")
-    for m in methods:
+    rules = [None] if not args.rules else [tuple(float(v) for v in r.split(":")) for r in args.rules.split(",")]
+    base = args.methods.split(",")
+    for m in base:
         ep.method_flags(m)
+    runs = [(m if r is None else f"{m}@{r[0]:g}:{r[1]:g}", m, r) for m in base for r in rules]
+    methods = [name for name, _, _ in runs]
     root = pathlib.Path(args.maps_dir)
     folders = [root / n for n in args.maps.split(",")] if args.maps else sorted(p for p in root.iterdir() if p.is_dir())
     maps = [map_yaml(f) for f in folders]
@@ -178,9 +184,11 @@ def main(argv=None):
             {"methods": methods, "names": [p.parent.name for p in maps], "index": index.tolist(),
              "durations": durations.tolist(), "floors": args.floors, "episodes": args.episodes, "notes": notes}))
     saved = {}
-    for i, m in enumerate(methods):
+    for i, (m, method, r) in enumerate(runs):
+        flags = (ep.method_flags(method) if r is None else
+                 ep.method_flags(method, traverse_coverage=r[0], traverse_frontier=r[1]))
         t0 = time.perf_counter()
-        final, trace = jax.block_until_ready(run(batch, keys, ep.method_flags(m)))
+        final, trace = jax.block_until_ready(run(batch, keys, flags))
         wall = time.perf_counter() - t0
         print(f"  {m}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}", flush=True)
         if args.out:

@@ -71,11 +71,14 @@ def view(maps: mapping.MapState, pose, floor, *, floor_height, climbing, goal_re
     escape = (jnp.maximum(jnp.abs(rr - cell[0]), jnp.abs(cc - cell[1])) <= cfg.escape_cells) & (
         grid.data != OCCUPIED)
     escape = escape.at[cell[0], cell[1]].set(True)
-    known = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells) | (
-        escape & (grid.data == FREE))
+    # Doorways whose passable cells meet only diagonally in the robot's map are joined (walls
+    # excepted): without it a room the robot had walked into was sealed behind it.
+    not_wall = grid.data != OCCUPIED
+    known = nav.join_diagonals(nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells),
+                               grid.data == FREE) | (escape & (grid.data == FREE))
     known = known.at[cell[0], cell[1]].set(True)
-    strict = nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells,
-                             unknown_is_free=True).at[cell[0], cell[1]].set(True)
+    strict = nav.join_diagonals(nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells,
+                                                unknown_is_free=True), not_wall).at[cell[0], cell[1]].set(True)
     # Paths may start through the escape cells; goals (stand-offs) are chosen on the strict map,
     # where the robot's body fits.
     no_plan = beh.SearchPlan(velocity=jnp.zeros(3), feasible=jnp.zeros((), bool), gain=jnp.zeros(()))

@@ -93,6 +93,11 @@ class BehaviorParams:
     # m: this close to the viewpoint the robot walks to it facing the staircase (APPROACH) instead of
     # following a path, which turns it to its direction of travel and the staircase out of view.
     stair_view_hold: float = 1.0
+    # Decisions at the viewpoint without a better stair precision before the climb gives the
+    # staircase up (REJECTED as stairs; ``reopen_rejected`` gives it back once): from some viewpoints
+    # (a top landing seen from the passable cell nearest to a viewpoint the body does not fit) the
+    # detections and the odometry's drift balance above the precision a safe climb needs.
+    stair_wait: float = 20.0
     approach_gain: float = 2.0  # 1/s, proportional gain of the APPROACH controller
     approach_speed: float = 0.4  # m/s cap of the APPROACH controller
 
@@ -105,7 +110,8 @@ class BehaviorParams:
         """
         import numpy as np  # noqa: PLC0415 (validation of concrete values only)
         positive = {"standoff_fe", "standoff_door", "inspect_hold", "arrive_tol", "yaw_tol", "stair_pos_tol",
-                    "stair_yaw_tol", "stair_pos_std", "stair_yaw_std", "approach_gain", "approach_speed"}
+                    "stair_yaw_tol", "stair_pos_std", "stair_yaw_std", "approach_gain", "approach_speed",
+                    "stair_wait"}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if f.name in _BEHAVIOR_STATIC:
@@ -225,6 +231,16 @@ class StartFloor(NamedTuple):
     """The stair behaviour's memory."""
 
     floor: chex.Array  # [] int32 the floor the behaviour started on
+    best: chex.Array  # [] the best stair precision reached at the viewpoint (stair_precision; inf: none yet)
+    wait: chex.Array  # [] int32 decisions at the viewpoint since it last improved
+
+
+def stair_precision(objects, target, params: BehaviorParams) -> chex.Array:
+    """``[]``: how far the believed stair pose of slot ``target`` is from the precision the approach
+    needs, as the larger of ``pos_std / stair_pos_std`` and ``yaw_std / stair_yaw_std`` (< 1: precise)."""
+    t = jnp.maximum(target, 0)
+    pos_std, yaw_std = bel.max_std(objects.cov[t, :2, :2]), jnp.sqrt(objects.yaw_var[t])
+    return jnp.maximum(pos_std / params.stair_pos_std, yaw_std / params.stair_yaw_std)
 
 
 def _standoff(ctx: Context[AgentView], target, standoff_m, params: BehaviorParams):
@@ -383,6 +399,20 @@ def stair_aligned(ctx: Context, target, params: BehaviorParams) -> chex.Array:
     return (pos_err <= params.stair_pos_tol) & (yaw_err <= params.stair_yaw_tol)
 
 
+def _stair_phase(ctx: Context, target, params: BehaviorParams):
+    """``(to_bottom, precise)``: the robot's planar distance to the believed stair bottom (m), and
+    whether the believed stair pose is precise enough to approach (strictly, or within the
+    hysteresis band once past the viewpoint)."""
+    t = jnp.maximum(target, 0)
+    o = ctx.objects
+    to_bottom = jnp.linalg.norm(ctx.robot_pose[:2] - o.mean[t, :2])
+    started = to_bottom <= params.stair_view - 0.25  # past the viewpoint: on the final approach
+    pos_std, yaw_std = bel.max_std(o.cov[t, :2, :2]), jnp.sqrt(o.yaw_var[t])
+    strict = (pos_std < params.stair_pos_std) & (yaw_std < params.stair_yaw_std)
+    slack = params.stair_std_hysteresis
+    return to_bottom, strict | (started & (pos_std < params.stair_pos_std * slack) & (yaw_std < params.stair_yaw_std * slack))
+
+
 def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
     """Look at the staircase, align with its believed bottom pose, switch gait and climb; done on the next floor.
 
@@ -395,7 +425,9 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
     ``stair_pos_tol`` / ``stair_yaw_tol``. The phase follows from where the robot stands, not from a
     clock: closer to the bottom than the viewpoint, the approach continues, and the climb starts
     once aligned, while the belief stays within ``stair_std_hysteresis`` times those precisions;
-    outside that band the robot returns to the viewpoint.
+    outside that band the robot returns to the viewpoint. The wait at the viewpoint is bounded:
+    its memory counts the decisions held there since the precision last improved by 2 %
+    (``StartFloor.wait``), and the graph gives the staircase up after ``stair_wait`` of them.
     """
     def policy(ctx: Context[AgentView], target, key):
         del key
@@ -411,12 +443,7 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
         # see the staircase and the precision the climb needs never comes.
         view = jnp.where(jnp.any(view & data.passable), view, _nearest_cell(data.grid, data.passable, view_xy))
         view_centre = mask_centre(data.grid, view)
-        to_bottom = jnp.linalg.norm(ctx.robot_pose[:2] - o.mean[t, :2])
-        started = to_bottom <= params.stair_view - 0.25  # past the viewpoint: on the final approach
-        pos_std, yaw_std = bel.max_std(o.cov[t, :2, :2]), jnp.sqrt(o.yaw_var[t])
-        strict = (pos_std < params.stair_pos_std) & (yaw_std < params.stair_yaw_std)
-        slack = params.stair_std_hysteresis
-        precise = strict | (started & (pos_std < params.stair_pos_std * slack) & (yaw_std < params.stair_yaw_std * slack))
+        to_bottom, precise = _stair_phase(ctx, target, params)
         near = to_bottom <= params.stair_view + 0.5
         aligned = stair_aligned(ctx, target, params)
         nav_plan = plan_of(view.shape, NAVIGATE, goal=view, goal_yaw=yaw)
@@ -437,13 +464,28 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
         return (ctx.floor != ctx.memory["climb_stairs"].floor) & ~ctx.extra.climbing
 
     # Memory: the floor the behaviour started on (done once the robot stands on another).
-    memory = Memory(init=lambda shape: StartFloor(floor=jnp.int32(0)), enter=lambda state, ctx: StartFloor(floor=ctx.floor))
+    def fresh(floor):
+        return StartFloor(floor=jnp.asarray(floor, jnp.int32), best=jnp.full((), jnp.inf), wait=jnp.zeros((), jnp.int32))
+
+    def update(state: StartFloor, ctx: Context[AgentView], target, out: Outcome, active):
+        # Waiting: holding at the viewpoint (an APPROACH plan while the belief is not precise; a
+        # precise one is the final approach) on the floor; the count restarts whenever the
+        # precision improves by 2 %.
+        _, precise = _stair_phase(ctx, target, params)
+        waiting = active & (out.plan.mode == APPROACH) & out.on_floor & ~ctx.extra.climbing & ~precise
+        prec = stair_precision(ctx.objects, target, params)
+        better = prec < 0.98 * state.best
+        best = jnp.where(waiting & better, prec, state.best)
+        wait = jnp.where(waiting, jnp.where(better, 0, state.wait + 1), state.wait).astype(jnp.int32)
+        return state._replace(best=best, wait=wait)
+
+    memory = Memory(init=lambda shape: fresh(0), enter=lambda state, ctx: fresh(ctx.floor), update=update)
     return Behavior(name="climb_stairs", policy=policy, done=done, label=STAIRS, memory=memory)
 
 
 _NAMES = {FIRE_EXTINGUISHER: "fe", DOOR: "door", STAIRS: "stairs"}
 
 __all__ = ["IDLE", "NAVIGATE", "VELOCITY", "CLIMB", "APPROACH", "Plan", "plan_of", "approach_velocity", "BehaviorParams",
-           "SearchPlan", "AgentView", "MemoryShape", "Outcome", "Hold", "StartFloor", "target_certain", "mask_centre",
+           "SearchPlan", "AgentView", "MemoryShape", "Outcome", "Hold", "StartFloor", "stair_precision", "target_certain", "mask_centre",
            
            "active_search", "inspection", "stair_climbing", "at_standoff", "stair_aligned"]

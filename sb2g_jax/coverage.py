@@ -9,7 +9,7 @@ while that is still a target and was reachable (commitment), instead of switchin
 another target becomes marginally nearer.
 
 The behaviour owns its state (``CoverageMemory``: the goal it drove to, the progress made to it,
-the visited cells per floor) and prepares, at every decision whatever node is active, its inputs
+the visited cells per floor, which floors still had a target when the robot last stood there) and prepares, at every decision whatever node is active, its inputs
 (``CoverageInputs``: the goal cells, whether any target is left, the floor's camera coverage and
 the distance to the nearest target), which the episode's stair traversal rule reads too.
 """
@@ -39,6 +39,7 @@ class CoverageMemory(NamedTuple):
     best: chex.Array  # [] cells: nearest geodesic distance to that goal reached so far (goal_progress)
     stall: chex.Array  # [] int32 decisions in a row without getting nearer to it (goal_progress)
     visited: chex.Array  # [F, H, W] bool cells within visit_radius of where the robot decided
+    open_floors: chex.Array  # [F] bool the floor had a coverage target at the robot's last decision there (True: not yet stood on)
 
 
 class CoverageInputs(NamedTuple):
@@ -135,7 +136,8 @@ def goal_progress(field: chex.Array, start_cell: chex.Array, end_cell: chex.Arra
 
 def init_memory(shape: MemoryShape) -> CoverageMemory:
     return CoverageMemory(goal=jnp.full(2, jnp.nan), best=jnp.full((), jnp.inf), stall=jnp.zeros((), jnp.int32),
-                          visited=jnp.zeros((shape.num_floors, shape.height, shape.width), bool))
+                          visited=jnp.zeros((shape.num_floors, shape.height, shape.width), bool),
+                          open_floors=jnp.ones(shape.num_floors, bool))
 
 
 def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[CoverageMemory, CoverageInputs]:
@@ -178,7 +180,10 @@ def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[Co
     d_target = jnp.min(jnp.where(approach, from_robot, jnp.inf)) * grid.resolution
     inputs = CoverageInputs(goal=f_goal, has_target=has_frontier, covered_fraction=mapping.coverage_fraction(v.fmap),
                             target_dist=d_target)
-    return memory._replace(visited=memory.visited.at[floor].set(visited)), inputs
+    # A floor is open until the robot decides there with no target left (mid-climb the floor
+    # under the robot is neither: its map is not the one the climb leads to).
+    open_floors = memory.open_floors.at[floor].set(jnp.where(v.climbing, memory.open_floors[floor], has_frontier))
+    return memory._replace(visited=memory.visited.at[floor].set(visited), open_floors=open_floors), inputs
 
 
 def update(memory: CoverageMemory, ctx: Context[AgentView], target, out: Outcome, active, config) -> CoverageMemory:
@@ -194,7 +199,7 @@ def update(memory: CoverageMemory, ctx: Context[AgentView], target, out: Outcome
         progress_cells=cfg.stuck_progress / ctx.extra.grid.resolution, stall_decisions=cfg.stuck_decisions)
     visited = drop_blocked_goal(memory.visited[ctx.floor], out.plan.goal, caught | stalled, cfg.frontier_reach_cells)
     return CoverageMemory(goal=jnp.where(active, out.goal_xy, jnp.nan), best=best, stall=stall,
-                          visited=memory.visited.at[ctx.floor].set(visited))
+                          visited=memory.visited.at[ctx.floor].set(visited), open_floors=memory.open_floors)
 
 
 def coverage(config) -> Behavior:

@@ -41,6 +41,7 @@ from sb2g_jax.config import FIRE_EXTINGUISHER, DOOR, STAIRS, TransitionThreshold
 from sb2g_jax.floors import floor_index
 
 REJECTED = 2
+CLOSEST_CAP = 5.0  # m: referee.CLOSEST_CAP, the cap of the episode's closest-distance metric (not imported: no simulator here)
 CAUSES = ("floor_not_reached", "never_seen", "lost", "rejected", "unconfirmed", "uncertain", "not_reached")
 INTEREST = (FIRE_EXTINGUISHER, DOOR, STAIRS)
 
@@ -124,8 +125,8 @@ def miss_causes(saved: Mapping[str, np.ndarray], *, thresholds: TransitionThresh
     Needs ``inspected [E, O]``, ``trace_pose``, ``belief_mean [E, N, 3]``, ``belief_cov``,
     ``belief_class_probs [E, N, L]``, ``belief_status``, ``belief_active``, ``belief_floor``,
     ``world_obj_pos [E, O, 3]``, ``world_obj_class``, ``world_obj_floor``, ``world_obj_mask``;
-    ``closest [E, O]`` (closest planar distance reached) when present, else it is computed from the
-    trace poses.
+    ``closest [E, O]`` (the closest planar distance reached, per control step) refines the distance
+    computed from the trace poses where it is below its cap ``referee.CLOSEST_CAP``.
     """
     th = TransitionThresholds.default() if thresholds is None else thresholds
     search_p, behavior_p = float(th.search_prob), float(th.behavior_prob)
@@ -141,10 +142,11 @@ def miss_causes(saved: Mapping[str, np.ndarray], *, thresholds: TransitionThresh
             cls = int(saved["world_obj_class"][e, o])
             fl = int(saved["world_obj_floor"][e, o])
             on_floor = floor_index(pose[e, :, 2], floor_height) == fl
-            if "closest" in saved:
-                closest = float(saved["closest"][e, o])
-            else:
-                closest = float(np.min(np.linalg.norm(pose[e, on_floor, :2] - pos[:2], axis=-1), initial=np.inf))
+            # From the trace poses: the episode's ``closest`` metric starts at its cap (5 m, below
+            # ``seen_m``), so on its own it would call every object far from the robot's path seen.
+            closest = float(np.min(np.linalg.norm(pose[e, on_floor, :2] - pos[:2], axis=-1), initial=np.inf))
+            if "closest" in saved and float(saved["closest"][e, o]) < CLOSEST_CAP:
+                closest = min(closest, float(saved["closest"][e, o]))  # per control step, finer than the trace
             active = np.asarray(saved["belief_active"][e], bool) & (np.asarray(saved["belief_floor"][e]) == fl)
             dist = np.linalg.norm(np.asarray(saved["belief_mean"][e, :, :2], np.float64) - pos[:2], axis=-1)
             dist = np.where(active, dist, np.inf)

@@ -237,6 +237,35 @@ def traversable(grid: OccupancyGrid, *, clearance, radius_cells: Optional[int] =
     return free & ~near
 
 
+def join_diagonals(passable: chex.Array, allowed: chex.Array) -> chex.Array:
+    """``passable`` with the two other cells of every 2 x 2 block whose passable cells meet only
+    diagonally added where ``allowed`` (e.g. not occupied).
+
+    In a map built from LIDAR scans a doorway's jambs are rarely aligned with the grid: its cells
+    with the body's clearance (:func:`traversable`) then form a chain that meets only at cell
+    corners, which no diagonal step may cut (:func:`distance_field`) and no straight segment of
+    :func:`follow` may cross, and the room behind is sealed although the robot fits. The cells
+    added lie in the clearance margin, at least ``resolution * sqrt(2) / 2`` from the walls'
+    squares; they are not walls (``allowed``). One pass: blocks made whole here are not examined
+    again.
+
+    Args:
+      passable: ``[H, W] bool``.
+      allowed: ``[H, W] bool`` cells that may be added.
+
+    Returns:
+      ``[H, W] bool``, a superset of ``passable``.
+    """
+    chex.assert_equal_shape([passable, allowed])
+    p = passable.astype(bool)
+    right, down, diag = _shift(p, 0, -1, False), _shift(p, -1, 0, False), _shift(p, -1, -1, False)
+    main = p & diag & ~right & ~down  # block at (r, c): (r, c) and (r+1, c+1) passable, the others not
+    anti = right & down & ~p & ~diag  # (r, c+1) and (r+1, c) passable, the others not
+    add = (_shift(main, 0, 1, False) | _shift(main, 1, 0, False)  # main: add (r, c+1) and (r+1, c)
+           | anti | _shift(anti, 1, 1, False))  # anti: add (r, c) and (r+1, c+1)
+    return p | (add & allowed.astype(bool))
+
+
 # ----------------------------------------------------------------------------------------------
 # Distance field
 
@@ -564,5 +593,5 @@ def standoff_goal(grid: OccupancyGrid, target_xy: chex.Array, facing_yaw, stando
 
 __all__ = [
     "NavInfo", "SQRT2", "clearance_cells", "traversable", "distance_field", "follow", "follow_info", "at_goal",
-    "frontier_goal", "standoff_goal", "dilate",
+    "frontier_goal", "standoff_goal", "dilate", "join_diagonals",
 ]

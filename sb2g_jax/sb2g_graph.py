@@ -16,7 +16,11 @@ One graph holds every edge, and the traced ``episode.MethodFlags`` switch edges 
 Stairs are a task choice as well as a belief condition: the robot searches for and traverses a
 staircase only once its floor is covered (``Context.floor_covered``, the stair traversal rule), and
 until the climb starts a slot of the floor entering ``B^l`` (or, with active search,
-``B^search-l``) takes precedence, as it would over coverage. A user's own graph is built the same
+``B^search-l``) takes precedence, as it would over coverage. Two stair edges bound what the
+traversal rule alone leaves open: a floor with nothing left to cover takes a staircase it
+traversed before back to a floor the robot left with coverage targets (the transfer), and a climb
+whose viewpoint never gives the precision the approach needs gives the staircase up after
+``BehaviorParams.stair_wait`` decisions there. A user's own graph is built the same
 way from ``graph`` records and this module's behaviours (see the README's "Your own behaviour").
 """
 
@@ -30,7 +34,7 @@ from sb2g_jax import behaviors as beh
 from sb2g_jax import belief as bel
 from sb2g_jax import coverage as cov
 from sb2g_jax import graph as gr
-from sb2g_jax.config import DOOR, FIRE_EXTINGUISHER, STAIRS
+from sb2g_jax.config import DOOR, FIRE_EXTINGUISHER, INSPECTED, STAIRS, TO_INSPECT
 
 NODES = ("coverage", "search_fe", "search_door", "search_stairs", "inspect_fe", "inspect_door", "climb_stairs")
 _SEARCH_NODE = {FIRE_EXTINGUISHER: "search_fe", DOOR: "search_door", STAIRS: "search_stairs"}
@@ -89,10 +93,53 @@ def _stairs_confirmed(ctx, target):
     return gr.EdgeResult(fire=jnp.any(ok), target=jnp.where(jnp.any(ok), best, gr.NO_TARGET))
 
 
+def _transfer(tol):
+    """Coverage -> climb a staircase taken before (a transfer): this floor has no coverage target
+    left, another floor still had one when the robot last stood there, and a staircase end of
+    this floor at floor level was traversed (``INSPECTED``, class certain): the nearest one.
+
+    Without it a robot that had taken both staircases stood on a covered floor for the rest of
+    the episode while the floor it had left early held objects it never saw. Each transfer
+    starts from a floor that has just closed (no target), so with two floors it cannot repeat
+    unless the floor it leads to reopens."""
+    def cond(ctx, target):
+        del target
+        o, th = ctx.objects, ctx.thresholds
+        mem, inputs = _owned(ctx.memory, cov.NAME), _owned(ctx.inputs, cov.NAME)
+        if mem is None or inputs is None:
+            return gr.EdgeResult(fire=jnp.zeros((), bool), target=jnp.int32(gr.NO_TARGET))
+        open_floors = mem.open_floors
+        elsewhere = jnp.any(open_floors & (jnp.arange(open_floors.shape[0]) != ctx.floor))
+        ok = (o.active & (o.status == INSPECTED) & (o.floor == ctx.floor) & (o.class_probs[:, STAIRS] > th.behavior_prob)
+              & _at_floor_level(ctx, tol))
+        fire = ~inputs.has_target & elsewhere & jnp.any(ok) & ~ctx.extra.climbing
+        dist = jax.vmap(lambda m, c: bel.expected_distance(m, c, ctx.robot_pose))(o.mean, o.cov)
+        best = jnp.argmin(jnp.where(ok, dist, jnp.inf)).astype(jnp.int32)
+        return gr.EdgeResult(fire=fire, target=jnp.where(fire, best, gr.NO_TARGET))
+    return cond
+
+
 def _goal_unreachable(ctx, target):
     """Search gives up (``REJECTED``) when no path through the known and unknown space leads to the
     target's stand-off: the object cannot be observed from anywhere the robot can go."""
     return gr.EdgeResult(fire=~ctx.extra.goal_reachable, target=jnp.int32(gr.NO_TARGET))
+
+
+def _stair_wait_over(wait):
+    """Climb -> coverage (``REJECTED``): the robot held at the staircase's viewpoint for ``wait``
+    decisions without its stair precision improving (``behaviors.stair_climbing``'s memory)."""
+    def cond(ctx, target):
+        del target
+        mem = _owned(ctx.memory, "climb_stairs")
+        fire = jnp.zeros((), bool) if mem is None else (mem.wait >= wait) & ~ctx.extra.climbing
+        return gr.EdgeResult(fire=fire, target=jnp.int32(gr.NO_TARGET))
+    return cond
+
+
+def _owned(store, name):
+    """``store[name]`` (a behaviour's memory or inputs), or ``None`` in a context built without them
+    (a hand-built ``Context``): the edges that read them then cannot fire."""
+    return None if store is None else store.get(name)
 
 
 def build_graph(config=None) -> gr.Graph:
@@ -126,6 +173,11 @@ def build_graph(config=None) -> gr.Graph:
         edges.append(gr.Edge("coverage", _SEARCH_NODE[label], _gated(gr.enters_search_set(label), "search")))
     edges.append(gr.Edge("coverage", "search_stairs", _gated(gr.when_floor_covered(
         _level_only(_confirmed_excluded(gr.enters_search_set(STAIRS), STAIRS), tol)), "search")))
+    # Last: nothing left here, another floor left early: back by a staircase taken before.
+    # The end becomes a traversal to do again (TO_INSPECT), so the climb's rules apply to it as to
+    # any staircase: done -> INSPECTED, a goal it cannot reach or a wait too long -> REJECTED.
+    edges.append(gr.Edge("coverage", "climb_stairs", _gated(_transfer(tol), "inspect"),
+                         effect=gr.set_status(TO_INSPECT, which="new")))
     for label in (FIRE_EXTINGUISHER, DOOR, STAIRS):
         node = _SEARCH_NODE[label]
         edges.append(gr.Edge(node, "coverage", gr.target_lost))
@@ -149,6 +201,9 @@ def build_graph(config=None) -> gr.Graph:
         edges.append(gr.Edge(node, "coverage", gr.target_in_reject_set(label), effect=gr.mark_rejected))
         # No path to the stand-off (or the staircase's viewpoint): give the target up.
         edges.append(gr.Edge(node, "coverage", _goal_unreachable, effect=gr.mark_rejected))
+        if label == STAIRS:
+            # A viewpoint from which the climb's precision never comes: give the staircase up.
+            edges.append(gr.Edge(node, "coverage", _stair_wait_over(params.stair_wait), effect=gr.mark_rejected))
         edges.append(gr.Edge(node, "coverage", gr.behavior_done, effect=gr.mark_inspected))
     # On the way to a staircase (before the climb starts; after the edges above, so that an arrival
     # is marked done first) the floor's objects still come first: a slot that enters B^l or

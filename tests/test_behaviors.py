@@ -141,3 +141,42 @@ def test_stair_viewpoint_the_robot_does_not_fit_falls_back_to_the_nearest_passab
     assert np.argwhere(np.asarray(plan.goal)).tolist() == [[8, 7]]
     open_plan = policy(ctx._replace(extra=view()._replace(flags=ep.method_flags("sb2g"))), jnp.int32(0), jax.random.PRNGKey(0))
     assert np.argwhere(np.asarray(open_plan.goal)).tolist() == [[8, 9]]  # the viewpoint itself when it fits
+
+
+def test_the_stair_wait_counts_decisions_at_the_viewpoint_without_better_precision():
+    """``stair_climbing``'s memory: a decision holding at the viewpoint (APPROACH, belief not
+    precise) adds one to ``wait`` unless the precision improved by 2 %, which restarts it; the final
+    approach, a navigation, another node's decision or a climb leave it as it is."""
+    params = beh.BehaviorParams()
+    b = beh.stair_climbing(params)
+    o = bel.init_objects(4)
+
+    def ctx(std_xy, climbing=False):
+        obj = o.replace(active=o.active.at[0].set(True), mean=o.mean.at[0].set(jnp.array([2.0, 0.0, 0.0])),
+                        cov=o.cov.at[0].set(std_xy ** 2 * jnp.eye(3)), yaw=o.yaw.at[0].set(0.0),
+                        yaw_var=o.yaw_var.at[0].set(1e-4),
+                        class_probs=o.class_probs.at[0].set(jnp.array([0.0, 0.0, 1.0, 0.0])))
+        return gr.Context(objects=obj, robot_pose=jnp.array([2.0 - params.stair_view, 0.0, 0.0, 0.0]),
+                          floor=jnp.int32(0), floor_covered=jnp.asarray(True), behavior_done=jnp.asarray(False),
+                          thresholds=TH, extra=view(climbing=jnp.asarray(climbing)))
+
+    def outcome(mode):
+        plan = beh.plan_of((H, W), mode, point=jnp.zeros(2))
+        z2 = jnp.zeros(2, jnp.int32)
+        return beh.Outcome(plan=plan, field=jnp.zeros((H, W)), goal_xy=jnp.zeros(2), cell=z2, end_cell=z2,
+                           start_pose=jnp.zeros(4), end_pose=jnp.zeros(4), on_floor=jnp.asarray(True), dt=1.0)
+
+    update = jax.jit(b.memory.update)
+    state = b.memory.enter(b.memory.init(None), ctx(0.2))
+    loose = 1.3 * params.stair_pos_std
+    state = update(state, ctx(loose), jnp.int32(0), outcome(beh.APPROACH), jnp.asarray(True))
+    assert int(state.wait) == 0 and np.isclose(float(state.best), 1.3, rtol=1e-4)  # first: an improvement on inf
+    for k in range(1, 4):
+        state = update(state, ctx(0.99 * loose), jnp.int32(0), outcome(beh.APPROACH), jnp.asarray(True))
+        assert int(state.wait) == k  # 1 % better is no improvement
+    for unchanged in ((ctx(loose), beh.NAVIGATE, True), (ctx(loose), beh.APPROACH, False),
+                      (ctx(loose, climbing=True), beh.APPROACH, True), (ctx(0.5 * params.stair_pos_std), beh.APPROACH, True)):
+        c, mode, active = unchanged
+        assert int(update(state, c, jnp.int32(0), outcome(mode), jnp.asarray(active)).wait) == 3
+    state = update(state, ctx(0.9 * loose), jnp.int32(0), outcome(beh.APPROACH), jnp.asarray(True))
+    assert int(state.wait) == 0

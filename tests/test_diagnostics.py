@@ -117,3 +117,15 @@ def test_miss_causes_each_stage():
     table = dg.cause_table(saved)
     assert table["fire_extinguisher"]["lost"] == 1 and table["door"]["rejected"] == 1
     assert sum(sum(t.values()) for t in table.values()) == 5
+
+
+def test_the_capped_closest_metric_does_not_make_a_far_object_seen():
+    """``closest`` starts at its cap (5 m, below ``seen_m``): an object the robot never came near is
+    ``never_seen`` from the trace poses, and an uncapped ``closest`` refines them (``lost``)."""
+    from sb2g_jax import referee
+    assert dg.CLOSEST_CAP == referee.CLOSEST_CAP
+    saved = _saved_for_causes()
+    saved["closest"] = np.full((1, 6), referee.CLOSEST_CAP)
+    assert dict(dg.miss_causes(saved)[0])[0] == "never_seen"
+    saved["closest"][0, 0] = 2.0  # a control step between two decisions passed 2 m from it
+    assert dict(dg.miss_causes(saved)[0])[0] == "lost"

@@ -181,3 +181,66 @@ def test_a_finished_climb_marks_the_staircase_inspected_on_the_floor_it_arrived_
     # Not yet done (still on the way, or climbing): the off-level rule holds as before.
     node, _, objects = TRANSITION(climb, jnp.int32(0), ctx._replace(behavior_done=jnp.asarray(False)))
     assert int(node) == IDX["coverage"] and int(objects.status[0]) == REJECTED
+
+
+def _stair_slot(status, z=0.05):
+    o = bel.init_objects(4)
+    return o.replace(active=o.active.at[0].set(True), mean=o.mean.at[0].set(jnp.array([2.0, 0.0, z])),
+                     cov=o.cov.at[0].set(0.01 * jnp.eye(3)), status=o.status.at[0].set(status),
+                     class_probs=o.class_probs.at[0].set(jnp.array([0.0, 0.0, 0.99, 0.01])))
+
+
+def _with_coverage(ctx, *, has_target, open_floors):
+    from sb2g_jax import coverage as cov
+    mem = cov.CoverageMemory(goal=jnp.full(2, jnp.nan), best=jnp.full((), jnp.inf), stall=jnp.zeros((), jnp.int32),
+                             visited=jnp.zeros((2, 16, 16), bool), open_floors=jnp.asarray(open_floors))
+    inputs = cov.CoverageInputs(goal=jnp.zeros((16, 16), bool), has_target=jnp.asarray(has_target),
+                                covered_fraction=jnp.float32(1.0), target_dist=jnp.float32(jnp.inf))
+    return ctx._replace(memory={"coverage": mem}, inputs={"coverage": inputs})
+
+
+def test_a_covered_floor_takes_a_traversed_staircase_back_to_a_floor_left_early():
+    # Evidence (benchmarks/RESULTS.md, "Issue 20 ... session 13"): on aws_small_house as a two-floor
+    # world sb2g stood on a covered floor for most of the episode after taking both staircases.
+    """The transfer edge: no coverage target left here, another floor still had one when the robot
+    left it, and a staircase end of this floor was traversed (INSPECTED): climb it again (the end is
+TO_INSPECT again, so the climb's own rules apply to it). Not when
+    this floor has targets, every other floor was closed, the end was given up, or the method does
+    not inspect (coverage only)."""
+    cov_node = jnp.int32(IDX["coverage"])
+
+    def node_after(status=INSPECTED, has_target=False, open_floors=(False, True), flags="sb2g", climbing=False):
+        ctx = context(_stair_slot(status), flags=flags, data=view(climbing=jnp.asarray(climbing)))
+        node, target, _ = TRANSITION(cov_node, jnp.int32(-1), _with_coverage(ctx, has_target=has_target,
+                                                                             open_floors=open_floors))
+        return int(node), int(target)
+
+    assert node_after() == (IDX["climb_stairs"], 0)
+    ctx = _with_coverage(context(_stair_slot(INSPECTED)), has_target=False, open_floors=(False, True))
+    assert int(TRANSITION(cov_node, jnp.int32(-1), ctx)[2].status[0]) == 0  # a traversal to do again: TO_INSPECT
+    assert node_after(flags="coverage_inspect") == (IDX["climb_stairs"], 0)
+    assert node_after(has_target=True)[0] == IDX["coverage"]
+    assert node_after(open_floors=(False, False))[0] == IDX["coverage"]
+    assert node_after(open_floors=(True, False))[0] == IDX["coverage"]  # only this floor is open
+    assert node_after(status=REJECTED)[0] == IDX["coverage"]
+    assert node_after(flags="coverage")[0] == IDX["coverage"]
+    assert node_after(climbing=True)[0] == IDX["coverage"]
+
+
+def test_a_climb_that_waits_at_its_viewpoint_too_long_gives_the_staircase_up():
+    # Evidence (benchmarks/RESULTS.md, "Issue 20 ... session 12 diagnosis"): one episode held a top
+    # landing's viewpoint from 150 s to 600 s at a precision of 0.132 m against the 0.125 m needed.
+    """The climb's memory counts decisions at the viewpoint without better precision; at
+    ``stair_wait`` of them the staircase is given up (REJECTED), below it the climb goes on."""
+    from sb2g_jax import behaviors as beh
+    climb = jnp.int32(IDX["climb_stairs"])
+    limit = beh.BehaviorParams().stair_wait
+
+    def after(wait):
+        mem = beh.StartFloor(floor=jnp.int32(0), best=jnp.float32(1.3), wait=jnp.int32(wait))
+        ctx = context(_stair_slot(0), covered=True)._replace(memory={"climb_stairs": mem})
+        node, _, objects = TRANSITION(climb, jnp.int32(0), ctx)
+        return int(node), int(objects.status[0])
+
+    assert after(int(limit) - 1) == (IDX["climb_stairs"], 0)
+    assert after(int(limit)) == (IDX["coverage"], REJECTED)

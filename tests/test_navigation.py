@@ -454,3 +454,55 @@ def test_follow_walks_while_it_turns_with_turn_threshold_pi():
     assert abs(float(stop[0])) < 1e-6 and abs(float(stop[1])) < 1e-6 and float(stop[2]) < 0
     assert float(walk[1]) < -0.1 and abs(float(walk[1])) <= 0.5 + 1e-6  # sideways to the right = world +x
     assert float(walk[2]) == pytest.approx(float(stop[2]))  # and turns as before
+
+
+def _join_diagonals_reference(passable, allowed):
+    """Loop over every 2 x 2 block (float-free NumPy reference of ``join_diagonals``)."""
+    p = np.asarray(passable, bool)
+    out = p.copy()
+    h, w = p.shape
+    for r in range(h - 1):
+        for c in range(w - 1):
+            a, b, d_, e = p[r, c], p[r, c + 1], p[r + 1, c], p[r + 1, c + 1]
+            if a and e and not b and not d_:
+                cells = [(r, c + 1), (r + 1, c)]
+            elif b and d_ and not a and not e:
+                cells = [(r, c), (r + 1, c + 1)]
+            else:
+                continue
+            for rr, cc in cells:
+                out[rr, cc] |= bool(allowed[rr, cc])
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_join_diagonals_matches_the_block_loop(seed):
+    rng = np.random.default_rng(seed)
+    passable = rng.random((9, 11)) < 0.4
+    allowed = rng.random((9, 11)) < 0.7
+    got = np.asarray(nav.join_diagonals(jnp.asarray(passable), jnp.asarray(allowed)))
+    np.testing.assert_array_equal(got, _join_diagonals_reference(passable, allowed))
+    assert np.all(got >= passable) and np.all(got <= (passable | allowed))
+
+
+def test_a_doorway_that_meets_only_diagonally_is_joined():
+    # Evidence (benchmarks/RESULTS.md, "Issue 20 ... session 13"): on aws_small_house sb2g stood in a
+    # room whose doorway its map had narrowed to a diagonal chain; every goal outside was unreachable.
+    """Two rooms split by a diagonal wall with a doorway (its jambs 3 cells apart on each axis, as
+    in that map): with the body's clearance the doorway's passable cells meet only at corners, so
+    no path crosses it; joined, the far room is reachable. The wall without the doorway stays
+    sealed, and a wall cell is never added."""
+    def fields(gap):
+        r, c = np.meshgrid(np.arange(16), np.arange(16), indexing="ij")
+        g = np.where((r + c == 15) & ~(gap & (r >= 6) & (r < 8)), OCCUPIED, FREE).astype(np.int8)
+        grid = OccupancyGrid(data=jnp.asarray(g), resolution=jnp.float32(0.25), origin=jnp.zeros(2))
+        passable = nav.traversable(grid, clearance=0.3, radius_cells=1)
+        goal = jnp.zeros((16, 16), bool).at[13, 13].set(True)
+        joined = nav.join_diagonals(passable, grid.data != OCCUPIED)
+        assert not np.any(np.asarray(joined) & (g == OCCUPIED))
+        return (float(nav.distance_field(passable, goal, max_iters=48)[2, 2]),
+                float(nav.distance_field(joined, goal, max_iters=48)[2, 2]))
+
+    before, after = fields(gap=True)
+    assert not np.isfinite(before) and np.isfinite(after)
+    assert fields(gap=False) == (np.inf, np.inf)
