@@ -51,13 +51,23 @@ def set_floor_map(maps: mapping.MapState, f, m: mapping.MapState) -> mapping.Map
     return jax.tree.map(lambda a, b: a.at[f].set(b), maps, m)
 
 
-def view(maps: mapping.MapState, pose, floor, *, floor_height, climbing, goal_reachable, flags, config) -> beh.AgentView:
+def squeeze_clearance(clearance, resolution):
+    """``[]`` m: the clearance of a squeeze, one cell less than ``clearance`` (occupied cells of the
+    robot's map over-state a wall by up to a cell) but at least half a cell plus a millimetre (a
+    cell next to a wall stays blocked)."""
+    return jnp.maximum(clearance - resolution, 0.5 * resolution + 1e-3)
+
+
+def view(maps: mapping.MapState, pose, floor, *, floor_height, climbing, goal_reachable, flags, config,
+         squeeze=False) -> beh.AgentView:
     """The robot's view of its floor at a decision (``plan`` left empty; ``agent.plan`` fills it).
 
     Args:
       maps: the robot's maps, leading axis F.
       pose: ``[4]`` its pose estimate; ``floor``: ``[]`` int32 its floor.
       config: the ``EpisodeConfig`` (clearance, escape cells).
+      squeeze: ``[]`` bool, plan with :func:`squeeze_clearance` instead of ``config.clearance``
+        (coverage's recovery once the robot's map seals it in; ``coverage.CoverageMemory.squeeze``).
     """
     cfg = config
     fmap = floor_map(maps, floor)
@@ -74,17 +84,19 @@ def view(maps: mapping.MapState, pose, floor, *, floor_height, climbing, goal_re
     # Doorways whose passable cells meet only diagonally in the robot's map are joined (walls
     # excepted): without it a room the robot had walked into was sealed behind it.
     not_wall = grid.data != OCCUPIED
-    known = nav.join_diagonals(nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells),
+    clearance = jnp.where(squeeze, squeeze_clearance(cfg.clearance, grid.resolution), cfg.clearance)
+    known = nav.join_diagonals(nav.traversable(grid, clearance=clearance, radius_cells=cfg.clearance_cells),
                                grid.data == FREE) | (escape & (grid.data == FREE))
     known = known.at[cell[0], cell[1]].set(True)
-    strict = nav.join_diagonals(nav.traversable(grid, clearance=cfg.clearance, radius_cells=cfg.clearance_cells,
+    strict = nav.join_diagonals(nav.traversable(grid, clearance=clearance, radius_cells=cfg.clearance_cells,
                                                 unknown_is_free=True), not_wall).at[cell[0], cell[1]].set(True)
     # Paths may start through the escape cells; goals (stand-offs) are chosen on the strict map,
     # where the robot's body fits.
     no_plan = beh.SearchPlan(velocity=jnp.zeros(3), feasible=jnp.zeros((), bool), gain=jnp.zeros(()))
+    from_robot = nav.distance_field(known, (rr == cell[0]) & (cc == cell[1]), max_iters=cfg.nav_iters)
     return beh.AgentView(grid=grid, passable=strict, known_passable=known, path_passable=strict | escape, fmap=fmap,
                          cell0=cell0, cell=cell, floor_z=floor * floor_height, climbing=climbing,
-                         goal_reachable=goal_reachable, flags=flags, plan=no_plan)
+                         goal_reachable=goal_reachable, flags=flags, plan=no_plan, from_robot=from_robot)
 
 
 def plan(graph: gr.Graph, node, target, ctx: gr.Context, belief_params, config, key) -> beh.SearchPlan:

@@ -158,6 +158,7 @@ class AgentView(NamedTuple):
     goal_reachable: chex.Array  # [] bool the active behaviour's goal was reachable at the last decision
     flags: Any  # the method's traced settings (episode.MethodFlags)
     plan: SearchPlan  # the planner's answer (Behavior.wants_plan), this decision
+    from_robot: Any = None  # [H, W] cells: distance field from the robot over known_passable (None: not given)
 
 
 class MemoryShape(NamedTuple):
@@ -249,6 +250,16 @@ def _standoff(ctx: Context[AgentView], target, standoff_m, params: BehaviorParam
     o = ctx.objects
     goal, yaw = nav.standoff_goal(data.grid, o.mean[t, :2], o.yaw[t], standoff_m, passable=data.passable,
                                   window_cells=params.standoff_window)
+    if data.from_robot is not None:
+        # A stand-off the robot can walk to through known space first: the ring around a wall-mounted
+        # object also holds cells of pockets no path reaches (a corner of the next room, a niche), and
+        # the unreachable goal made the oracle give real extinguishers up in one decision. The
+        # unrestricted choice stays for objects whose ring lies in unexplored space.
+        reach = jnp.isfinite(data.from_robot)
+        goal_r, yaw_r = nav.standoff_goal(data.grid, o.mean[t, :2], o.yaw[t], standoff_m,
+                                          passable=data.passable & reach, window_cells=params.standoff_window)
+        found = jnp.any(goal_r)
+        goal, yaw = jnp.where(found, goal_r, goal), jnp.where(found, yaw_r, yaw)
     # No stand-off cell fits (e.g. the object is in unexplored space, or its believed position and
     # facing are still poor -- a mean off the map or inside a wall): head for the passable cell
     # nearest to it, from where it is seen better; the object's own cell when none is passable.

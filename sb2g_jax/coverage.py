@@ -9,7 +9,8 @@ while that is still a target and was reachable (commitment), instead of switchin
 another target becomes marginally nearer.
 
 The behaviour owns its state (``CoverageMemory``: the goal it drove to, the progress made to it,
-the visited cells per floor, which floors still had a target when the robot last stood there) and prepares, at every decision whatever node is active, its inputs
+the visited cells per floor, which floors still had a target when the robot last stood there, and
+the decisions left in a squeeze: planning with less clearance once the robot's map seals it in) and prepares, at every decision whatever node is active, its inputs
 (``CoverageInputs``: the goal cells, whether any target is left, the floor's camera coverage and
 the distance to the nearest target), which the episode's stair traversal rule reads too.
 """
@@ -40,6 +41,7 @@ class CoverageMemory(NamedTuple):
     stall: chex.Array  # [] int32 decisions in a row without getting nearer to it (goal_progress)
     visited: chex.Array  # [F, H, W] bool cells within visit_radius of where the robot decided
     open_floors: chex.Array  # [F] bool the floor had a coverage target at the robot's last decision there (True: not yet stood on)
+    squeeze: chex.Array  # [] int32 decisions left that plan with the squeeze clearance (agent.view)
 
 
 class CoverageInputs(NamedTuple):
@@ -137,7 +139,7 @@ def goal_progress(field: chex.Array, start_cell: chex.Array, end_cell: chex.Arra
 def init_memory(shape: MemoryShape) -> CoverageMemory:
     return CoverageMemory(goal=jnp.full(2, jnp.nan), best=jnp.full((), jnp.inf), stall=jnp.zeros((), jnp.int32),
                           visited=jnp.zeros((shape.num_floors, shape.height, shape.width), bool),
-                          open_floors=jnp.ones(shape.num_floors, bool))
+                          open_floors=jnp.ones(shape.num_floors, bool), squeeze=jnp.zeros((), jnp.int32))
 
 
 def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[CoverageMemory, CoverageInputs]:
@@ -160,7 +162,8 @@ def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[Co
     # Exploration first (the LIDAR maps rooms through their doorways from the corridor), then the
     # space the cameras have not seen; both goals come from one distance field from the robot.
     passable = v.known_passable
-    from_robot = nav.distance_field(passable, (rr == cell[0]) & (cc == cell[1]), max_iters=cfg.nav_iters)
+    from_robot = (nav.distance_field(passable, (rr == cell[0]) & (cc == cell[1]), max_iters=cfg.nav_iters)
+                  if v.from_robot is None else v.from_robot)  # (agent.view computes it on known_passable)
     g_explore, has_explore = nav.frontier_goal(grid, pose, passable, explore & ~excluded, max_iters=cfg.nav_iters,
                                                reach_cells=cfg.frontier_reach_cells, from_robot=from_robot)
     g_unseen, has_unseen = nav.frontier_goal(grid, pose, passable, unseen & ~excluded, max_iters=cfg.nav_iters,
@@ -183,7 +186,14 @@ def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[Co
     # A floor is open until the robot decides there with no target left (mid-climb the floor
     # under the robot is neither: its map is not the one the climb leads to).
     open_floors = memory.open_floors.at[floor].set(jnp.where(v.climbing, memory.open_floors[floor], has_frontier))
-    return memory._replace(visited=memory.visited.at[floor].set(visited), open_floors=open_floors), inputs
+    # Sealed in: targets are left on the floor but none is reachable with the body's clearance.
+    # The robot's map over-states walls (a LIDAR return marks its whole cell; returns grazing a
+    # corner mark the free cell beyond it), which narrows doorways it walked through until no path
+    # leads back: plan with the squeeze clearance for the next squeeze_decisions decisions.
+    sealed = ~has_frontier & jnp.any((explore | unseen) & ~excluded) & ~v.climbing
+    squeeze = jnp.where(memory.squeeze > 0, memory.squeeze - 1, jnp.where(sealed, cfg.squeeze_decisions, 0))
+    return memory._replace(visited=memory.visited.at[floor].set(visited), open_floors=open_floors,
+                           squeeze=squeeze.astype(jnp.int32)), inputs
 
 
 def update(memory: CoverageMemory, ctx: Context[AgentView], target, out: Outcome, active, config) -> CoverageMemory:
@@ -199,7 +209,8 @@ def update(memory: CoverageMemory, ctx: Context[AgentView], target, out: Outcome
         progress_cells=cfg.stuck_progress / ctx.extra.grid.resolution, stall_decisions=cfg.stuck_decisions)
     visited = drop_blocked_goal(memory.visited[ctx.floor], out.plan.goal, caught | stalled, cfg.frontier_reach_cells)
     return CoverageMemory(goal=jnp.where(active, out.goal_xy, jnp.nan), best=best, stall=stall,
-                          visited=memory.visited.at[ctx.floor].set(visited), open_floors=memory.open_floors)
+                          visited=memory.visited.at[ctx.floor].set(visited), open_floors=memory.open_floors,
+                          squeeze=memory.squeeze)
 
 
 def coverage(config) -> Behavior:

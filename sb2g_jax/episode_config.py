@@ -62,6 +62,9 @@ class EpisodeConfig:
     # must not stand in NAVIGATE against a passage its body does not fit.
     stuck_target_decisions: int = 10
     nav_iters: int = 48  # distance-field sweeps per decision
+    # Decisions a squeeze lasts once coverage finds targets left but none reachable (coverage.prepare):
+    # paths then keep squeeze_clearance (one cell less than the body's, at least half a cell).
+    squeeze_decisions: int = 10
     # rad: heading error above which path following stops to turn before it moves on. pi: never;
     # the legged robot walks sideways and backwards while it turns (within the velocity limits),
     # so stopping to turn only costs time.
@@ -136,6 +139,10 @@ class EpisodeConfig:
         if not (isinstance(self.stuck_target_decisions, int) and self.stuck_target_decisions >= 1):
             raise ValueError(f"EpisodeConfig.stuck_target_decisions must be an int >= 1, got "
                              f"{self.stuck_target_decisions!r}")
+        if not (isinstance(self.squeeze_decisions, int) and not isinstance(self.squeeze_decisions, bool)
+                and self.squeeze_decisions >= 0):
+            raise ValueError(f"EpisodeConfig.squeeze_decisions must be an int >= 0 (0: no squeeze), got "
+                             f"{self.squeeze_decisions!r}")
         if not (isinstance(self.stuck_decisions, int) and self.stuck_decisions >= 1):
             raise ValueError(f"EpisodeConfig.stuck_decisions must be an int >= 1, got {self.stuck_decisions!r}")
         if not (isinstance(self.max_rejections, int) and self.max_rejections >= 1):

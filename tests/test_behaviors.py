@@ -180,3 +180,27 @@ def test_the_stair_wait_counts_decisions_at_the_viewpoint_without_better_precisi
         assert int(update(state, c, jnp.int32(0), outcome(mode), jnp.asarray(active)).wait) == 3
     state = update(state, ctx(0.9 * loose), jnp.int32(0), outcome(beh.APPROACH), jnp.asarray(True))
     assert int(state.wait) == 0
+
+
+def test_a_stand_off_the_robot_can_walk_to_comes_first():
+    # Evidence (benchmarks/RESULTS.md, "Issue 20 ... session 13"): the oracle gave real extinguishers
+    # up in one decision when their nominal stand-off lay in a pocket no path reached.
+    """With the view's distance field from the robot, the stand-off is chosen among the cells it
+    reaches (the nominal cell in front of the object otherwise); without a reachable one, the
+    unrestricted choice stays (a target whose ring lies in unexplored space)."""
+    policy = jax.jit(beh.inspection(0).policy)
+    o = one_slot(0.95, std=0.1, mean=(2.0, 0.0, 1.0))
+    o = o.replace(yaw=o.yaw.at[0].set(jnp.pi))  # facing -x: the nominal stand-off cell is (7, 9)
+    robot = jnp.array([-3.0, -3.0, 0.0, 0.0])
+
+    def goal(from_robot):
+        ctx = context(o, data=view(from_robot=from_robot))._replace(robot_pose=robot)
+        return np.argwhere(np.asarray(policy(ctx, jnp.int32(0), jax.random.PRNGKey(0)).goal)).tolist()
+
+    assert goal(None) == [[7, 9]]
+    everywhere = jnp.ones((H, W))
+    assert goal(everywhere) == [[7, 9]]
+    pocket = everywhere.at[5:10, 7:11].set(jnp.inf)  # the cells in front of the object: no path
+    cells = goal(pocket)
+    assert cells and all(np.isfinite(np.asarray(pocket)[r, c]) for r, c in cells)
+    assert goal(jnp.full((H, W), jnp.inf)) == [[7, 9]]  # nothing reachable: as without the field

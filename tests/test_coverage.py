@@ -206,3 +206,39 @@ def test_goal_progress_blocks_only_after_stall_decisions_without_a_new_best(dist
         assert b == want, (t, distances, stall)
         if want:  # dropped: the next decision starts afresh from where it stands
             best, count = float(end), 0
+
+
+def test_a_robot_sealed_in_by_its_map_squeezes_for_a_bounded_number_of_decisions():
+    # Evidence (benchmarks/RESULTS.md, "Issue 20 ... session 13"): sb2g stood in a room of
+    # aws_small_house for 450 s; its map had narrowed the doorway it came through (a phantom
+    # return at each jamb) until no path with the body's clearance led out.
+    """A doorway the robot's map narrowed below the body's clearance: coverage finds its targets
+    beyond it unreachable (``sealed``) and starts a squeeze; the next view plans with the squeeze
+    clearance, through which the targets are reachable; the squeeze counts down and ends."""
+    import jax.numpy as jnp
+    from sb2g_jax import agent, coverage as cov, episode as ep, graph as gr, mapping
+    from sb2g_jax.grid import FREE, OCCUPIED, UNKNOWN
+    from agent_views import TH
+
+    cfg = ep.EpisodeConfig(squeeze_decisions=3).validate()
+    h, w = 20, 20
+    g = np.full((h, w), FREE, np.int8)
+    g[10, :] = OCCUPIED
+    g[10, 8:11] = FREE  # a 0.75 m doorway ...
+    g[11, 8] = g[9, 10] = OCCUPIED  # ... narrowed by two phantom returns at its jambs
+    g[17:, :] = UNKNOWN  # unexplored space beyond: coverage targets
+    log_odds = np.where(g == OCCUPIED, 2.0, np.where(g == FREE, -2.0, 0.0)).astype(np.float32)
+    fmap = mapping.init_map(h, w, resolution=0.25)
+    fmap = fmap.replace(log_odds=jnp.asarray(log_odds), coverage=jnp.asarray(g == FREE))  # seen: only the unknown is left
+    maps = jax.tree.map(lambda a: a[None], fmap)
+    pose = jnp.array([1.125, 0.875, 0.25, 0.0])  # row 3, col 4: below the wall
+    from sb2g_jax.behaviors import MemoryShape
+    mem = cov.init_memory(MemoryShape(num_floors=1, height=h, width=w))
+    for reachable, left in ((False, 3), (True, 2), (True, 1), (True, 0), (False, 3)):
+        v = agent.view(maps, pose, jnp.int32(0), floor_height=5.0, climbing=jnp.zeros((), bool),
+                       goal_reachable=jnp.ones((), bool), flags=ep.method_flags("sb2g"), config=cfg,
+                       squeeze=mem.squeeze > 0)
+        ctx = gr.Context(objects=None, robot_pose=pose, floor=jnp.int32(0), floor_covered=jnp.asarray(False),
+                         behavior_done=jnp.asarray(False), thresholds=TH, extra=v)
+        mem, inputs = cov.prepare(mem, ctx, cfg)
+        assert bool(inputs.has_target) == reachable and int(mem.squeeze) == left
