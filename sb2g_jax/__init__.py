@@ -28,7 +28,7 @@ import importlib
 
 __version__ = "0.1.0"
 
-_SUBMODULES = ("active_search", "agent", "batching", "behaviors", "belief", "bnb", "calib_fit", "calib_likelihood",
+_SUBMODULES = ("active_search", "agent", "batching", "behaviors", "belief", "belief_soa", "bnb", "calib_fit", "calib_likelihood",
                "calib_log", "calib_plot", "calib_sim", "calibrate", "checks", "collect", "compile_cache", "config",
                "coverage", "distributed", "entropy", "episode", "floors", "graph", "grid", "linalg3", "mapping", "methods", "navigation",
                "observation", "raster", "referee", "robot", "ros_map", "sb2g_graph", "sensor_io", "sim", "study",
@@ -57,7 +57,7 @@ def __dir__():
 
 
 __all__ = [
-    "active_search", "agent", "batching", "behaviors", "belief", "bnb", "calibrate", "checks", "distributed", "episode", "graph",
+    "active_search", "agent", "batching", "behaviors", "belief", "belief_soa", "bnb", "calibrate", "checks", "distributed", "episode", "graph",
     "collect", "config", "coverage", "entropy", "floors", "grid", "methods", "referee", "robot", "sb2g_graph", "mapping",
     "navigation", "observation", "sim", "study", "world",
     "PlannerConfig", "SearchResult",

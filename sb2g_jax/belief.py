@@ -39,7 +39,6 @@ Choices DESIGN leaves open, made here:
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple, Optional
 
 import chex
@@ -47,6 +46,7 @@ import jax
 import jax.numpy as jnp
 
 from sb2g_jax import checks
+from sb2g_jax.belief_soa import distance_off_axis
 from sb2g_jax import observation as obs
 from sb2g_jax.config import INSPECTED, OTHER, TO_INSPECT, SensorParams
 from sb2g_jax.floors import floor_index  # noqa: F401 (belief.floor_index: the one rule)
@@ -152,8 +152,9 @@ def detection_update(mean, cov, class_probs, robot_pose, z_pos, z_label, z_score
     The class belief is multiplied by ``p_d[l] * C[l, z_l] * N(z_s; mu_s[l](d), score_sigma^2)``
     for every class ``l`` and renormalised; ``p_d`` is *not* gated by the field of view (the
     detection is the evidence of visibility). The position takes a Kalman update with ``H = I3``
-    and the noise ``R`` of the detected label (Joseph form). ``d``, ``beta``, ``p_d`` and ``R`` are
-    all evaluated at the prior mean. Yaw is not touched.
+    and the noise ``R`` of the detected label (Joseph form). ``d``, ``beta``, ``p_d`` and ``R`` are all
+    evaluated at the prior mean. Yaw is not touched. For large batches on a CPU see
+    ``belief_soa.detection_update_soa`` (the same update, one array per component).
 
     Args:
       mean: ``[3]`` prior position mean.
@@ -188,23 +189,8 @@ def detection_update(mean, cov, class_probs, robot_pose, z_pos, z_label, z_score
 
 
 def _distance_off_axis(params: SensorParams, robot_pose: chex.Array, obj_pos: chex.Array):
-    """``(d, beta)`` of ``observation.geometry``, written for speed under ``vmap``.
-
-    Scalar per coordinate and per camera (no reductions over axes of length 3), the bearing from
-    the element-wise ``observation.atan2`` and the wrap from ``floor`` (``jnp.mod`` is a libm
-    ``fmodf`` per element on CPUs). Equal to ``geometry``'s values to float32 round-off.
-    """
-    dx, dy, dz = (obj_pos[..., i] - robot_pose[..., i] for i in range(3))
-    sq = dx * dx + dy * dy + dz * dz
-    pos = sq > 0
-    distance = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
-    bearing = jnp.where(distance > 0, obs.atan2(dy, dx) - robot_pose[..., 3], 0.0)
-    beta = None
-    for c in range(params.num_cameras):
-        off = bearing - params.cam_yaw[..., c]
-        off = jnp.abs(off - (2.0 * math.pi) * jnp.floor((off + math.pi) * (0.5 / math.pi)))
-        beta = off if beta is None else jnp.minimum(beta, off)
-    return distance, beta
+    """``(d, beta)`` of ``observation.geometry``, written for speed under ``vmap`` (``belief_soa``'s)."""
+    return distance_off_axis(params, [robot_pose[..., i] for i in range(4)], [obj_pos[..., i] for i in range(3)])
 
 
 def miss_update(mean, class_probs, robot_pose, params: SensorParams, grid: Optional[OccupancyGrid] = None):

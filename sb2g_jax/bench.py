@@ -10,7 +10,9 @@ Parts (``--parts``, default all):
 * ``belief``: single-object detection updates per second (``belief.detection_update`` vmapped
   over ``--belief-batch`` objects, ``--reps`` successive updates fused in one ``fori_loop``) against
   a loop-free NumPy float64 implementation of the same equations (DESIGN section 4). The two are
-  checked to agree.
+  checked to agree. A second row times ``belief_soa.detection_update_soa`` (the same update with
+  one ``[B]`` array per component) on the same batch, converted by ``to_soa`` before timing (the
+  conversion's time is in the row's note), also checked against NumPy.
 * ``entropy``: ``entropy.expected_entropy`` sample-steps per second (``S`` sequences x ``K``
   samples x ``T`` steps, open space) against a NumPy float64 implementation of the same objective
   on the same uniforms (checked to agree).

@@ -87,6 +87,26 @@ def _belief_rate(params, n: int, reps: int, repeats: int, seed: int):
     return n * reps / t, compile_s, once, dev
 
 
+def _belief_soa_rate(params, n: int, reps: int, repeats: int, seed: int, dev):
+    """``belief_soa.detection_update_soa`` fused as ``_belief_programs``; the batch converted by
+    ``to_soa`` before timing. Returns ``(rate, compile_s, conversion_s, one_call_outputs)``."""
+    from sb2g_jax import belief_soa as soa
+
+    mean, cov, probs, pose, z, label, score = dev
+    to_soa = jax.jit(soa.to_soa)
+    conv_s = timed(lambda: to_soa(mean, cov, probs), repeats=repeats).run_s
+    objs = to_soa(mean, cov, probs)
+    pose_c, z_c = tuple(pose[:, i] for i in range(4)), tuple(z[:, i] for i in range(3))
+
+    @jax.jit
+    def fused(o):
+        return jax.lax.fori_loop(0, reps, lambda _, s: soa.detection_update_soa(s, pose_c, z_c, label, score, params), o)
+
+    compile_s, t = _median_time(lambda: fused(objs), repeats)
+    once = soa.from_soa(jax.jit(soa.detection_update_soa)(objs, pose_c, z_c, label, score, params))
+    return n * reps / t, compile_s, conv_s, once
+
+
 def bench_belief(cfg: BenchConfig) -> list[Row]:
     from sb2g_jax import SensorParams
 
@@ -107,6 +127,14 @@ def bench_belief(cfg: BenchConfig) -> list[Row]:
                 np_rate, rate / np_rate, compile_s, "agree to 2e-3")]
     rows += roofline_rows("belief", "update", rate, roofline_belief(params.num_classes), flop_per,
                           "FLOP: XLA cost analysis of one vmapped call")
+    soa_rate, soa_compile, conv_s, soa_got = _belief_soa_rate(params, n, cfg.reps, cfg.repeats, cfg.seed, dev)
+    np.testing.assert_allclose(np.asarray(soa_got[2]), want[2], rtol=2e-3, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(soa_got[0]), want[0], rtol=2e-3, atol=1e-4)
+    soa_bytes = roofline_belief(params.num_classes) - 4 * 6  # 6 covariance entries read and written, not 9
+    rows.append(Row("belief", f"detection_update_soa (structure of arrays), {n} objects x {cfg.reps} fused", soa_rate,
+                    "updates/s", "NumPy float64", np_rate, soa_rate / np_rate, soa_compile,
+                    f"agree to 2e-3; input converted by to_soa before timing ({conv_s * 1e3:.3g} ms once); "
+                    f"{soa_bytes} B per update: {soa_rate * soa_bytes / 1e9:.3g} GB/s"))
     if cfg.curves:
         sizes = sorted({max(16, n // 16), max(16, n // 4), n, 4 * n})
         rates = [_belief_rate(params, m, cfg.reps, cfg.repeats, cfg.seed)[0] for m in sizes]

@@ -26,12 +26,23 @@ Choices made here (DESIGN leaves them open; all are exact, none approximates the
   is stable in float32 (no subtraction of nearly equal determinants) and always finite for a
   positive definite prior. If a future noise model makes ``R`` anisotropic this module must carry
   the full information matrix instead.
-* **Class rollout in log space.** A sample carries ``log`` class weights, shifted so their maximum
-  is 0 after every step; the step adds ``log P(o | c, x_k)`` for every class ``c``. If every class
-  gets probability 0 the step leaves the belief unchanged (DESIGN section 4's rule). ``H_class`` is
-  Shannon entropy in nats with ``0 log 0 = 0``.
+* **Class rollout in log space.** ``sample_step`` (the tree search's step) carries ``log`` class
+  weights, shifted so their maximum is 0 after every step; the step adds ``log P(o | c, x_k)`` for
+  every class ``c``. If every class gets probability 0 the step leaves the belief unchanged (DESIGN
+  section 4's rule). ``H_class`` is Shannon entropy in nats with ``0 log 0 = 0``.
+* **Accumulated rollout (``sample_entropies``).** The same posterior without a shift per step:
+  ``log w_T[c] = log p_0[c] + sum_k log P(o_k | c, x_k)``, where a miss adds ``log(1 - p_d[c])``, a
+  detection with label ``j`` adds ``log p_d[c] + log C[c, j]``; the label terms are collected as
+  counts ``n_j`` and added once at the end (``n_j log C[c, j]``, 0 when ``n_j = 0``). Exact: a
+  sampled outcome has positive probability under the sample's own class, so that class's weight
+  stays finite, no step can zero every class (the rule above never fires) and the final
+  log-sum-exp normalises; weights stay above ``T log(min P)``, far from float32 limits. Agrees
+  with ``sample_step`` to float32 rounding (the shift only moves rounding).
 * **Shared work.** ``p_d``, ``r`` and the outcome tables depend on the pose only, so they are
   computed once per (sequence, step) (``step_tables``) and broadcast over the ``K`` samples.
+  ``sample_entropies`` selects outcomes without gathers: a sample's class picks its row of the
+  thresholds by ``where`` on a one-hot computed once, and ``o > i`` flags pick the outcome's
+  values; its per-sample state is one ``[S, K]`` array per quantity (structure of arrays).
 
 Functions are written for one belief and ``vmap`` over sequences and samples internally; batch
 beliefs with ``jax.vmap``. The library does not ``jit``; callers do (``num_samples`` static).
@@ -215,33 +226,101 @@ def _tables_for(mean, poses, params, grid) -> StepTables:
     return jax.vmap(per_step, in_axes=(None, 0, None, None))(mean, poses, params, grid)  # [S, T, ...]
 
 
+class RolloutTables(NamedTuple):
+    """What ``sample_entropies`` needs of one planning step (one pose), shared by all samples."""
+
+    thr: chex.Array  # [L, L] outcome > i iff thr[c, i] <= u (cdf[c, i]; 2 at i >= last[c]: the clamp)
+    log_pd: chex.Array  # [L] log p_d[c] (gated; -inf where p_d = 0)
+    log_miss: chex.Array  # [L] log P(miss | c) = log(1 - p_d[c])
+    info: chex.Array  # [L+1] precision 1/r added by each outcome (0 for a miss)
+
+
+def rollout_tables(mean: chex.Array, pose: chex.Array, params: SensorParams,
+                   grid: Optional[OccupancyGrid] = None) -> RolloutTables:
+    """``RolloutTables`` of one step from ``pose [4]``, built on ``step_tables`` (same CDF and clamp)."""
+    tab = step_tables(mean, pose, params, grid)
+    num_classes = tab.last.shape[-1]
+    # #{i < L : cdf[i] <= u} clamped to last == #{i < L : i < last and cdf[i] <= u} (cdf nondecreasing:
+    # a sequential cumsum of p >= 0; cummax keeps the flags o > i monotone should a cumsum not be).
+    thr = jnp.where(jnp.arange(num_classes) < tab.last[:, None], tab.cdf[:, :num_classes], 2.0)
+    thr = jax.lax.cummax(thr, axis=1)
+    p_d = jnp.clip(observation.detection_probabilities(params, pose, mean, grid), 0.0, 1.0)
+    return RolloutTables(thr=thr, log_pd=jnp.log(p_d), log_miss=tab.log_lik[:, 0], info=tab.info)
+
+
+def _pick(flags, values):
+    """``values[#true flags]`` for flags ``f_i = (o > i)``; a ``where`` chain, no gather."""
+    out = values[0]
+    for i, f in enumerate(flags):
+        out = jnp.where(f, values[i + 1], out)
+    return out
+
+
+def _accumulate(tab: RolloutTables, is_class, u: chex.Array):
+    """Outcome counts and log-likelihood sums of every sample over the horizon (no gathers).
+
+    Args:
+      tab: ``RolloutTables`` with leading ``[S, T]``.
+      is_class: ``L`` bool ``[K]`` one-hots of the samples' classes (hoisted out of the step loop).
+      u: ``[K, T+1]`` the uniforms (column ``k`` for step ``k``).
+
+    Returns:
+      ``(added [S, K], acc, above)``: precision added; ``acc[c]`` ``[S, K]`` the summed
+      ``log p_d[c]`` (detections) or ``log(1 - p_d[c])`` (misses); ``above[i]`` ``[S, K]`` the number
+      of steps with outcome ``> i`` (detections with label ``>= i``).
+    """
+    num_s, horizon, num_classes = tab.log_pd.shape
+    shape = (num_s, u.shape[0])
+    zeros = jnp.zeros(shape, u.dtype)
+    added, acc, above = zeros, [zeros] * num_classes, [zeros] * num_classes
+    for k in range(horizon):
+        u_k = u[None, :, k + 1]
+        col = lambda a, *i: a[(slice(None), k) + i][:, None]  # noqa: E731  [S, 1] column of step k
+        flags = []  # o > i iff thr[c_s, i] <= u, thr of the sample's class (nondecreasing in i)
+        for i in range(num_classes):
+            thr_i = col(tab.thr, num_classes - 1, i)
+            for c in range(num_classes - 2, -1, -1):
+                thr_i = jnp.where(is_class[c][None, :], col(tab.thr, c, i), thr_i)
+            flags.append(thr_i <= u_k)
+        added = added + _pick(flags, [col(tab.info, o) for o in range(num_classes + 1)])
+        acc = [a + jnp.where(flags[0], col(tab.log_pd, c), col(tab.log_miss, c)) for c, a in enumerate(acc)]
+        above = [a + f.astype(u.dtype) for a, f in zip(above, flags)]
+    return added, acc, above
+
+
+def _final_log_weights(class_probs: chex.Array, confusion: chex.Array, acc, above) -> chex.Array:
+    """``log w_T [S, K, L] = log p_0 + acc + sum_j n_j log C[:, j]`` with ``n_j = above[j] - above[j+1]``."""
+    num_classes = class_probs.shape[-1]
+    log_c = jnp.log(confusion)
+    counts = [above[j] - above[j + 1] if j + 1 < num_classes else above[j] for j in range(num_classes)]
+    out = []
+    for c in range(num_classes):
+        w = jnp.log(class_probs[c]) + acc[c]
+        for j, n in enumerate(counts):
+            w = w + jnp.where(n > 0, n * log_c[c, j], 0.0)  # 0 * log 0 would be NaN
+        out.append(w)
+    return jnp.stack(out, axis=-1)
+
+
 def sample_entropies(mean: chex.Array, cov: chex.Array, class_probs: chex.Array, poses: chex.Array,
                      params: SensorParams, key: chex.PRNGKey, num_samples: int,
                      grid: Optional[OccupancyGrid] = None, *, w_pose=1.0, w_class=1.0) -> chex.Array:
     """Per-sample terminal values ``w_pose H_pose + w_class H_class`` of each sequence. ``[S, K]``.
 
     ``expected_entropy`` is their mean over samples; tests use the spread for standard errors.
-    Arguments as in ``expected_entropy``.
+    The rollout is the accumulated one of the module docstring (the same outcomes as
+    ``sample_step``). Arguments as in ``expected_entropy``.
     """
     _check_poses(poses)
     horizon = poses.shape[1]
     u = crn_uniforms(key, num_samples, horizon)  # [K, T+1]
     classes = sample_classes(u[:, 0], class_probs)  # [K]
-    eig = prior_eigenvalues(cov)
-    tables = _tables_for(mean, poses, params, grid)
-    log_w0 = jnp.broadcast_to(jnp.log(class_probs), (num_samples, class_probs.shape[-1]))
-    batched_step = jax.vmap(sample_step, in_axes=(0, 0, 0, 0, None))
-
-    def one_sequence(seq_tables: StepTables) -> chex.Array:
-        def body(carry, xs):
-            tab, u_k = xs
-            return batched_step(*carry, classes, u_k, tab), None
-
-        init = (jnp.zeros((num_samples,), u.dtype), log_w0)
-        (added, log_w), _ = jax.lax.scan(body, init, (seq_tables, u[:, 1:].T), unroll=True)
-        return sample_value(eig, added, log_w, w_pose, w_class)
-
-    return jax.vmap(one_sequence)(tables)
+    is_class = [classes == c for c in range(class_probs.shape[-1])]
+    per_step = jax.vmap(rollout_tables, in_axes=(None, 0, None, None))
+    tab = jax.vmap(per_step, in_axes=(None, 0, None, None))(mean, poses, params, grid)  # [S, T, ...]
+    added, acc, above = _accumulate(tab, is_class, u)
+    log_w = _final_log_weights(class_probs, params.confusion, acc, above)
+    return sample_value(prior_eigenvalues(cov), added, log_w, w_pose, w_class)
 
 
 def expected_entropy(mean: chex.Array, cov: chex.Array, class_probs: chex.Array, poses: chex.Array,
@@ -318,7 +397,7 @@ def expected_entropy_exact(mean: chex.Array, cov: chex.Array, class_probs: chex.
 
 
 __all__ = [
-    "StepTables", "gaussian_entropy", "categorical_entropy", "log_categorical_entropy",
+    "StepTables", "RolloutTables", "rollout_tables", "gaussian_entropy", "categorical_entropy", "log_categorical_entropy",
     "pose_entropy_from_information", "prior_eigenvalues", "outcome_probabilities", "step_tables",
     "crn_uniforms", "sample_classes", "inverse_cdf", "class_update", "sample_step", "sample_value",
     "sample_entropies", "expected_entropy", "outcome_sequences", "expected_entropy_exact",

@@ -104,4 +104,51 @@ def _kalman(mean: chex.Array, cov: chex.Array, z: chex.Array, noise) -> tuple[ch
     return new_mean, new_cov
 
 
-__all__ = ["chol3", "spd_solve3", "mahalanobis_sq"]
+def kalman_isotropic_entries(mean, cov, z, r):
+    """Joseph-form Kalman update with ``H = I3`` and ``R = r I3`` on entries (structure of arrays).
+
+    ``mean``, ``z``: 3 arrays; ``cov``: 3 x 3 nested lists of arrays (``cov[i][j]``); ``r``: the noise
+    variance; all of one shape ``[...]``. Returns ``(mean', cov')``: 3 arrays and 3 x 3 nested lists
+    whose ``[i][j]`` and ``[j][i]`` are the same array. The algorithm of ``_kalman`` (closed-form
+    Cholesky of ``S = sym(cov) + r I``, triangular solves for ``K = cov S^-1``, Joseph form
+    ``(I - K) cov (I - K)^T + K R K^T``) with ``R``'s zeros dropped (``K R K^T = r K K^T``) and only the
+    six entries on and above the diagonal computed: the symmetric result is exact, not averaged.
+    """
+    c = cov
+    s00, s11, s22 = c[0][0] + r, c[1][1] + r, c[2][2] + r
+    s10, s20, s21 = 0.5 * (c[1][0] + c[0][1]), 0.5 * (c[2][0] + c[0][2]), 0.5 * (c[2][1] + c[1][2])
+    # S = L D L^T (unit lower L, square-root free), then X = S^-1 cov column by column; K = X^T.
+    d0 = s00
+    l10, l20 = s10 / d0, s20 / d0
+    d1 = s11 - l10 * s10
+    l21 = (s21 - l20 * s10) / d1
+    d2 = s22 - l20 * s20 - l21 * (l21 * d1)
+    k = [[None] * 3 for _ in range(3)]
+    for j in range(3):
+        y1 = c[1][j] - l10 * c[0][j]
+        y2 = c[2][j] - l20 * c[0][j] - l21 * y1
+        x2 = y2 / d2
+        x1 = y1 / d1 - l21 * x2
+        x0 = c[0][j] / d0 - l10 * x1 - l20 * x2
+        k[j][0], k[j][1], k[j][2] = x0, x1, x2
+    a = [[(1.0 - k[i][j]) if i == j else -k[i][j] for j in range(3)] for i in range(3)]
+    ac = [[a[i][0] * c[0][j] + a[i][1] * c[1][j] + a[i][2] * c[2][j] for j in range(3)] for i in range(3)]
+    rk = [[r * k[i][j] for j in range(3)] for i in range(3)]
+    upper = {(i, j): (ac[i][0] * a[j][0] + ac[i][1] * a[j][1] + ac[i][2] * a[j][2]
+                      + (rk[i][0] * k[j][0] + rk[i][1] * k[j][1] + rk[i][2] * k[j][2]))
+             for i in range(3) for j in range(i, 3)}
+    new_cov = [[upper[min(i, j), max(i, j)] for j in range(3)] for i in range(3)]
+    innov = [z[i] - mean[i] for i in range(3)]
+    new_mean = [mean[i] + (k[i][0] * innov[0] + k[i][1] * innov[1] + k[i][2] * innov[2]) for i in range(3)]
+    return new_mean, new_cov
+
+
+def kalman_isotropic(mean: chex.Array, cov: chex.Array, z: chex.Array, r) -> tuple[chex.Array, chex.Array]:
+    """``kalman_isotropic_entries`` on arrays: ``mean, z [..., 3]``, ``cov [..., 3, 3]``, ``r [...]``."""
+    m, zz = [mean[..., i] for i in range(3)], [z[..., i] for i in range(3)]
+    new_mean, new_cov = kalman_isotropic_entries(m, _entries3(cov), zz, r)
+    return (jnp.stack(new_mean, -1),
+            jnp.stack([jnp.stack(new_cov[i], -1) for i in range(3)], -2))
+
+
+__all__ = ["chol3", "spd_solve3", "mahalanobis_sq", "kalman_isotropic", "kalman_isotropic_entries"]

@@ -2,7 +2,8 @@
 
 The runner's parts that ``test_cli.test_bench_tiny`` does not run (peak, entropy, sim), with
 ``--json``, ``--record`` (into a copy of RESULTS.md) and ``--curves``; then each benchmarks/ script
-that has a tiny mode (bench_belief, bench_planner, bench_sim, bench_planner_peers) in this process. Speeds are not
+that has a tiny mode (bench_belief, bench_planner, bench_sim, bench_planner_peers,
+bench_kernel_variants) in this process. Speeds are not
 asserted (benchmarks measure them); the tests check that every part runs, that its rows are
 complete and finite where they must be, and that the files appear.
 
@@ -131,3 +132,17 @@ def test_planner_peers_tiny(capsys):
         if installed:  # every planner's plan is feasible, so its gap is finite
             assert "inf" not in r.split("|")[3], r
     assert "Exhaustive optimum (n^T = 9)" in text
+
+
+def test_kernel_variants_tiny(capsys):
+    """Every belief and entropy variant of bench_kernel_variants at a tiny size; the script itself
+    fails (returns 1) when a variant disagrees with its baseline beyond --tol."""
+    assert _script("bench_kernel_variants").main(["--cpu", "--belief-batch", "64", "--reps", "2", "--entropy-sequences",
+                                                  "8", "--entropy-horizon", "2", "--entropy-samples", "4",
+                                                  "--repeats", "1", "--peak-mb", "4"]) == 0
+    text = capsys.readouterr().out
+    for name in ("vmap detection_update", "vmap, isotropic Kalman", "SoA detection_update_soa", "SoA, Cholesky",
+                 "gathers, shift per step", "library: accumulated, no gathers", "no gathers, shift per step"):
+        (row,) = [r for r in text.splitlines() if r.startswith(f"| {name} |")]
+        rate = float(row.split("|")[2])
+        assert rate > 0 and math.isfinite(rate), row
