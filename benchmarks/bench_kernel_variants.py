@@ -38,7 +38,6 @@ import sys
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from sb2g_jax import SensorParams, belief, belief_soa, entropy
 from sb2g_jax.bench_kernels import belief_batch, entropy_case

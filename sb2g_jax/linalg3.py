@@ -109,15 +109,20 @@ def kalman_isotropic_entries(mean, cov, z, r):
 
     ``mean``, ``z``: 3 arrays; ``cov``: 3 x 3 nested lists of arrays (``cov[i][j]``); ``r``: the noise
     variance; all of one shape ``[...]``. Returns ``(mean', cov')``: 3 arrays and 3 x 3 nested lists
-    whose ``[i][j]`` and ``[j][i]`` are the same array. The algorithm of ``_kalman`` (closed-form
-    Cholesky of ``S = sym(cov) + r I``, triangular solves for ``K = cov S^-1``, Joseph form
-    ``(I - K) cov (I - K)^T + K R K^T``) with ``R``'s zeros dropped (``K R K^T = r K K^T``) and only the
-    six entries on and above the diagonal computed: the symmetric result is exact, not averaged.
+    whose ``[i][j]`` and ``[j][i]`` are the same array. The Joseph form of ``_kalman``
+    (``K = cov S^-1`` with ``S = sym(cov) + r I``, ``(I - K) cov (I - K)^T + K R K^T``) with ``R``'s
+    zeros dropped (``K R K^T = r K K^T``), only the six entries on and above the diagonal computed
+    (the symmetric result is exact, not averaged), and ``S = L D L^T`` (unit lower ``L``: no square
+    roots, 12 divisions instead of ``_kalman``'s 21 and 3 roots; as stable for SPD ``S``). Jitted on
+    a CPU, a prior of condition 1e5 against ``R`` gives mean errors of 6e-5 (``_kalman``: 5e-5; both
+    ~2e-6 op by op: XLA's rewrites cost the rest); ``tests/test_belief_soa.py`` bounds them.
     """
     c = cov
     s00, s11, s22 = c[0][0] + r, c[1][1] + r, c[2][2] + r
     s10, s20, s21 = 0.5 * (c[1][0] + c[0][1]), 0.5 * (c[2][0] + c[0][2]), 0.5 * (c[2][1] + c[1][2])
     # S = L D L^T (unit lower L, square-root free), then X = S^-1 cov column by column; K = X^T.
+    # Divisions, not reciprocal products: XLA keeps each quotient as one fused loop's output
+    # instead of recomputing the chain before it in every consumer (measured 3x slower that way).
     d0 = s00
     l10, l20 = s10 / d0, s20 / d0
     d1 = s11 - l10 * s10

@@ -8,9 +8,12 @@ random sensor parameters); ``_AGREE_RTOL = 1e-5`` / ``_AGREE_ATOL = 1e-6`` again
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from sb2g_jax import SensorParams, belief, belief_soa
 
@@ -73,3 +76,22 @@ def test_to_soa_round_trip():
     assert len(objs.mean) == 3 and len(objs.cov) == 6 and len(objs.class_probs) == 4
     for x, y in zip(belief_soa.from_soa(objs), (mean, cov, probs)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize("lam", [10.0, 100.0, 1000.0])
+def test_soa_ill_conditioned_prior(lam):
+    """``test_single_updates.test_detection_update_ill_conditioned_prior``'s case and bounds: a prior
+    of variance ``lam`` along (1,1,1)/sqrt 3 and ~0 across, R = 0.01 I (condition up to 1e5)."""
+    u = np.ones(3) / math.sqrt(3.0)
+    cov, mean = ref.as_f32(lam * np.outer(u, u)), ref.as_f32([1.0, 2.0, 0.5])
+    pose, z = ref.as_f32(np.r_[mean, 0.0]), ref.as_f32(mean + np.array([0.3, -0.2, 0.1]))
+    prior = np.full(4, 0.25)
+    objs = belief_soa.to_soa(_f32(mean)[None], _f32(cov)[None], _f32(prior)[None])
+    one = lambda v: tuple(_f32(v)[i][None] for i in range(len(v)))  # noqa: E731
+    out = jax.jit(belief_soa.detection_update_soa)(objs, one(pose), one(z), jnp.zeros(1, jnp.int32),
+                                                   jnp.full(1, 0.5, jnp.float32), SensorParams.default())
+    m, c, _ = (np.asarray(x[0], np.float64) for x in belief_soa.from_soa(out))
+    wm, wc, _ = ref.detection_update(mean, cov, prior, pose, z, 0, ref.as_f32(0.5), ref.params_f32(ref.default_params()))
+    assert np.linalg.eigvalsh(c)[0] >= -1e-6 * lam and np.linalg.eigvalsh(c)[-1] <= lam
+    assert np.max(np.abs(c - wc)) <= 1e-3 * np.max(np.abs(wc)), (c, wc)
+    assert np.max(np.abs(m - wm)) <= 1e-4, (m, wm)
