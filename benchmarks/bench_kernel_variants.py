@@ -3,10 +3,11 @@ formulations, timed in one run (issue 21 point 3), so one GPU run picks the winn
 
 Belief (``B`` objects, ``--reps`` successive updates fused in one ``fori_loop``, as ``sb2g bench``):
 
-* ``vmap detection_update`` - the library's single-object update, vmapped over ``[B, ...]`` arrays
-  (the baseline: ratio 1).
-* ``vmap, isotropic Kalman`` - the same with ``linalg3.kalman_isotropic`` (``R = r I3``: no products
-  with R's zeros, six covariance entries computed).
+* ``main: vmap, Cholesky Kalman`` - the single-object update as main had it up to issue 21,
+  vmapped over ``[B, ...]`` arrays: ``linalg3._kalman`` with the full ``R`` (the baseline: ratio 1).
+* ``library: vmap detection_update`` - ``belief.detection_update`` now, vmapped: the same with
+  ``linalg3.kalman_isotropic`` (``R = r I3``: no products with R's zeros, six covariance entries,
+  ``L D L^T`` instead of a Cholesky factor).
 * ``SoA detection_update_soa`` - ``belief_soa.detection_update_soa``: one ``[B]`` array per component
   (LDL^T Kalman). Its inputs are converted by ``belief_soa.to_soa`` before timing; that one-off
   conversion is timed apart and printed. It reads and writes 6 covariance entries, not 9 (bytes
@@ -41,7 +42,7 @@ import jax.numpy as jnp
 
 from sb2g_jax import SensorParams, belief, belief_soa, entropy
 from sb2g_jax.bench_kernels import belief_batch, entropy_case
-from sb2g_jax.linalg3 import kalman_isotropic
+from sb2g_jax.linalg3 import _kalman
 from sb2g_jax.measure import timed
 
 _SOA_BYTES = 4 * ((3 + 6 + 4 + 4 + 3 + 1 + 1) + (3 + 6 + 4))  # L = 4, float32
@@ -115,10 +116,11 @@ def bench_belief(n: int, reps: int, repeats: int, params: SensorParams, peak: fl
     soa_state = soa(mean, cov, probs)
     soa_pose, soa_z = tuple(pose[:, i] for i in range(4)), tuple(z[:, i] for i in range(3))
     aos = lambda upd: _fused(lambda s, *a: upd(*s, *a), reps)  # noqa: E731
+    full_r = lambda m, c, zz, r: _kalman(m, c, zz, r * jnp.eye(3, dtype=r.dtype))  # noqa: E731
     variants = [
-        ("vmap detection_update", aos(jax.vmap(belief.detection_update, in_axes=(0,) * 7 + (None,))), aos_state,
-         (pose, z), 164, None),
-        ("vmap, isotropic Kalman", aos(_vmapped(kalman_isotropic)), aos_state, (pose, z), 164, None),
+        ("main: vmap, Cholesky Kalman", aos(_vmapped(full_r)), aos_state, (pose, z), 164, None),
+        ("library: vmap detection_update", aos(jax.vmap(belief.detection_update, in_axes=(0,) * 7 + (None,))),
+         aos_state, (pose, z), 164, None),
         ("SoA detection_update_soa", _fused(belief_soa.detection_update_soa, reps), soa_state, (soa_pose, soa_z),
          _SOA_BYTES, belief_soa.from_soa),
         ("SoA, Cholesky", _fused(_soa_cholesky, reps), soa_state, (soa_pose, soa_z), _SOA_BYTES, belief_soa.from_soa),

@@ -51,7 +51,7 @@ from sb2g_jax import observation as obs
 from sb2g_jax.config import INSPECTED, OTHER, TO_INSPECT, SensorParams
 from sb2g_jax.floors import floor_index  # noqa: F401 (belief.floor_index: the one rule)
 from sb2g_jax.grid import OccupancyGrid
-from sb2g_jax.linalg3 import _kalman, chol3, mahalanobis_sq, spd_solve3  # noqa: F401 (chol3 etc. re-exported)
+from sb2g_jax.linalg3 import _kalman, chol3, kalman_isotropic, mahalanobis_sq, spd_solve3  # noqa: F401 (re-exported)
 # The detection type lives in observation; belief re-exports it (belief.Detections is the same class).
 from sb2g_jax.observation import NO_SOURCE, Detections, empty_detections  # noqa: F401
 
@@ -152,8 +152,8 @@ def detection_update(mean, cov, class_probs, robot_pose, z_pos, z_label, z_score
     The class belief is multiplied by ``p_d[l] * C[l, z_l] * N(z_s; mu_s[l](d), score_sigma^2)``
     for every class ``l`` and renormalised; ``p_d`` is *not* gated by the field of view (the
     detection is the evidence of visibility). The position takes a Kalman update with ``H = I3``
-    and the noise ``R`` of the detected label (Joseph form). ``d``, ``beta``, ``p_d`` and ``R`` are all
-    evaluated at the prior mean. Yaw is not touched. For large batches on a CPU see
+    and the noise ``R`` of the detected label (Joseph form; ``linalg3.kalman_isotropic``, as
+    ``R = r I3``). ``d``, ``beta``, ``p_d`` and ``R`` are all evaluated at the prior mean. Yaw is not touched. For large batches on a CPU see
     ``belief_soa.detection_update_soa`` (the same update, one array per component).
 
     Args:
@@ -183,8 +183,7 @@ def detection_update(mean, cov, class_probs, robot_pose, z_pos, z_label, z_score
     distance, beta = _distance_off_axis(params, robot_pose, mean)
     new_probs = _bayes(class_probs, detection_log_likelihood(params, distance, z_label, z_score))
     sigma_p, _ = obs.noise_std(params, distance, beta, z_label)
-    noise = (sigma_p * sigma_p) * jnp.eye(3, dtype=jnp.result_type(sigma_p, jnp.float32))  # R = sigma_p^2 I3
-    new_mean, new_cov = _kalman(mean, cov, z_pos, noise)
+    new_mean, new_cov = kalman_isotropic(mean, cov, z_pos, sigma_p * sigma_p)  # R = sigma_p^2 I3
     return tuple(jnp.where(ok, a, jnp.nan) for a in (new_mean, new_cov, new_probs))
 
 

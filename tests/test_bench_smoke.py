@@ -141,7 +141,7 @@ def test_kernel_variants_tiny(capsys):
                                                   "8", "--entropy-horizon", "2", "--entropy-samples", "4",
                                                   "--repeats", "1", "--peak-mb", "4"]) == 0
     text = capsys.readouterr().out
-    for name in ("vmap detection_update", "vmap, isotropic Kalman", "SoA detection_update_soa", "SoA, Cholesky",
+    for name in ("main: vmap, Cholesky Kalman", "library: vmap detection_update", "SoA detection_update_soa", "SoA, Cholesky",
                  "gathers, shift per step", "library: accumulated, no gathers", "no gathers, shift per step"):
         (row,) = [r for r in text.splitlines() if r.startswith(f"| {name} |")]
         rate = float(row.split("|")[2])
