@@ -24,7 +24,8 @@ Entropy (``S`` sequences, horizon ``T``, ``K`` samples; ``expected_entropy`` sem
 * ``no gathers, shift per step`` - one-hot selections on ``[S, K, L]`` arrays, the per-step shift kept.
 
 Every variant is checked against its baseline (max |difference| over all outputs, printed; the
-script fails above ``--tol``). Rates are medians of ``--repeats`` calls after a compile call.
+script fails above ``--tol``). Rates: the median over ``--rounds`` round-robin passes over the
+variants of the median of ``--repeats`` calls, after a compile call.
 The device copy peak (``x + 1`` on ``--peak-mb`` MB) is measured in the same run for the belief
 bandwidth fraction.
 
@@ -35,6 +36,7 @@ bandwidth fraction.
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 
 import jax
@@ -100,6 +102,18 @@ def _soa_cholesky(objs, pose, z, label, score, params):
                                  class_probs=tuple(map(nan, probs)))
 
 
+def _interleaved(calls, repeats: int, rounds: int):
+    """Median seconds of each call over ``rounds`` round-robin passes of ``timed(..., repeats)``, and
+    each call's compile time (its first call less a run). Interleaving spreads a shared machine's
+    load changes over all variants alike."""
+    first = [timed(c, repeats=1) for c in calls]  # compiles every variant
+    runs = [[] for _ in calls]
+    for _ in range(rounds):
+        for c, r in zip(calls, runs):
+            r.append(timed(c, repeats=repeats).run_s)
+    return [statistics.median(r) for r in runs], [max(f.first_s - statistics.median(r), 0.0) for f, r in zip(first, runs)]
+
+
 def _fused(update, reps):
     @jax.jit
     def run(state, pose, z, label, score, params):
@@ -107,7 +121,7 @@ def _fused(update, reps):
     return run
 
 
-def bench_belief(n: int, reps: int, repeats: int, params: SensorParams, peak: float):
+def bench_belief(n: int, reps: int, repeats: int, rounds: int, params: SensorParams, peak: float):
     mean, cov, probs, pose, z, label, score = (jnp.asarray(x, jnp.int32 if x.dtype.kind == "i" else jnp.float32)
                                                for x in belief_batch(n, 0))
     aos_state = (mean, cov, probs)
@@ -125,14 +139,15 @@ def bench_belief(n: int, reps: int, repeats: int, params: SensorParams, peak: fl
          _SOA_BYTES, belief_soa.from_soa),
         ("SoA, Cholesky", _fused(_soa_cholesky, reps), soa_state, (soa_pose, soa_z), _SOA_BYTES, belief_soa.from_soa),
     ]
+    calls = [lambda fn=fn, st=st, p_=p_, z_=z_: fn(st, p_, z_, label, score, params)
+             for _, fn, st, (p_, z_), _, _ in variants]
+    times, compiles = _interleaved(calls, repeats, rounds)
     rows, ref = [], None
-    for name, fn, state, (p_, z_), nbytes, back in variants:
-        t = timed(lambda: fn(state, p_, z_, label, score, params), repeats=repeats)  # first call compiles
-        out = fn(state, p_, z_, label, score, params)
-        out = back(out) if back else out
+    for (name, _, _, _, nbytes, back), call, t, comp in zip(variants, calls, times, compiles):
+        out = back(call()) if back else call()
         ref = out if ref is None else ref
         diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(out, ref))
-        rows.append((name, n * reps / t.run_s, diff, nbytes, t.compile_s))
+        rows.append((name, n * reps / t, diff, nbytes, comp))
     base = rows[0][1]
     print(f"\n### Belief detection update: B = {n} x {reps} fused, {jax.devices()[0].device_kind}\n")
     print("| variant | updates/s | ratio | max abs diff | bytes/update | GB/s | of copy peak | compile s |")
@@ -190,21 +205,23 @@ def _onehot_shift(mean, cov, class_probs, poses, params, key, k):
     return jnp.mean(entropy.sample_value(eig, added, log_w, 1.0, 1.0), axis=-1)
 
 
-def bench_entropy(s: int, horizon: int, k: int, repeats: int, params: SensorParams):
+def bench_entropy(s: int, horizon: int, k: int, repeats: int, rounds: int, params: SensorParams):
     mean, cov, probs, poses = map(jnp.asarray, entropy_case(s, horizon, 0))
     key = jax.random.PRNGKey(0)
     variants = [("gathers, shift per step", _gathers_shift),
                 ("library: accumulated, no gathers",
                  lambda m, c, p, x, pr, kk, kn: entropy.expected_entropy(m, c, p, x, pr, kk, kn)),
                 ("no gathers, shift per step", _onehot_shift)]
+    calls = [lambda fn=jax.jit(lambda m, c, p, x, kk, f=f: f(m, c, p, x, params, kk, k)): fn(mean, cov, probs, poses,
+                                                                                             key)
+             for _, f in variants]
+    times, compiles = _interleaved(calls, repeats, rounds)
     rows, ref = [], None
-    for name, f in variants:
-        fn = jax.jit(lambda m, c, p, x, kk, f=f: f(m, c, p, x, params, kk, k))
-        t = timed(lambda: fn(mean, cov, probs, poses, key), repeats=repeats)  # first call compiles
-        out = fn(mean, cov, probs, poses, key)
+    for (name, _), call, t, comp in zip(variants, calls, times, compiles):
+        out = call()
         ref = out if ref is None else ref
         diff = float(jnp.max(jnp.abs(out - ref)))
-        rows.append((name, s * k * horizon / t.run_s, diff, t.compile_s))
+        rows.append((name, s * k * horizon / t, diff, comp))
     base = rows[0][1]
     print(f"\n### Expected entropy: S = {s}, T = {horizon}, K = {k}, open space, {jax.devices()[0].device_kind}\n")
     print("| variant | sample-steps/s | ratio | max abs diff (nats) | compile s |")
@@ -229,7 +246,8 @@ def main(argv=None) -> int:
     ap.add_argument("--entropy-sequences", type=int, help="S (default 1e5; --cpu 1000)")
     ap.add_argument("--entropy-horizon", type=int, default=8, help="T")
     ap.add_argument("--entropy-samples", type=int, default=32, help="K")
-    ap.add_argument("--repeats", type=int, default=5, help="timed calls per variant (median)")
+    ap.add_argument("--repeats", type=int, default=5, help="timed calls per variant and round (median)")
+    ap.add_argument("--rounds", type=int, default=3, help="round-robin passes over the variants (median of rounds)")
     ap.add_argument("--peak-mb", type=int, help="MB of the device copy peak (default 1024; --cpu 64)")
     ap.add_argument("--tol", type=float, default=1e-3, help="largest max |variant - baseline| accepted")
     args = ap.parse_args(argv)
@@ -242,12 +260,12 @@ def main(argv=None) -> int:
     if "belief" in parts:
         peak = _peak(args.peak_mb or (64 if args.cpu else 1024), args.repeats)
         print(f"device copy peak: {peak / 1e9:.1f} GB/s")
-        rows = bench_belief(args.belief_batch or (20_000 if args.cpu else 1_000_000), args.reps, args.repeats, params,
-                            peak)
+        rows = bench_belief(args.belief_batch or (20_000 if args.cpu else 1_000_000), args.reps, args.repeats,
+                            args.rounds, params, peak)
         worst = max(worst, max(r[2] for r in rows))
     if "entropy" in parts:
         rows = bench_entropy(args.entropy_sequences or (1000 if args.cpu else 100_000), args.entropy_horizon,
-                             args.entropy_samples, args.repeats, params)
+                             args.entropy_samples, args.repeats, args.rounds, params)
         worst = max(worst, max(r[2] for r in rows))
     if not worst <= args.tol:
         print(f"FAIL: a variant differs from its baseline by {worst:.2e} > --tol {args.tol}", file=sys.stderr)

@@ -123,18 +123,21 @@ def kalman_isotropic_entries(mean, cov, z, r):
     # S = L D L^T (unit lower L, square-root free), then X = S^-1 cov column by column; K = X^T.
     # Divisions, not reciprocal products: XLA keeps each quotient as one fused loop's output
     # instead of recomputing the chain before it in every consumer (measured 3x slower that way).
+    # Back substitution as (v_i - sum_m (l_mi d_i) x_m) / d_i with l_mi d_i = s_mi - ..., so every
+    # entry of K is a quotient too.
     d0 = s00
     l10, l20 = s10 / d0, s20 / d0
     d1 = s11 - l10 * s10
-    l21 = (s21 - l20 * s10) / d1
-    d2 = s22 - l20 * s20 - l21 * (l21 * d1)
+    e21 = s21 - l20 * s10  # l21 d1
+    l21 = e21 / d1
+    d2 = s22 - l20 * s20 - l21 * e21
     k = [[None] * 3 for _ in range(3)]
     for j in range(3):
         y1 = c[1][j] - l10 * c[0][j]
         y2 = c[2][j] - l20 * c[0][j] - l21 * y1
         x2 = y2 / d2
-        x1 = y1 / d1 - l21 * x2
-        x0 = c[0][j] / d0 - l10 * x1 - l20 * x2
+        x1 = (y1 - e21 * x2) / d1
+        x0 = (c[0][j] - s10 * x1 - s20 * x2) / d0
         k[j][0], k[j][1], k[j][2] = x0, x1, x2
     a = [[(1.0 - k[i][j]) if i == j else -k[i][j] for j in range(3)] for i in range(3)]
     ac = [[a[i][0] * c[0][j] + a[i][1] * c[1][j] + a[i][2] * c[2][j] for j in range(3)] for i in range(3)]

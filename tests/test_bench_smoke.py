@@ -139,7 +139,7 @@ def test_kernel_variants_tiny(capsys):
     fails (returns 1) when a variant disagrees with its baseline beyond --tol."""
     assert _script("bench_kernel_variants").main(["--cpu", "--belief-batch", "64", "--reps", "2", "--entropy-sequences",
                                                   "8", "--entropy-horizon", "2", "--entropy-samples", "4",
-                                                  "--repeats", "1", "--peak-mb", "4"]) == 0
+                                                  "--repeats", "1", "--rounds", "1", "--peak-mb", "4"]) == 0
     text = capsys.readouterr().out
     for name in ("main: vmap, Cholesky Kalman", "library: vmap detection_update", "SoA detection_update_soa", "SoA, Cholesky",
                  "gathers, shift per step", "library: accumulated, no gathers", "no gathers, shift per step"):
