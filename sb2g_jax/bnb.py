@@ -31,39 +31,64 @@ Lower bound (valid for every completion of a node; ``node_lower_bound`` exposes 
 Fix a node at depth ``k`` (poses ``x_1..x_k`` fixed). With common random numbers, sample ``s`` has a
 fixed class ``c_s`` and fixed uniforms, so its outcomes on the prefix, hence its posterior after
 ``k`` steps (added precision ``A_k``, class weights ``q_k``), are determined: the node carries them
-exactly. ``J_K`` of a completion is the sample mean of ``w_pose H_pose + w_class H_class`` of the
-final posteriors, so with ``w_pose, w_class >= 0`` it suffices to bound both terms per sample,
-whatever the completion's poses and outcomes are.
+exactly. ``J_K`` of a completion is ``w_pose mean_s H_pose(s) + w_class mean_s H_class(s)`` over the
+final posteriors, so with ``w_pose, w_class >= 0`` it suffices to bound the two means separately:
+``LB = w_pose max(P_sample, P_coupled) + w_class C_sample - slack``, each term a lower bound of its
+mean whatever the completion's poses and outcomes are.
 
 *Reachable distances.* A step moves the robot by at most ``l_max = max_i |dp_i|`` (the displacement
 length of primitive ``i`` does not depend on the heading), and ``pz`` is fixed. Let ``rho`` be the
 planar distance from the node's pose to the belief mean and ``dz`` the vertical offset. At step
 ``m > k`` the 3-D distance lies in ``[d_lo(m), d_hi(m)]`` with
 ``d_lo = hypot(max(rho - (m-k) l_max, 0), dz)`` and ``d_hi = hypot(rho + (m-k) l_max, dz)``
-(triangle inequality). A detection at step ``m`` needs the object in the FoV, so
-``d <= max_range``: if ``d_lo(m) > max_range`` step ``m`` can only be a miss with ``p_d = 0`` for
-every class, which changes nothing.
+(triangle inequality), and consecutive distances differ by at most ``l_max``. A detection at step
+``m`` needs the object in the FoV, so ``d <= max_range``: if ``d_lo(m) > max_range`` step ``m`` can
+only be a miss with ``p_d = 0`` for every class, which changes nothing.
 
 *Outcomes a sample can still have (CRN).* With ``p_bar(m) = max p_d[c_s](d)`` over the reachable
 distances (``p0 exp(-dist(m0, [d_lo, d_hi]) / v0)``), sample ``s`` detects at step ``m`` only if
 ``u[s, m] >= 1 - p_d[c_s](x_m) >= 1 - p_bar(m)``; otherwise step ``m`` is a miss whatever the pose.
 The inverse-CDF outcome index is non-decreasing in ``p_d`` for a fixed ``u`` (the detection label is
-drawn at ``1 - (1 - u) / p_d``), so a detection's label is at most ``j_hi``, the label drawn at
-``p_bar``. A detection also needs ``p_d[c_s](d) >= 1 - u``, i.e. ``d >= m0[c_s] - v0[c_s] log(p0[c_s] /
-(1 - u))``. All of these are widened by small margins (``_MARGIN``, ``_LABEL_MARGIN``) against
-float32 rounding.
+drawn at ``r = 1 - (1 - u) / p_d``, increasing in ``p_d``), so a detection's label lies between the
+labels drawn at the smallest and the largest ``p_d`` the distances allow (at most ``j_hi``, the one
+drawn at ``p_bar``). A detection also needs ``p_d[c_s](d) >= 1 - u``, i.e.
+``|d - m0[c_s]| <= v0[c_s] log(p0[c_s] / (1 - u))``. All of these are widened by small margins
+(``_MARGIN``, ``_LABEL_MARGIN``) against float32 rounding.
 
-*Pose part.* A detection with label ``j`` adds precision ``1/sigma^2``, ``sigma = sigma_pd d +
-sigma_pb beta + sigma_pl gamma_j >= sigma_pd d_det + sigma_pl min_{j <= j_hi} gamma_j`` (``beta >= 0``,
-``d >= d_det = max(d_lo, m0 - window)``). Information only adds, so ``A_T <= A_k + sum over the
-remaining steps where sample s can detect of 1 / that^2``, and ``H_pose`` (see ``entropy``:
-``0.5 sum log(lam / (1 + lam A))``) is decreasing in ``A``; ``H_pose`` at that largest ``A`` is a
-lower bound.
+*Per-sample pose part ``P_sample``.* A detection with label ``j`` adds precision ``1/sigma^2``,
+``sigma = sigma_pd d + sigma_pb beta + sigma_pl gamma_j >= sigma_pd d_det + sigma_pl min_{j <= j_hi}
+gamma_j`` (``beta >= 0``, ``d >= d_det = max(d_lo, m0 - window)``). Information only adds, so
+``A_T <= A_k + sum over the remaining steps where sample s can detect of 1 / that^2``, and ``H_pose``
+(see ``entropy``: ``0.5 sum log(lam / (1 + lam A))``) is decreasing in ``A``; ``H_pose`` at that
+largest ``A`` is a lower bound. This lets every sample pick its best distance at every step, which is
+loose; the coupled part below is the one that prunes at ``T = 8``.
 
-*Class part.* ``q_T(c) = q_k(c) L_c / sum_c' q_k(c') L_c'`` with ``L_c = prod_{m>k} P(o_m | c, x_m)``.
-For every outcome ``o`` that has positive probability under ``c`` at step ``m``, the ratio
-``P(o | c', x_m) / P(o | c, x_m) >= rho_m(c', c)`` with
-``rho_m = min(1, rho_det, rho_miss)``:
+*Coupled pose part ``P_coupled``.* All samples see the same pose at each step. ``H_pose`` is convex in
+``A``, so for any reference ``A0_s >= 0`` the supporting line gives ``H_pose(A) >= H_pose(A0_s) +
+g_s (A - A0_s)`` with ``g_s = dH_pose/dA (A0_s) = -0.5 sum_i lam_i / (1 + lam_i A0_s) < 0``. With
+``A_T,s = A_k,s + sum_{m>k} a_s,m(x_m)`` (``a`` the precision the outcome at ``x_m`` adds):
+``mean_s H_pose(A_T,s) >= mean_s [H_pose(A0_s) + g_s (A_k,s - A0_s)] - sum_{m>k} G_m(x_m)`` with the
+step gain ``G_m(x) = mean_s (-g_s) a_s,m(x)``, a sum over steps of a function of one pose each. The
+distance axis ``[0, max_range]`` is cut into ``B = bound_bins`` bins; ``info_ub[s, m, b]`` is an upper
+bound on ``a_s,m(x)`` over every pose whose distance lies in bin ``b`` (detection only if ``u >= 1 -
+max p_d`` over the bin, ``sigma >= sigma_pd max(bin start, m0 - window) + sigma_pl`` times the
+smallest ``gamma`` of the labels the bin's ``p_d`` range allows, ``beta >= 0``), whatever the bearing,
+field of view or occlusion. ``F[m, b] = mean_s (-g_s) info_ub[s, m, b] >= G_m(x)`` for ``x`` in bin
+``b``, and beyond ``max_range`` (bin ``B``) the gain is 0. The distances of a completion form a chain
+in which consecutive bins differ by at most ``h = floor(l_max / w) + 2`` (the ``+2`` covers the
+binning of both ends under rounding), so the most any completion can gain is bounded by the chain
+cost-to-go ``Q_j(b) = max_{|b' - b| <= h} [F[j+1, b'] + Q_{j+1}(b')]``, ``Q_T = 0`` (a backward
+pass over steps of windowed maxima, computed once per call), read at the node's own bin:
+``P_coupled >= const - Q_k(bin(x_k))``. The first ``bound_lookahead`` (1 or 2) steps after the node
+go through the exact end points of the primitives (and pairs of primitives) instead of the window,
+each read with one bin of slack either side (``P_coupled`` takes the smaller of the two gains). The
+references are ``A0 = scale * A(incumbent)`` for each of ``config.tangent_scales``; every one gives
+a valid bound and the largest is kept. Any reference is valid; only the tightness depends on it.
+
+*Class part ``C_sample``.* ``q_T(c) = q_k(c) L_c / sum_c' q_k(c') L_c'`` with ``L_c = prod_{m>k}
+P(o_m | c, x_m)``. For every outcome ``o`` that has positive probability under ``c`` at step ``m``,
+the ratio ``P(o | c', x_m) / P(o | c, x_m) >= rho_m(c', c)`` with ``rho_m = min(1, rho_det,
+rho_miss)``:
 
 * detection with label ``j`` (only where sample ``s`` can detect, and only ``j <= j_hi``):
   ``(p_d[c'](d) / p_d[c](d)) * (C[c', j] / C[c, j])``; the first factor
@@ -80,23 +105,37 @@ Hence (per sample) ``L_c' / L_c >= R(c', c) = prod_{m>k} rho_m(c', c)`` whenever
 Shannon entropy is Schur-concave, and among distributions with ``p_c <= b_c`` the greedy one
 (sort ``b`` descending, give each class ``min(b_c, 1 - mass so far)``) majorises all others (its
 partial sums are ``min(1, sum of the largest caps)``, an upper bound on any feasible partial sum).
-Its entropy is a lower bound on ``H_class(q_T)``. At a leaf (``k = T``) both bounds are exact.
+Its entropy is a lower bound on ``H_class(q_T)``. At a leaf (``k = T``) both per-sample bounds are
+exact.
 
-Finally ``LB = mean_s [w_pose LB_pose(s) + w_class LB_class(s)] - slack`` with
-``slack = _LB_SLACK * (1 + |LB|)``, which absorbs float32 rounding so that the bound also holds for
+*Tables.* The reach intervals depend on the node only through its depth and ``rho``, so the
+per-sample quantities (the added precision bound and ``R``) are computed once per call for every
+depth and every planar-distance bin of width ``(max_range + T l_max) / (distance_bins - 1)`` (the
+last bin open-ended: nothing from there is ever in range), from the bin's whole ``rho`` interval,
+and looked up per node.
+
+Finally ``slack = _LB_SLACK * (1 + |LB|)`` absorbs float32 rounding so that the bound also holds for
 values computed in floating point; ``optimal`` is therefore "optimal up to that slack".
 
-Search: best-first branch and bound on fixed-size arrays (mctx style). The incumbent comes first
-from a beam rollout (width ``config.beam_width``, children ranked by the mean of their current
-objective and their lower bound). The frontier is ``frontier_capacity`` slots with a sentinel
-``lb = inf`` / ``active = False``; each ``lax.while_loop`` iteration prunes nodes with
+Search: best-first branch and bound on fixed-size arrays (mctx style). The first incumbent: a beam
+(width ``config.beam_width``) ranked by the prefixes' own ``J_K``; its per-sample informations anchor
+the supporting lines of a second beam ranked by the lower bound (which looks past the prefix);
+the better of the two is the incumbent, and the loop's supporting lines are anchored at it (the root's
+bound is the smallest of its children's, computed by the second beam). The frontier is
+``frontier_capacity`` slots with a sentinel ``lb = inf`` / ``active = False``; each ``lax.while_loop`` iteration prunes nodes with
 ``LB >= incumbent``, takes the ``expansion_batch`` open nodes with the smallest bounds, computes
 all their ``n`` children at once (``vmap``; a child's per-sample posterior is its parent's plus
 one step), updates the incumbent from valid leaves and writes the surviving non-leaf children into
-free slots. Children that find no free slot are dropped and their smallest bound is remembered,
-so the reported ``lower_bound = min(open bounds, dropped bounds, value)`` stays valid. The loop
-stops when nothing open can beat the incumbent (``optimal``) or once ``nodes_expanded >=
-node_budget`` (checked before each batch; the beam's expansions count too).
+free slots. When the open nodes and the new children do not fit, those with the largest bounds
+among both are dropped (best-first would open them last) and the smallest dropped bound is
+remembered, so the reported ``lower_bound = min(open bounds, dropped bounds, value)`` stays valid.
+The loop stops when nothing open can beat the incumbent (``optimal``) or once ``nodes_expanded >=
+node_budget`` (checked before each batch; the start's beams count too, ``2 T beam_width`` expansions
+at most).
+
+*Anytime.* The budget is a node count: a search with a larger budget runs the same iterations first
+(everything is deterministic), so its incumbent is never worse and its ``value - lower_bound`` is a
+certified gap at any budget.
 """
 
 from __future__ import annotations
@@ -204,6 +243,40 @@ class _Problem(NamedTuple):
     primitives: chex.Array  # [n, 3]
     step_max: chex.Array  # [] largest planar displacement of one step (m)
     log_conf_ratio: chex.Array  # [L, L, L] min over labels j' <= j with C[c, j'] > 0 of log C[c', j'] / C[c, j'], [c', c, j]
+    info_ub: chex.Array  # [K, T, B] most precision sample s can gain at step m from a distance in bin b
+    bin_width: chex.Array  # [] width of the distance bins (m): bin b is [b w, (b + 1) w], B w = max_range
+    ends1: chex.Array  # [n, 2] planar end point of each primitive in the frame of the pose it starts from
+    ends2: chex.Array  # [n, n, 2] planar end point of each two-primitive sequence, same frame
+    robot_z: chex.Array  # [] height of every pose of the tree (primitives are planar)
+
+
+class _SampleTables(NamedTuple):
+    """Per-sample reach bounds by node depth and planar-distance bin (``_sample_reach_bounds``)."""
+
+    extra: chex.Array  # [T+1, R, K] most precision the remaining steps can add
+    ratio: chex.Array  # [T+1, R, K, L, L] lower bound R(c', c) on L_c' / L_c over the remaining steps
+    width: chex.Array  # [] width of the planar-distance bins (m); the last bin is open-ended
+
+
+class _Tangents(NamedTuple):
+    """Supporting lines of each sample's ``H_pose`` and the cost-to-go of the coupled pose bound.
+
+    ``G`` reference informations ``A0[g, s]``; ``H_pose(A) >= const + slope A`` for every ``A >= 0``.
+    """
+
+    const: chex.Array  # [G, K] H_pose(A0) - slope A0
+    slope: chex.Array  # [G, K] dH_pose/dA at A0 (< 0)
+    # Indexed [g, j, b] by the step j = 0..T+2 (zero outside 1..T) and the distance bin b (B: beyond range):
+    to_go: chex.Array  # [G, T+3, B+1] most weighted gain of steps j+1..T from a pose at step j in bin b
+    gain_near: chex.Array  # [G, T+3, B+1] max over bins b-1..b+1 of step j's weighted gain
+    step_to_go_near: chex.Array  # [G, T+3, B+1] max over bins b-1..b+1 of step j's gain plus to_go
+
+
+class _Bounds(NamedTuple):
+    """Everything the lower bound of a node needs beyond the node (computed once per call)."""
+
+    sample: _SampleTables
+    tangent: _Tangents
 
 
 class _Node(NamedTuple):
@@ -217,7 +290,67 @@ class _Node(NamedTuple):
     valid: chex.Array  # [] bool: every step of the prefix is valid
 
 
-def _make_problem(mean, cov, class_probs, params: SensorParams, config: PlannerConfig, key) -> _Problem:
+def _detection_window(params: SensorParams, cls: chex.Array, u: chex.Array) -> chex.Array:
+    """Half width (m) of the distances around ``m0`` at which a sample of class ``cls`` with uniform ``u``
+    detects: ``p_d(d) >= 1 - u`` iff ``|m0 - d| <= v0 log(p0 / (1 - u))`` (widened by ``_MARGIN``)."""
+    p0 = jnp.where(params.p0[cls] > 0, params.p0[cls], 1.0)
+    return params.v0[cls] * (jnp.log(p0) - jnp.log(jnp.maximum(1.0 - u - _MARGIN, 1e-30))) + _MARGIN
+
+
+def _label_range(params: SensorParams, cls: chex.Array, u: chex.Array, p_lo: chex.Array, p_hi: chex.Array):
+    """Smallest and largest detection label a sample can draw when its ``p_d`` lies in ``[p_lo, p_hi]``.
+
+    The detection label is the inverse CDF of ``r = 1 - (1 - u) / p_d`` in the confusion row, and ``r`` is
+    increasing in ``p_d`` (module docstring). Shapes broadcast; ``p_lo`` is clipped to ``1 - u`` (below it
+    the outcome is a miss).
+    """
+    cum = jnp.cumsum(params.confusion, axis=-1)[cls][..., :-1]  # [..., L-1]
+    p_lo = jnp.maximum(p_lo, 1.0 - u)
+    r_lo = 1.0 - (1.0 - u) / jnp.maximum(p_lo, 1e-30) - _LABEL_MARGIN
+    r_hi = 1.0 - (1.0 - u) / jnp.maximum(p_hi, 1e-30) + _LABEL_MARGIN
+    j_lo = jnp.sum(cum <= r_lo[..., None], axis=-1)
+    j_hi = jnp.sum(cum <= r_hi[..., None], axis=-1)
+    # entropy.inverse_cdf clamps to the last label of positive probability.
+    labels = jnp.arange(params.confusion.shape[-1])
+    last = jnp.max(jnp.where(params.confusion[cls] > 0, labels, 0), axis=-1)
+    return jnp.minimum(j_lo, last), j_hi
+
+
+def _info_table(params: SensorParams, classes: chex.Array, u: chex.Array, num_bins: int) -> tuple[chex.Array, chex.Array]:
+    """``info_ub [K, T, B]``: the most precision sample ``s`` can add at step ``m`` from any pose whose distance
+    to the belief mean lies in bin ``b`` (0 where it cannot detect there), and the bin width ``[]``.
+
+    Valid for every pose of the bin whatever its bearing, field of view or occlusion (module docstring,
+    *coupled pose bound*). ``classes [K]``, ``u [K, T]`` (the step uniforms).
+    """
+    width = params.max_range / num_bins
+    lo = width * jnp.arange(num_bins, dtype=jnp.float32) - _MARGIN  # [B]
+    hi = width * jnp.arange(1, num_bins + 1, dtype=jnp.float32) + _MARGIN
+    p0, m0, v0 = params.p0[classes][:, None], params.m0[classes][:, None], params.v0[classes][:, None]  # [K, 1]
+    gap = jnp.maximum(jnp.maximum(lo - m0, m0 - hi), 0.0)  # [K, B]
+    p_hi = jnp.minimum(p0 * jnp.exp(-gap / v0) * (1.0 + _MARGIN) + _MARGIN, 1.0)
+    p_lo = jnp.minimum(p0 * jnp.exp(-jnp.abs(m0 - lo) / v0), p0 * jnp.exp(-jnp.abs(m0 - hi) / v0))
+    p_lo = jnp.maximum(p_lo * (1.0 - _MARGIN) - _MARGIN, 0.0)
+    p_hi, p_lo = p_hi[:, None, :], p_lo[:, None, :]  # [K, 1, B]
+    uu = u[:, :, None]  # [K, T, 1]
+    can = (params.p0[classes] > 0)[:, None, None] & (uu >= 1.0 - p_hi)  # [K, T, B]
+    j_lo, j_hi = _label_range(params, classes[:, None, None], uu, p_lo, p_hi)
+    labels = jnp.arange(params.gamma.shape[-1])
+    in_range = (labels >= j_lo[..., None]) & (labels <= j_hi[..., None])
+    gamma_min = jnp.min(jnp.where(in_range, params.gamma, jnp.inf), axis=-1)  # [K, T, B]
+    d_det = jnp.maximum(jnp.maximum(lo, 0.0), (m0 - _detection_window(params, classes[:, None], u))[:, :, None])
+    sigma = params.sigma_pd * d_det + params.sigma_pl * gamma_min
+    return jnp.where(can, 1.0 / (sigma * sigma), 0.0), width
+
+
+def _step_bins(prob: _Problem) -> chex.Array:
+    """Bins ``[]`` int32 the distance to the mean can move in one step (``|d' - d| <= step_max``), plus two for
+    the rounding of the binning."""
+    step = prob.step_max * (1.0 + _MARGIN) + _MARGIN
+    return jnp.floor(step / prob.bin_width).astype(jnp.int32) + 2
+
+
+def _make_problem(mean, cov, class_probs, robot_pose, params: SensorParams, config: PlannerConfig, key) -> _Problem:
     key_prim, key_obs = jax.random.split(key)
     prims = motion_primitives(key_prim, config)
     u = entropy.crn_uniforms(key_obs, config.num_samples, config.horizon)
@@ -226,10 +359,62 @@ def _make_problem(mean, cov, class_probs, params: SensorParams, config: PlannerC
     ratio = log_c[:, None, :] - log_c[None, :, :]  # [c', c, j]
     ratio = jnp.where(params.confusion[None, :, :] > 0, ratio, jnp.inf)
     ratio = jax.lax.cummin(ratio, axis=2)  # [c', c, j]: min over labels 0..j
-    return _Problem(mean=mean, eig=entropy.prior_eigenvalues(cov),
-                    classes=entropy.sample_classes(u[:, 0], class_probs), u=u, primitives=prims,
-                    step_max=jnp.max(jnp.linalg.norm(disp[:, :2], axis=-1)),
-                    log_conf_ratio=ratio)
+    classes = entropy.sample_classes(u[:, 0], class_probs)
+    info_ub, width = _info_table(params, classes, u[:, 1:], config.bound_bins)
+    ends2 = jax.vmap(lambda d: jax.vmap(lambda c: step_pose(d, c, config.dt))(prims))(disp)  # [n, n, 4]
+    return _Problem(mean=mean, eig=entropy.prior_eigenvalues(cov), classes=classes, u=u, primitives=prims,
+                    step_max=jnp.max(jnp.linalg.norm(disp[:, :2], axis=-1)), log_conf_ratio=ratio,
+                    info_ub=info_ub, bin_width=width, ends1=disp[:, :2], ends2=ends2[..., :2],
+                    robot_z=jnp.asarray(robot_pose)[2])
+
+
+def _sparse_max(values: chex.Array) -> chex.Array:
+    """Sparse table of range maxima along the last axis: ``[..., B] -> [..., LV, B]``, level ``l`` holding
+    ``max(values[..., i : i + 2^l])`` (clipped at the end)."""
+    levels, span = [values], 1
+    while span < values.shape[-1]:
+        prev = levels[-1]
+        shifted = jnp.concatenate([prev[..., span:], jnp.broadcast_to(prev[..., -1:], prev.shape[:-1] + (span,))],
+                                  axis=-1)
+        levels.append(jnp.maximum(prev, shifted))
+        span *= 2
+    return jnp.stack(levels, axis=-2)
+
+
+def _window_max(values: chex.Array, half: chex.Array) -> chex.Array:
+    """``out[..., b] = max(values[..., b - half : b + half + 1])`` (clipped to the axis). ``[..., B]``; ``half``
+    a traced int32 ``[]``."""
+    size = values.shape[-1]
+    table = _sparse_max(values)  # [..., LV, B]
+    idx = jnp.arange(size)
+    lo, hi = jnp.maximum(idx - half, 0), jnp.minimum(idx + half, size - 1)
+    level = jnp.sum((hi - lo + 1)[:, None] >= 2 ** jnp.arange(1, table.shape[-2]), axis=-1)  # floor(log2(len)) [B]
+    return jnp.maximum(table[..., level, lo], table[..., level, hi - 2 ** level + 1])
+
+
+def _tangents(prob: _Problem, reference_added: chex.Array, config: PlannerConfig) -> _Tangents:
+    """Supporting lines of each sample's ``H_pose`` at ``A0 = scale * reference_added [K]`` for every scale of
+    ``config.tangent_scales``, and the cost-to-go tables of the coupled pose bound (module docstring)."""
+    scales = jnp.asarray(config.tangent_scales, jnp.float32)[:, None]
+    a0 = scales * jnp.maximum(reference_added, 0.0)[None, :]  # [G, K]
+    h0 = entropy.pose_entropy_from_information(prob.eig, a0)
+    slope = -0.5 * jnp.sum(prob.eig / (1.0 + prob.eig * a0[..., None]), axis=-1)  # [G, K]
+    gains = jnp.einsum("gk,ktb->gtb", -slope, prob.info_ub) / prob.u.shape[0]  # [G, T, B]
+    gains = jnp.concatenate([gains, jnp.zeros(gains.shape[:-1] + (1,))], axis=-1)  # bin B: beyond max_range
+    half = _step_bins(prob)
+
+    def back(nxt, gain_m):  # nxt [G, B+1]: to_go of the next step
+        here = _window_max(gain_m + nxt, half)
+        return here, here
+
+    last = jnp.zeros(gains.shape[:1] + gains.shape[2:])  # [G, B+1]
+    _, to_go = jax.lax.scan(back, last, jnp.moveaxis(gains, 1, 0), reverse=True)  # [T, G, B+1]: steps 0..T-1
+    zeros = jnp.zeros((gains.shape[0], 3, gains.shape[-1]))
+    to_go = jnp.concatenate([jnp.moveaxis(to_go, 0, 1), zeros], axis=1)  # [G, T+3, B+1]
+    step_gain = jnp.concatenate([zeros[:, :1], gains, zeros[:, :2]], axis=1)  # [G, T+3, B+1]
+    one = jnp.int32(1)
+    return _Tangents(const=h0 - slope * a0, slope=slope, to_go=to_go, gain_near=_window_max(step_gain, one),
+                     step_to_go_near=_window_max(step_gain + to_go, one))
 
 
 def _root(robot_pose, class_probs, config: PlannerConfig) -> _Node:
@@ -263,26 +448,37 @@ def _value(prob: _Problem, node: _Node, config: PlannerConfig) -> chex.Array:
 
 
 def _min_entropy_given_caps(caps: chex.Array) -> chex.Array:
-    """Smallest Shannon entropy of a distribution with ``p_c <= caps_c`` (greedy fill). ``[..., L]``."""
-    b = -jnp.sort(-caps, axis=-1)
-    before = jnp.cumsum(b, axis=-1) - b
-    return entropy.categorical_entropy(jnp.clip(jnp.minimum(b, 1.0 - before), 0.0, 1.0))
+    """Smallest Shannon entropy of a distribution with ``p_c <= caps_c`` (greedy fill). ``[..., L]``.
+
+    The greedy fill gives the classes, largest cap first, ``min(cap, 1 - caps before it)``; written with
+    pairwise ranks instead of a sort (the entropy does not depend on the order, and ``L`` is small).
+    """
+    b, other = caps[..., :, None], caps[..., None, :]  # [..., c, 1], [..., 1, c']
+    idx = jnp.arange(caps.shape[-1])
+    ahead = (other > b) | ((other == b) & (idx[None, :] < idx[:, None]))  # c' comes before c
+    before = jnp.sum(jnp.where(ahead, other, 0.0), axis=-1)
+    return entropy.categorical_entropy(jnp.clip(jnp.minimum(caps, 1.0 - before), 0.0, 1.0))
 
 
-def _lower_bound(prob: _Problem, node: _Node, params: SensorParams, config: PlannerConfig) -> chex.Array:
-    """Lower bound on ``J_K`` of every completion of ``node`` (module docstring); inf if invalid."""
-    horizon = config.horizon
-    step = jnp.arange(1, horizon + 1)
-    ahead = (step - node.depth).astype(jnp.float32)
-    remaining = step > node.depth  # [T] steps m = depth+1..T
-    rho = jnp.linalg.norm(node.pose[:2] - prob.mean[:2])
-    dz = jnp.abs(node.pose[2] - prob.mean[2])
+def _reach(prob: _Problem, depth, rho_lo, rho_hi, params: SensorParams, config: PlannerConfig):
+    """Distances ``[T]`` the remaining steps of a node at ``depth`` whose planar distance to the mean lies in
+    ``[rho_lo, rho_hi]`` can reach: ``(d_lo, d_hi, visible)`` (module docstring, *reachable distances*)."""
+    step = jnp.arange(1, config.horizon + 1)
+    ahead = (step - depth).astype(jnp.float32)
+    remaining = step > depth  # [T] steps m = depth+1..T
+    dz = jnp.abs(prob.robot_z - prob.mean[2])
     reach = ahead * (prob.step_max * (1.0 + _MARGIN) + _MARGIN)
-    d_lo = jnp.maximum(jnp.hypot(jnp.maximum(rho - reach, 0.0), dz) - _MARGIN, 0.0)
-    d_hi = jnp.minimum(jnp.hypot(rho + reach, dz) + _MARGIN, params.max_range)
+    d_lo = jnp.maximum(jnp.hypot(jnp.maximum(rho_lo - reach, 0.0), dz) - _MARGIN, 0.0)
+    d_hi = jnp.minimum(jnp.hypot(rho_hi + reach, dz) + _MARGIN, params.max_range)
     visible = remaining & (d_lo <= params.max_range)  # [T]
-    d_hi = jnp.maximum(d_hi, d_lo)
+    return d_lo, jnp.maximum(d_hi, d_lo), visible
 
+
+def _sample_reach_bounds(prob: _Problem, depth, rho_lo, rho_hi, params: SensorParams,
+                         config: PlannerConfig) -> tuple[chex.Array, chex.Array]:
+    """Per-sample reach bounds of the steps after ``depth`` from planar distances in ``[rho_lo, rho_hi]``:
+    the most precision they can add ``[K]`` and ``log R(c', c)`` ``[K, L, L]`` (module docstring)."""
+    d_lo, d_hi, visible = _reach(prob, depth, rho_lo, rho_hi, params, config)
     # Largest detection probability per class over each step's reachable distances. [T, L]
     has_p0 = params.p0 > 0
     gap = jnp.maximum(jnp.maximum(d_lo[:, None] - params.m0, params.m0 - d_hi[:, None]), 0.0)
@@ -307,7 +503,6 @@ def _lower_bound(prob: _Problem, node: _Node, params: SensorParams, config: Plan
     gamma_min = jax.lax.cummin(params.gamma)[j_hi]  # [K, T] smallest gamma among labels 0..j_hi
     s_min = params.sigma_pd * d_det + params.sigma_pl * gamma_min
     extra = jnp.sum(jnp.where(can_detect, 1.0 / (s_min * s_min), 0.0), axis=-1)  # [K]
-    lb_pose = entropy.pose_entropy_from_information(prob.eig, node.added + extra)  # [K]
 
     # Class part: per-step lower bounds on likelihood ratios P(o | c') / P(o | c), indexed [.., c', c].
     pts = jnp.concatenate([d_lo[:, None], d_hi[:, None],
@@ -323,36 +518,106 @@ def _lower_bound(prob: _Problem, node: _Node, params: SensorParams, config: Plan
     log_rho = jnp.where(visible[None, :, None, None], log_rho, 0.0)
     num_classes = params.p0.shape[-1]
     log_r = jnp.where(jnp.eye(num_classes, dtype=bool), 0.0, jnp.sum(log_rho, axis=1))  # [K, c', c]
-    denom = jax.scipy.special.logsumexp(node.log_w[:, :, None] + log_r, axis=1)  # [K, c]
-    zero = node.log_w == -jnp.inf
-    caps = jnp.where(zero, 0.0, jnp.exp(jnp.minimum(node.log_w - jnp.where(zero, 0.0, denom), 0.0)))
-    lb_class = _min_entropy_given_caps(caps)  # [K]
+    return extra, log_r
 
-    lb = jnp.mean(config.w_pose * lb_pose + config.w_class * lb_class)
+
+def _sample_tables(prob: _Problem, params: SensorParams, config: PlannerConfig) -> _SampleTables:
+    """``_sample_reach_bounds`` for every depth and every planar-distance bin (computed once per call)."""
+    num = config.distance_bins
+    far = params.max_range + config.horizon * (prob.step_max * (1.0 + _MARGIN) + _MARGIN)
+    width = far / (num - 1)  # bin num - 1 starts at ``far``: nothing after it is ever in range
+    lo = width * jnp.arange(num, dtype=jnp.float32)
+    hi = jnp.where(jnp.arange(num) == num - 1, jnp.inf, lo + width)
+    depths = jnp.arange(config.horizon + 1)
+    fn = lambda k, a, b: _sample_reach_bounds(prob, k, a, b, params, config)  # noqa: E731
+    extra, log_r = jax.vmap(lambda k: jax.vmap(lambda a, b: fn(k, a, b))(lo, hi))(depths)
+    return _SampleTables(extra=extra, ratio=jnp.exp(log_r), width=width)
+
+
+def _per_sample_bounds(prob: _Problem, tables: _SampleTables, node: _Node) -> tuple[chex.Array, chex.Array]:
+    """Per-sample lower bounds ``(H_pose [K], H_class [K])`` of every completion of ``node`` (module docstring)."""
+    rho = jnp.linalg.norm(node.pose[:2] - prob.mean[:2])
+    b = jnp.minimum(jnp.floor(rho / tables.width).astype(jnp.int32), tables.extra.shape[1] - 1)
+    extra, ratio = tables.extra[node.depth, b], tables.ratio[node.depth, b]
+    lb_pose = entropy.pose_entropy_from_information(prob.eig, node.added + extra)  # [K]
+    # q_T(c) <= q_k(c) / sum_c' q_k(c') R(c', c); weights max-shifted to 1, R(c, c) = 1 so the cap is <= 1.
+    w = jnp.exp(node.log_w)  # [K, L]
+    denom = jnp.einsum("kd,kdc->kc", w, ratio)
+    caps = jnp.where(w > 0, jnp.minimum(w / jnp.where(w > 0, denom, 1.0), 1.0), 0.0)
+    return lb_pose, _min_entropy_given_caps(caps)
+
+
+def _distance_bin(prob: _Problem, planar: chex.Array) -> chex.Array:
+    """Bin of the 3-D distance to the belief mean of poses ``planar [...]`` m away from it in the plane
+    (``B``: beyond ``max_range``). ``[...]``."""
+    d = jnp.hypot(planar, prob.robot_z - prob.mean[2])
+    return jnp.minimum(jnp.floor(d / prob.bin_width), prob.info_ub.shape[-1]).astype(jnp.int32)
+
+
+def _coupled_pose_bound(prob: _Problem, tangents: _Tangents, node: _Node, config: PlannerConfig) -> chex.Array:
+    """Lower bound on the mean ``H_pose`` of every completion, all samples sharing one pose per step (``[]``).
+
+    The first ``config.bound_lookahead`` steps go through the primitives' exact end points (open space), the
+    rest through the distance chain of ``to_go``."""
+    k = node.depth
+    rel = prob.mean[:2] - node.pose[:2]
+    gain = tangents.to_go[:, k, _distance_bin(prob, jnp.linalg.norm(rel))]  # [G]
+    if config.bound_lookahead >= 1:
+        c, s = jnp.cos(node.pose[3]), jnp.sin(node.pose[3])
+        obj = jnp.stack([c * rel[0] + s * rel[1], c * rel[1] - s * rel[0]])  # the mean in the node's frame
+        b1 = _distance_bin(prob, jnp.linalg.norm(prob.ends1 - obj, axis=-1))  # [n]
+        if config.bound_lookahead == 1:
+            ahead = jnp.max(tangents.step_to_go_near[:, k + 1, b1], axis=-1)
+        else:
+            b2 = _distance_bin(prob, jnp.linalg.norm(prob.ends2 - obj, axis=-1))  # [n, n]
+            ahead = jnp.max(tangents.gain_near[:, k + 1, b1][:, :, None] + tangents.step_to_go_near[:, k + 2, b2],
+                            axis=(-2, -1))
+        gain = jnp.minimum(gain, ahead)
+    bounds = jnp.mean(tangents.const + tangents.slope * node.added[None, :], axis=-1) - gain
+    return jnp.max(bounds)
+
+
+def _lower_bound(prob: _Problem, bounds: _Bounds, node: _Node, config: PlannerConfig) -> chex.Array:
+    """Lower bound on ``J_K`` of every completion of ``node`` (module docstring); inf if invalid."""
+    lb_pose, lb_class = _per_sample_bounds(prob, bounds.sample, node)
+    pose = jnp.maximum(jnp.mean(lb_pose), _coupled_pose_bound(prob, bounds.tangent, node, config))
+    lb = config.w_pose * pose + config.w_class * jnp.mean(lb_class)
     lb = lb - _LB_SLACK * (1.0 + jnp.abs(lb))
     return jnp.where(node.valid, lb, jnp.inf)
 
 
-def _prefix_node(prob, robot_pose, class_probs, prefix, depth, grid, params, config) -> _Node:
-    """The node of ``prefix[:depth]`` (``depth`` may be traced)."""
+def _prefix_node(prob, robot_pose, class_probs, prefix, depth, grid, params, config, *, root=None) -> _Node:
+    """The node of ``prefix[:depth]`` (``depth`` may be traced; ``root`` replaces the one built from
+    ``robot_pose`` and ``class_probs``)."""
     def body(node, m):
         nxt = _child(prob, node, jnp.maximum(prefix[m], 0), grid, params, config)
         return jax.tree_util.tree_map(lambda a, b: jnp.where(m < depth, a, b), nxt, node), None
 
-    node, _ = jax.lax.scan(body, _root(robot_pose, class_probs, config), jnp.arange(config.horizon))
+    start = _root(robot_pose, class_probs, config) if root is None else root
+    node, _ = jax.lax.scan(body, start, jnp.arange(config.horizon))
     return node
 
 
 def node_lower_bound(mean, cov, class_probs, robot_pose, grid, params: SensorParams, config: PlannerConfig,
-                     key, prefix: chex.Array, depth) -> chex.Array:
-    """The lower bound ``search`` uses for the node ``prefix[:depth]`` (``prefix [T]`` int32).
+                     key, prefix: chex.Array, depth, *, reference: Optional[chex.Array] = None) -> chex.Array:
+    """A lower bound on ``J_K`` of every completion of the node ``prefix[:depth]`` (``prefix [T]`` int32).
 
     Same problem (primitives and samples from ``key``) as ``search``; ``+inf`` if the prefix has an
-    invalid step. Every completion's ``J_K`` (``exhaustive_values``) is ``>=`` this.
+    invalid step. Every completion's ``J_K`` (``exhaustive_values``) is ``>=`` this, whatever the
+    ``reference`` ``[T]`` (the index sequence whose per-sample informations anchor the supporting lines of
+    the coupled pose bound); by default it is the incumbent ``search`` starts its loop with, so the bound is
+    the one ``search`` computes for that node.
     """
-    prob = _make_problem(mean, cov, class_probs, params, config, key)
+    prob = _make_problem(mean, cov, class_probs, robot_pose, params, config, key)
+    sample = _sample_tables(prob, params, config)
+    if reference is None:
+        inc, _, _ = _first_incumbent(prob, _root(robot_pose, class_probs, config), grid, params, config, sample)
+        ref_added = inc.added
+    else:
+        ref_added = _prefix_node(prob, robot_pose, class_probs, reference, config.horizon, grid, params,
+                                 config).added
     node = _prefix_node(prob, robot_pose, class_probs, prefix, depth, grid, params, config)
-    return _lower_bound(prob, node, params, config)
+    return _lower_bound(prob, _Bounds(sample=sample, tangent=_tangents(prob, ref_added, config)), node, config)
 
 
 # ----------------------------------------------------------------------------- exhaustive
@@ -409,6 +674,14 @@ def exhaustive(mean, cov, class_probs, robot_pose, grid, params: SensorParams, c
 # ----------------------------------------------------------------------------- branch and bound
 
 
+class _Incumbent(NamedTuple):
+    """The best complete sequence found so far."""
+
+    value: chex.Array  # [] J_K (inf if none is valid)
+    path: chex.Array  # [T] int32 primitive indices
+    added: chex.Array  # [K] per-sample precision it adds (anchors the supporting lines of the bound)
+
+
 class _LoopState(NamedTuple):
     """Carry of the branch-and-bound ``lax.while_loop``."""
 
@@ -421,9 +694,17 @@ class _LoopState(NamedTuple):
     nodes_expanded: chex.Array  # [] int32
 
 
-def _beam(prob, root, grid, params, config) -> tuple[chex.Array, chex.Array, chex.Array]:
-    """Incumbent ``(value, path, nodes expanded)`` from a beam rollout of width ``beam_width``."""
-    width, n = config.beam_width, config.num_primitives
+def _values(prob, nodes: _Node, config) -> chex.Array:
+    """``_value`` over any leading batch shape of ``nodes``."""
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[nodes.depth.ndim:]), nodes)
+    return jax.vmap(lambda nd: _value(prob, nd, config))(flat).reshape(nodes.depth.shape)
+
+
+def _beam(prob, root, grid, params, config, width: int, score) -> tuple[_Incumbent, chex.Array, chex.Array]:
+    """Beam rollout of ``width`` nodes ranked by ``score(children [W, n]) -> [W, n]``: ``(incumbent, expansions,
+    smallest score of the root's valid children)`` (the last is a lower bound of the root when ``score`` is
+    one)."""
+    n = config.num_primitives
     beam = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (width,) + x.shape), root)
     alive = jnp.arange(width) == 0
 
@@ -431,17 +712,60 @@ def _beam(prob, root, grid, params, config) -> tuple[chex.Array, chex.Array, che
         nodes, alive = carry
         kids = jax.vmap(lambda nd: _children(prob, nd, grid, params, config))(nodes)  # [W, n]
         ok = alive[:, None] & kids.valid
-        score = 0.5 * (jax.vmap(jax.vmap(lambda nd: _value(prob, nd, config)))(kids)
-                       + jax.vmap(jax.vmap(lambda nd: _lower_bound(prob, nd, params, config)))(kids))
-        score = jnp.where(ok, score, jnp.inf).reshape(-1)
-        top, idx = jax.lax.top_k(-score, width)
+        ranked = jnp.where(ok, score(kids), jnp.inf).reshape(-1)
+        top, idx = jax.lax.top_k(-ranked, width)
         flat = jax.tree_util.tree_map(lambda x: x.reshape((width * n,) + x.shape[2:])[idx], kids)
-        return (flat, top > -jnp.inf), jnp.sum(alive)
+        return (flat, top > -jnp.inf), (jnp.sum(alive), jnp.min(ranked))
 
-    (leaves, alive), counts = jax.lax.scan(body, (beam, alive), None, length=config.horizon)
-    values = jnp.where(alive, jax.vmap(lambda nd: _value(prob, nd, config))(leaves), jnp.inf)
+    (leaves, alive), (counts, smallest) = jax.lax.scan(body, (beam, alive), None, length=config.horizon)
+    values = jnp.where(alive, _values(prob, leaves, config), jnp.inf)
     best = jnp.argmin(values)
-    return values[best], leaves.path[best], jnp.sum(counts).astype(jnp.int32)
+    return (_Incumbent(value=values[best], path=leaves.path[best], added=leaves.added[best]),
+            jnp.sum(counts).astype(jnp.int32), smallest[0])
+
+
+def _start_cost(config: PlannerConfig) -> int:
+    """Expansions ``_first_incumbent`` takes at most: two beams."""
+    return 2 * config.horizon * config.beam_width
+
+
+def _first_incumbent(prob, root, grid, params, config,
+                     sample: _SampleTables) -> tuple[_Incumbent, chex.Array, chex.Array]:
+    """The incumbent the loop starts from, the expansions it took and a lower bound of the root.
+
+    A beam ranked by the prefix's own ``J_K`` gives a first sequence; its per-sample informations anchor
+    the supporting lines of a second beam ranked by the lower bound (optimistic: it looks past the
+    horizon of the prefix); the better of the two is the incumbent. The root's bound is the smallest
+    bound of its children, which the second beam computes anyway."""
+    width = config.beam_width
+    first, c1, _ = _beam(prob, root, grid, params, config, width, lambda kids: _values(prob, kids, config))
+    bounds = _Bounds(sample=sample, tangent=_tangents(prob, first.added, config))
+    bound = jax.vmap(jax.vmap(lambda nd: _lower_bound(prob, bounds, nd, config)))
+    second, c2, root_lb = _beam(prob, root, grid, params, config, width, bound)
+    inc = jax.tree_util.tree_map(lambda a, b: jnp.where(second.value < first.value, a, b), second, first)
+    return inc, c1 + c2, root_lb
+
+
+def _evict(lb: chex.Array, active: chex.Array, bounds: chex.Array, keep: chex.Array):
+    """Makes room for the kept children: when open nodes plus kept children exceed the frontier, the ones
+    with the largest bounds among both go (a best-first search would open them last).
+
+    Args: frontier bounds ``lb [F]`` and ``active [F]``; children ``bounds [M]`` and ``keep [M]``.
+    Returns ``(active, keep, smallest evicted bound)`` (``inf`` if none was evicted).
+    """
+    cap, m = lb.shape[0], bounds.shape[0]
+    need = jnp.sum(keep) - (cap - jnp.sum(active))  # <= m: at most the kept children must go
+
+    def evict(args):
+        active, keep = args
+        pool = jnp.concatenate([jnp.where(active, lb, -jnp.inf), jnp.where(keep, bounds, -jnp.inf)])
+        worst, where = jax.lax.top_k(pool, m)  # largest first; the first ``need`` are finite
+        out = jnp.arange(m) < need
+        active = active.at[jnp.where(out & (where < cap), where, cap)].set(False, mode="drop")
+        keep = keep.at[jnp.where(out & (where >= cap), where - cap, m)].set(False, mode="drop")
+        return active, keep, jnp.min(jnp.where(out, worst, jnp.inf))
+
+    return jax.lax.cond(need > 0, evict, lambda args: (*args, jnp.array(jnp.inf, lb.dtype)), (active, keep))
 
 
 def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, config: PlannerConfig,
@@ -471,16 +795,19 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
     checks.planner_inputs("bnb.search", mean, cov, class_probs, robot_pose, grid, params, config)
     horizon, n, batch = config.horizon, config.num_primitives, config.expansion_batch
     cap = config.frontier_capacity
-    prob = _make_problem(mean, cov, class_probs, params, config, key)
+    prob = _make_problem(mean, cov, class_probs, robot_pose, params, config, key)
     root = _root(robot_pose, class_probs, config)
-    best_value, best_path, beam_count = _beam(prob, root, grid, params, config)
+    sample = _sample_tables(prob, params, config)
+    inc, start_count, root_lb = _first_incumbent(prob, root, grid, params, config, sample)
+    bounds = _Bounds(sample=sample, tangent=_tangents(prob, inc.added, config))
+    bound = jax.vmap(jax.vmap(lambda nd: _lower_bound(prob, bounds, nd, config)))
 
     empty = jax.tree_util.tree_map(lambda x: jnp.zeros((cap,) + x.shape, x.dtype), root)
     nodes = jax.tree_util.tree_map(lambda f, x: f.at[0].set(x), empty, root)
-    lb = jnp.full((cap,), jnp.inf).at[0].set(_lower_bound(prob, root, params, config))
+    lb = jnp.full((cap,), jnp.inf).at[0].set(root_lb)
     state = _LoopState(nodes=nodes, lb=lb, active=jnp.zeros((cap,), bool).at[0].set(True),
-                       best_value=best_value, best_path=best_path, dropped_lb=jnp.array(jnp.inf),
-                       nodes_expanded=beam_count)
+                       best_value=inc.value, best_path=inc.path, dropped_lb=jnp.array(jnp.inf),
+                       nodes_expanded=start_count)
 
     def cond(st: _LoopState):
         return jnp.any(st.active & (st.lb < st.best_value)) & (st.nodes_expanded < config.node_budget)
@@ -494,8 +821,10 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
             kids = jax.vmap(lambda nd: _children(prob, nd, grid, params, config))(parents)  # [E, n]
             ok = selected[:, None] & kids.valid
             leaf = kids.depth == horizon
-            values = jax.vmap(jax.vmap(lambda nd: _value(prob, nd, config)))(kids)
-            bounds = jax.vmap(jax.vmap(lambda nd: _lower_bound(prob, nd, params, config)))(kids)
+            values = _values(prob, kids, config)
+            # A child's completions are its parent's: the parent's bound holds for them too (and keeps the
+            # smallest open bound, so the certified gap, monotone in the budget).
+            bounds = jnp.maximum(bound(kids), -top[:, None])  # top: minus the parents' bounds
         leaf_values = jnp.where(ok & leaf, values, jnp.inf).reshape(-1)
         j = jnp.argmin(leaf_values)
         better = leaf_values[j] < st.best_value
@@ -506,16 +835,16 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
             bounds = bounds.reshape(-1)
             keep = (ok & ~leaf).reshape(-1) & (bounds < best_value)
             active = active.at[idx].set(False)
+            active, keep, evicted_lb = _evict(st.lb, active, bounds, keep)
             free = jnp.nonzero(~active, size=batch * n, fill_value=cap)[0]
             rank = jnp.cumsum(keep) - 1
             target = jnp.where(keep, free[jnp.clip(rank, 0, batch * n - 1)], cap)
-            dropped = keep & (target >= cap)
             flat = jax.tree_util.tree_map(lambda x: x.reshape((batch * n,) + x.shape[2:]), kids)
             nodes = jax.tree_util.tree_map(lambda f, c: f.at[target].set(c, mode="drop"), st.nodes, flat)
         return _LoopState(
             nodes=nodes, lb=st.lb.at[target].set(bounds, mode="drop"),
             active=active.at[target].set(True, mode="drop"), best_value=best_value, best_path=best_path,
-            dropped_lb=jnp.minimum(st.dropped_lb, jnp.min(jnp.where(dropped, bounds, jnp.inf))),
+            dropped_lb=jnp.minimum(st.dropped_lb, evicted_lb),
             nodes_expanded=st.nodes_expanded + jnp.sum(selected).astype(jnp.int32))
 
     st = jax.lax.while_loop(cond, body, state)

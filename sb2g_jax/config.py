@@ -237,13 +237,26 @@ class PlannerConfig:
     w_class: float = 1.0  # weight of the class entropy in J (>= 0)
     node_budget: int = 8192  # branch and bound stops after expanding this many nodes (anytime)
     expansion_batch: int = 64  # nodes expanded together per while-loop iteration (each with n children)
-    frontier_capacity: int = 16384  # fixed size of the open-node arrays; overflow is reported as a gap
-    beam_width: int = 8  # width of the beam rollout that gives the first incumbent
+    frontier_capacity: int = 16384  # fixed size of the open-node arrays; overflow drops the worst, reported as a gap
+    beam_width: int = 8  # width of the two beam rollouts that give the first incumbent
+    bound_lookahead: int = 2  # steps of the coupled bound through the primitives' exact end points (0, 1, 2)
+    distance_bins: int = 96  # planar-distance bins of the per-sample bound tables (bnb module docstring)
+    bound_bins: int = 1024  # distance bins over [0, max_range] of the coupled pose bound (bnb module docstring)
+    tangent_scales: tuple = (1.0, 0.7, 1.4)  # supporting lines of H_pose at these multiples of the incumbent's
 
     @classmethod
     def for_robot(cls, robot: RobotModel, **kwargs) -> "PlannerConfig":
         """A config whose velocity limits are ``robot``'s; ``kwargs`` set the other fields."""
         return cls(**limits_of(robot.validate()), **kwargs)
+
+    @classmethod
+    def cpu_small(cls, **changes) -> "PlannerConfig":
+        """The CPU setting for short runs and tests: ``T = 4``, ``n = 12``, ``K = 16`` (a 2-core CPU plans this
+        tree in tens of milliseconds and proves most decisions optimal; Table I's ``T = 8``, ``n = 20``,
+        ``K = 32`` default is sized for a GPU). ``changes`` override fields."""
+        small = dict(horizon=4, num_primitives=12, num_samples=16, node_budget=1024, expansion_batch=32,
+                     frontier_capacity=4096, beam_width=4, bound_bins=512, distance_bins=48)
+        return dataclasses.replace(cls(**small), **changes)
 
     def validate(self) -> "PlannerConfig":
         """Checks every field; returns ``self``. Raises ``ValueError`` naming the field."""
@@ -255,8 +268,10 @@ class PlannerConfig:
         is_int = lambda v: isinstance(v, (int, np.integer)) and not isinstance(v, bool)  # noqa: E731
         is_num = lambda v: isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)  # noqa: E731
         for name in ("horizon", "num_primitives", "num_samples", "node_budget", "expansion_batch",
-                     "frontier_capacity", "beam_width"):
+                     "frontier_capacity", "beam_width", "bound_bins"):
             need(name, lambda v: is_int(v) and v >= 1, "an int >= 1")
+        need("distance_bins", lambda v: is_int(v) and v >= 2, "an int >= 2")
+        need("bound_lookahead", lambda v: is_int(v) and 0 <= v <= 2, "0, 1 or 2")
         need("dt", lambda v: is_num(v) and math.isfinite(v) and v > 0, "a finite number > 0 (seconds)")
         for name in ("max_forward_speed", "max_backward_speed", "max_lateral_speed", "max_yaw_rate"):
             need(name, lambda v: is_num(v) and math.isfinite(v) and v >= 0, "a finite number >= 0")
@@ -264,6 +279,8 @@ class PlannerConfig:
             need(name, lambda v: is_num(v) and math.isfinite(v) and v >= 0,
                  "a finite number >= 0 (the branch-and-bound lower bounds need non-negative weights)")
         need("include_stop", lambda v: isinstance(v, bool), "a bool")
+        need("tangent_scales", lambda v: isinstance(v, tuple) and len(v) >= 1
+             and all(is_num(x) and math.isfinite(x) and x >= 0 for x in v), "a non-empty tuple of finite numbers >= 0")
         if self.frontier_capacity < self.expansion_batch:
             raise ValueError(
                 f"PlannerConfig.frontier_capacity must be >= expansion_batch ({self.expansion_batch}), "

@@ -21,6 +21,8 @@ import itertools
 
 import chex
 import jax
+from hypothesis import given, settings
+from hypothesis import strategies as st
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -137,6 +139,26 @@ def _prefixes(n, horizon):
 
 
 _RESULTS = {}
+_BOUNDS_FNS = {}
+
+
+def _bounds_fn(n, horizon):
+    """Jitted ``(instances..., refs [B, 2, T], params) -> (exhaustive values [B, n^T], bounds [B, 2, P])``:
+    every prefix's bound with the supporting lines anchored at each of two reference sequences (one
+    compilation per group, shared with the property test; ``params`` is traced, so random sensor models
+    reuse it)."""
+    if (n, horizon) not in _BOUNDS_FNS:
+        config = _config(n, horizon)
+        pref, depth = (jnp.asarray(a) for a in _prefixes(n, horizon))
+
+        def one(m, c, p, r, g, k, refs, params):
+            _, _, values = bnb.exhaustive_values(m, c, p, r, g, params, config, k)
+            lb = lambda pr, d, ref: bnb.node_lower_bound(m, c, p, r, g, params, config, k, pr, d,  # noqa: E731
+                                                          reference=ref)
+            return values, jax.vmap(lambda ref: jax.vmap(lambda pr, d: lb(pr, d, ref))(pref, depth))(refs)
+
+        _BOUNDS_FNS[(n, horizon)] = _jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, None)))
+    return _BOUNDS_FNS[(n, horizon)]
 
 
 def _run_group(n, horizon, num):
@@ -158,16 +180,19 @@ def _run_group(n, horizon, num):
     search = _jit(chex.assert_max_traces(lambda *args: batched(*args), n=1))
     res = search(means, covs, probs, poses, grid, keys)
     res_again = search(means, covs, probs, poses, grid, keys)  # a second call must not retrace
-    _, _, values = _jit(_batched(bnb.exhaustive_values, config))(means, covs, probs, poses, grid, keys)
     pref, depth = _prefixes(n, horizon)
-    lb_fn = _jit(jax.vmap(lambda m, c, p, r, g, k: jax.vmap(
-        lambda pr, d: bnb.node_lower_bound(m, c, p, r, g, _PARAMS, config, k, pr, d))(pref, depth)))
-    bounds = lb_fn(means, covs, probs, poses, grid, keys)
+    # Anchors: the plan search returned (its loop anchors at its first incumbent, a nearby sequence) and a
+    # random sequence.
+    refs = jnp.stack([jnp.maximum(res.indices, 0),
+                      jnp.asarray(rng.randint(0, n, (means.shape[0], horizon)), jnp.int32)], axis=1)
+    values, both = _bounds_fn(n, horizon)(means, covs, probs, poses, grid, keys, refs, _PARAMS)
+    bounds, ref_bounds = both[:, 0], both[:, 1]
     key_obs = jax.vmap(lambda k: jax.random.split(k)[1])(keys)
     recompute = _jit(jax.vmap(lambda m, c, p, x, g, k: entropy.expected_entropy(
         m, c, p, x[None], _PARAMS, k, config.num_samples, g)[0]))(means, covs, probs, res.poses, grid, key_obs)
     out = dict(res=jax.tree_util.tree_map(np.asarray, res), again=jax.tree_util.tree_map(np.asarray, res_again),
-               values=np.asarray(values), bounds=np.asarray(bounds), depth=depth, pref=pref,
+               values=np.asarray(values), bounds=np.asarray(bounds), ref_bounds=np.asarray(ref_bounds),
+               depth=depth, pref=pref,
                recompute=np.asarray(recompute), grids=parts[0], poses=np.asarray(poses), means=means, covs=covs,
                probs=probs, grid=grid, keys=keys, num_random=num, num_special=num_special)
     _RESULTS[(n, horizon)] = out
@@ -190,22 +215,33 @@ def test_search_matches_exhaustive(n, horizon, num):
     np.testing.assert_allclose(out["recompute"][:num], res.value[:num], atol=_RECOMPUTE_ATOL)
     # Same answer on the second (cached) call.
     np.testing.assert_array_equal(out["again"].indices, res.indices)
-    # The loop pruned something (nodes_expanded also counts the beam's T * beam_width expansions).
+    # The loop pruned something (nodes_expanded also counts the start: two beams of T * beam_width).
     internal = sum(n ** k for k in range(horizon))
+    start = bnb._start_cost(_config(n, horizon))
     assert np.all(res.nodes_expanded[:num] >= 1)
-    assert np.mean(res.nodes_expanded[:num]) < internal + horizon * 3
+    assert np.mean(res.nodes_expanded[:num]) < internal + start
+
+
+def _subtree_minima(values, pref, depth, n, horizon):
+    """``[B, P]``: the smallest completion value below every prefix (brute force)."""
+    values = values.reshape((-1,) + (n,) * horizon)
+    return np.array([[np.min(values[i][tuple(pref[j, :depth[j]])]) for j in range(len(depth))]
+                     for i in range(values.shape[0])])
 
 
 @pytest.mark.parametrize("n,horizon,num", _GROUPS)
 def test_lower_bounds_below_every_completion(n, horizon, num):
+    """Every prefix's bound (anchored at the search's plan, and at a random sequence) is below the best of its
+    completions."""
     out = _run_group(n, horizon, num)
-    values = out["values"].reshape((-1,) + (n,) * horizon)
     bounds, pref, depth = out["bounds"], out["pref"], out["depth"]
-    for i in range(values.shape[0]):
-        for j in range(len(depth)):
-            sub = values[i][tuple(pref[j, :depth[j]])]
-            best = np.min(sub)
-            assert bounds[i, j] <= best + _LB_ATOL, (i, pref[j, :depth[j]], bounds[i, j], best)
+    best = _subtree_minima(out["values"], pref, depth, n, horizon)
+    for b in (bounds, out["ref_bounds"]):
+        bad = np.argwhere(b > best + _LB_ATOL)
+        assert bad.size == 0, [(i, pref[j, :depth[j]], b[i, j], best[i, j]) for i, j in bad[:5]]
+    # The bound is not vacuous: below the root, most finite subtrees get within 1 nat of their best.
+    finite = np.isfinite(best) & (depth[None, :] >= 1)
+    assert np.mean(best[finite] - bounds[finite] < 1.0) > 0.5
     # Bounds are tight where they must be: at the leaves they equal the value up to the slack.
     leaves = depth == horizon
     finite = np.isfinite(out["values"])
@@ -213,6 +249,79 @@ def test_lower_bounds_below_every_completion(n, horizon, num):
     gap = out["values"][finite] - leaf_b[finite]
     assert np.all(gap >= 0) and np.all(gap <= 2 * bnb._LB_SLACK * (1 + np.abs(leaf_b[finite])) + 1e-6)
     assert np.all(np.isinf(leaf_b[~finite]))
+
+
+@settings(max_examples=4, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2 ** 31 - 1), random_model=st.booleans())
+def test_property_no_completion_beats_its_bound(seed, random_model):
+    """Hypothesis: random instances (grids, beliefs, poses), random anchors of the supporting lines and, half
+    of the time, a random valid sensor model (fields of view, detection curves, noise, confusion): no
+    completion of any prefix is better than the prefix's bound. Reuses the (3, 4) group's compilation."""
+    n, horizon, num = _GROUPS[0]
+    rng = np.random.RandomState(seed % (2 ** 32))
+    grid, means, covs, probs, poses = _stack(*_instances(rng, num))
+    keys = jax.random.split(jax.random.PRNGKey(seed % 100_003), num)
+    refs = jnp.asarray(rng.randint(0, n, (num, 2, horizon)), jnp.int32)
+    params = _PARAMS
+    if random_model:
+        params = SensorParams(**{k: jnp.asarray(v, jnp.float32) for k, v in ref.random_params(rng).items()})
+    values, both = (np.asarray(a) for a in _bounds_fn(n, horizon)(means, covs, probs, poses, grid, keys, refs,
+                                                                    params))
+    pref, depth = _prefixes(n, horizon)
+    best = _subtree_minima(values, pref, depth, n, horizon)
+    for b in (both[:, 0], both[:, 1]):
+        bad = np.argwhere(b > best + _LB_ATOL)
+        assert bad.size == 0, [(i, pref[j, :depth[j]], b[i, j], best[i, j]) for i, j in bad[:5]]
+
+
+def test_bound_tables_hold_at_sampled_poses():
+    """The two building blocks of the coupled pose bound, checked directly at 400 random poses per sensor
+    model: (1) the precision a sample's outcome adds at a pose never exceeds the bin table's entry for that
+    pose's distance; (2) the supporting lines of ``H_pose`` stay below it for every ``A >= 0``; and (3) the
+    windowed maximum of the distance chain is the brute-force one."""
+    config = _config(4, 3, num_samples=32)
+    grid_a = jnp.asarray(np.concatenate([[0.0], np.geomspace(1e-3, 1e5, 60)]), jnp.float32)
+
+    @_jit
+    def check(params, key, mean, cov, probs, poses, steps, ref_added):
+        prob = bnb._make_problem(mean, cov, probs, poses[0], params, config, key)
+
+        def gained(pose, m):
+            tables = entropy.step_tables(mean, pose, params, None)
+            added, _ = jax.vmap(entropy.sample_step, in_axes=(0, 0, 0, 0, None))(
+                jnp.zeros(32), jnp.zeros((32, 4)), prob.classes, prob.u[:, m], tables)
+            b = jnp.floor(jnp.linalg.norm(pose[:3] - mean) / prob.bin_width).astype(jnp.int32)
+            num_bins = prob.info_ub.shape[-1]
+            return added, jnp.where(b < num_bins, prob.info_ub[:, m - 1, jnp.minimum(b, num_bins - 1)], 0.0)
+
+        added, ub = jax.vmap(gained)(poses, steps)
+        tangents = bnb._tangents(prob, ref_added, config)
+        h = jax.vmap(lambda x: entropy.pose_entropy_from_information(prob.eig, x))(grid_a)  # [A]
+        line = tangents.const[..., None] + tangents.slope[..., None] * grid_a  # [G, K, A]
+        return added, ub, line, h
+
+    rng = np.random.RandomState(5)
+    detections = 0
+    for trial in range(4):
+        params = _PARAMS if trial % 2 == 0 else SensorParams(
+            **{k: jnp.asarray(v, jnp.float32) for k, v in ref.random_params(rng).items()})
+        a = rng.normal(size=(3, 3))
+        poses = np.concatenate([rng.uniform(-3, 9, (400, 2)), np.full((400, 1), 0.5),
+                                rng.uniform(-np.pi, np.pi, (400, 1))], 1)
+        added, ub, line, h = (np.asarray(x) for x in check(
+            params, jax.random.PRNGKey(trial), jnp.asarray([3.0, 3.0, rng.uniform(0, 1)], jnp.float32),
+            jnp.asarray(a @ a.T + 0.05 * np.eye(3), jnp.float32), jnp.asarray(rng.dirichlet(np.ones(4)), jnp.float32),
+            jnp.asarray(poses, jnp.float32), jnp.asarray(rng.randint(1, config.horizon + 1, 400)),
+            jnp.asarray(rng.uniform(0, 200, 32), jnp.float32)))
+        assert np.all(added <= ub * (1 + 1e-5) + 1e-6)
+        assert np.all(line <= h + 1e-4 * (1 + np.abs(h)))
+        detections += int(np.sum(added > 0))
+    assert detections > 200, "too few detections to test the table"
+    for size, half in ((1, 0), (7, 2), (40, 3), (33, 40)):
+        v = rng.normal(size=(2, size)).astype(np.float32)
+        got = np.asarray(bnb._window_max(jnp.asarray(v), jnp.int32(half)))
+        want = np.stack([[v[g, max(0, b - half):b + half + 1].max() for b in range(size)] for g in range(2)])
+        np.testing.assert_array_equal(got, want)
 
 
 @pytest.mark.parametrize("n,horizon,num", _GROUPS)
@@ -252,23 +361,33 @@ def test_blocked_and_walled_special_cases():
     assert res.optimal[walled] and np.isclose(res.value[walled], np.min(values[walled]), rtol=_VALUE_RTOL)
 
 
-def test_budget_and_small_frontier_report_a_valid_gap():
+def test_budget_small_frontier_and_anytime():
+    """Cut short by its node budget (and with a frontier of 8 slots that overflows) the search still reports a
+    valid certified gap, and a larger budget never gives a worse plan or a looser gap (same key, same tree)."""
     n, horizon, num = _GROUPS[1]
     out = _run_group(n, horizon, num)
-    config = _config(n, horizon, node_budget=6, expansion_batch=2, frontier_capacity=8, beam_width=1)
-    res = _jit(_batched(bnb.search, config))(out["means"][:num], out["covs"][:num], out["probs"][:num],
-                                                out["poses"][:num], jax.tree_util.tree_map(lambda x: x[:num],
-                                                                                           out["grid"]),
-                                                out["keys"][:num])
-    res = jax.tree_util.tree_map(np.asarray, res)
+    sub = lambda x: jax.tree_util.tree_map(lambda a: a[:num], x)  # noqa: E731
+    args = (out["means"][:num], out["covs"][:num], out["probs"][:num], out["poses"][:num], sub(out["grid"]),
+            out["keys"][:num])
     best = out["values"][:num].min(axis=1)  # same (n, T, K, limits): same primitives and samples
-    assert np.all(res.lower_bound <= best)
-    assert np.all(res.value >= best - _VALUE_RTOL * np.abs(best))
-    assert np.all(res.lower_bound <= res.value)
-    opt = res.optimal
-    np.testing.assert_allclose(res.value[opt], best[opt], rtol=_VALUE_RTOL)
-    assert np.any(~opt), "the tiny budget should leave some instances unproven"
-    assert np.all(res.nodes_expanded <= config.node_budget + config.expansion_batch + horizon * config.beam_width)
+    small = dict(expansion_batch=2, frontier_capacity=8, beam_width=1)
+    start = bnb._start_cost(_config(n, horizon, **small))
+    results = []
+    for extra in (6, 60):
+        config = _config(n, horizon, node_budget=start + extra, **small)
+        res = jax.tree_util.tree_map(np.asarray, _jit(_batched(bnb.search, config))(*args))
+        assert np.all(res.lower_bound <= best + _VALUE_RTOL * np.abs(best))  # == value when optimal
+        assert np.all(res.value >= best - _VALUE_RTOL * np.abs(best))
+        assert np.all(res.lower_bound <= res.value)
+        opt = res.optimal
+        np.testing.assert_allclose(res.value[opt], best[opt], rtol=_VALUE_RTOL)
+        assert np.all(res.nodes_expanded <= config.node_budget + config.expansion_batch - 1)
+        results.append(res)
+    tiny, more = results
+    assert np.any(~tiny.optimal), "the tiny budget should leave some instances unproven"
+    assert np.all(more.value <= tiny.value)
+    assert np.all(more.lower_bound >= tiny.lower_bound - 1e-6)
+    assert np.sum(more.optimal) > np.sum(tiny.optimal)
 
 
 def test_primitives_and_kinematics():
