@@ -150,6 +150,8 @@ import numpy as np
 
 from sb2g_jax import checks, entropy
 from sb2g_jax.batching import where_needed
+from sb2g_jax import bnb_frame, bnb_shadow
+from sb2g_jax.bnb_frame import window_max
 from sb2g_jax.config import PlannerConfig, SensorParams
 from sb2g_jax.grid import OccupancyGrid, segment_free
 from sb2g_jax.observation import wrap_angle
@@ -248,6 +250,10 @@ class _Problem(NamedTuple):
     ends1: chex.Array  # [n, 2] planar end point of each primitive in the frame of the pose it starts from
     ends2: chex.Array  # [n, n, 2] planar end point of each two-primitive sequence, same frame
     robot_z: chex.Array  # [] height of every pose of the tree (primitives are planar)
+    turns: chex.Array  # [n] heading change of each primitive (rad)
+    frame_can: chex.Array  # [K, T, Bf] _detect_table on config.frame_distance_bins bins (robot-frame bound)
+    frame_s0: chex.Array  # [K, T, Bf]
+    frame_width: chex.Array  # [] their bin width (m)
 
 
 class _SampleTables(NamedTuple):
@@ -270,6 +276,8 @@ class _Tangents(NamedTuple):
     to_go: chex.Array  # [G, T+3, B+1] most weighted gain of steps j+1..T from a pose at step j in bin b
     gain_near: chex.Array  # [G, T+3, B+1] max over bins b-1..b+1 of step j's weighted gain
     step_to_go_near: chex.Array  # [G, T+3, B+1] max over bins b-1..b+1 of step j's gain plus to_go
+    frame: Optional[bnb_frame.FrameTables]  # the robot-frame programme (None when config.frame_cells == 0)
+    to_go_max: chex.Array  # [G, T+3, LV, B+1] sparse range-max table of to_go along the bins
 
 
 class _Bounds(NamedTuple):
@@ -277,6 +285,7 @@ class _Bounds(NamedTuple):
 
     sample: _SampleTables
     tangent: _Tangents
+    shadow: Optional[bnb_shadow.Sight]  # moves to a cell that may see the belief mean (None without a grid)
 
 
 class _Node(NamedTuple):
@@ -323,6 +332,13 @@ def _info_table(params: SensorParams, classes: chex.Array, u: chex.Array, num_bi
     Valid for every pose of the bin whatever its bearing, field of view or occlusion (module docstring,
     *coupled pose bound*). ``classes [K]``, ``u [K, T]`` (the step uniforms).
     """
+    can, s0, width = _detect_table(params, classes, u, num_bins)
+    return jnp.where(can, 1.0 / (s0 * s0), 0.0), width
+
+
+def _detect_table(params: SensorParams, classes: chex.Array, u: chex.Array, num_bins: int):
+    """``(can [K, T, B], s0 [K, T, B], width [])``: whether sample ``s`` can detect at step ``m`` from a distance in
+    bin ``b`` and the smallest ``sigma_pd d + sigma_pl gamma`` of such a detection (``_info_table``)."""
     width = params.max_range / num_bins
     lo = width * jnp.arange(num_bins, dtype=jnp.float32) - _MARGIN  # [B]
     hi = width * jnp.arange(1, num_bins + 1, dtype=jnp.float32) + _MARGIN
@@ -340,7 +356,7 @@ def _info_table(params: SensorParams, classes: chex.Array, u: chex.Array, num_bi
     gamma_min = jnp.min(jnp.where(in_range, params.gamma, jnp.inf), axis=-1)  # [K, T, B]
     d_det = jnp.maximum(jnp.maximum(lo, 0.0), (m0 - _detection_window(params, classes[:, None], u))[:, :, None])
     sigma = params.sigma_pd * d_det + params.sigma_pl * gamma_min
-    return jnp.where(can, 1.0 / (sigma * sigma), 0.0), width
+    return can, jnp.where(can, sigma, 1.0), width
 
 
 def _step_bins(prob: _Problem) -> chex.Array:
@@ -362,37 +378,15 @@ def _make_problem(mean, cov, class_probs, robot_pose, params: SensorParams, conf
     classes = entropy.sample_classes(u[:, 0], class_probs)
     info_ub, width = _info_table(params, classes, u[:, 1:], config.bound_bins)
     ends2 = jax.vmap(lambda d: jax.vmap(lambda c: step_pose(d, c, config.dt))(prims))(disp)  # [n, n, 4]
+    f_can, f_s0, f_width = _detect_table(params, classes, u[:, 1:], config.frame_distance_bins)
     return _Problem(mean=mean, eig=entropy.prior_eigenvalues(cov), classes=classes, u=u, primitives=prims,
                     step_max=jnp.max(jnp.linalg.norm(disp[:, :2], axis=-1)), log_conf_ratio=ratio,
                     info_ub=info_ub, bin_width=width, ends1=disp[:, :2], ends2=ends2[..., :2],
-                    robot_z=jnp.asarray(robot_pose)[2])
+                    robot_z=jnp.asarray(robot_pose)[2], turns=disp[:, 3], frame_can=f_can, frame_s0=f_s0,
+                    frame_width=f_width)
 
 
-def _sparse_max(values: chex.Array) -> chex.Array:
-    """Sparse table of range maxima along the last axis: ``[..., B] -> [..., LV, B]``, level ``l`` holding
-    ``max(values[..., i : i + 2^l])`` (clipped at the end)."""
-    levels, span = [values], 1
-    while span < values.shape[-1]:
-        prev = levels[-1]
-        shifted = jnp.concatenate([prev[..., span:], jnp.broadcast_to(prev[..., -1:], prev.shape[:-1] + (span,))],
-                                  axis=-1)
-        levels.append(jnp.maximum(prev, shifted))
-        span *= 2
-    return jnp.stack(levels, axis=-2)
-
-
-def _window_max(values: chex.Array, half: chex.Array) -> chex.Array:
-    """``out[..., b] = max(values[..., b - half : b + half + 1])`` (clipped to the axis). ``[..., B]``; ``half``
-    a traced int32 ``[]``."""
-    size = values.shape[-1]
-    table = _sparse_max(values)  # [..., LV, B]
-    idx = jnp.arange(size)
-    lo, hi = jnp.maximum(idx - half, 0), jnp.minimum(idx + half, size - 1)
-    level = jnp.sum((hi - lo + 1)[:, None] >= 2 ** jnp.arange(1, table.shape[-2]), axis=-1)  # floor(log2(len)) [B]
-    return jnp.maximum(table[..., level, lo], table[..., level, hi - 2 ** level + 1])
-
-
-def _tangents(prob: _Problem, reference_added: chex.Array, config: PlannerConfig) -> _Tangents:
+def _tangents(prob: _Problem, reference_added: chex.Array, params: SensorParams, config: PlannerConfig) -> _Tangents:
     """Supporting lines of each sample's ``H_pose`` at ``A0 = scale * reference_added [K]`` for every scale of
     ``config.tangent_scales``, and the cost-to-go tables of the coupled pose bound (module docstring)."""
     scales = jnp.asarray(config.tangent_scales, jnp.float32)[:, None]
@@ -404,7 +398,7 @@ def _tangents(prob: _Problem, reference_added: chex.Array, config: PlannerConfig
     half = _step_bins(prob)
 
     def back(nxt, gain_m):  # nxt [G, B+1]: to_go of the next step
-        here = _window_max(gain_m + nxt, half)
+        here = window_max(gain_m + nxt, half)
         return here, here
 
     last = jnp.zeros(gains.shape[:1] + gains.shape[2:])  # [G, B+1]
@@ -413,8 +407,25 @@ def _tangents(prob: _Problem, reference_added: chex.Array, config: PlannerConfig
     to_go = jnp.concatenate([jnp.moveaxis(to_go, 0, 1), zeros], axis=1)  # [G, T+3, B+1]
     step_gain = jnp.concatenate([zeros[:, :1], gains, zeros[:, :2]], axis=1)  # [G, T+3, B+1]
     one = jnp.int32(1)
-    return _Tangents(const=h0 - slope * a0, slope=slope, to_go=to_go, gain_near=_window_max(step_gain, one),
-                     step_to_go_near=_window_max(step_gain + to_go, one))
+    return _Tangents(const=h0 - slope * a0, slope=slope, to_go=to_go, gain_near=window_max(step_gain, one),
+                     step_to_go_near=window_max(step_gain + to_go, one), to_go_max=bnb_frame.sparse_max(to_go),
+                     frame=_frame(prob, -slope, step_gain + to_go, params, config))
+
+
+def _frame(prob: _Problem, neg_slope, chain_total, params: SensorParams, config: PlannerConfig) -> Optional[bnb_frame.FrameTables]:
+    """The robot-frame programme (``bnb_frame``); off its grid, the distance chain ``chain_total [G, T+3, B+1]``
+    (step gain plus cost-to-go by step and bin) maxed over the bins at or beyond the grid's half side."""
+    if config.frame_cells == 0:
+        return None
+    cells, cell = config.frame_cells, jnp.float32(config.frame_cell)
+    dz = jnp.abs(prob.robot_z - prob.mean[2])
+    edge = jnp.floor(jnp.hypot(0.5 * cells * cell, dz) * (1.0 - _MARGIN) / prob.bin_width).astype(jnp.int32)
+    bins = jnp.arange(chain_total.shape[-1])
+    outside = jnp.max(jnp.where(bins >= jnp.minimum(edge, bins[-1]), chain_total, -jnp.inf), axis=-1)
+    outside = outside[:, :config.horizon + 1]  # [G, T+1]
+    gains = bnb_frame.step_gains(params, neg_slope, prob.frame_can, prob.frame_s0, prob.frame_width,
+                                 cells, cell, dz, config.frame_angles)
+    return bnb_frame.frame_tables(gains, outside, prob.ends1, prob.turns, cells, cell)
 
 
 def _root(robot_pose, class_probs, config: PlannerConfig) -> _Node:
@@ -554,7 +565,8 @@ def _distance_bin(prob: _Problem, planar: chex.Array) -> chex.Array:
     return jnp.minimum(jnp.floor(d / prob.bin_width), prob.info_ub.shape[-1]).astype(jnp.int32)
 
 
-def _coupled_pose_bound(prob: _Problem, tangents: _Tangents, node: _Node, config: PlannerConfig) -> chex.Array:
+def _coupled_pose_bound(prob: _Problem, tangents: _Tangents, node: _Node, config: PlannerConfig,
+                        first: chex.Array) -> chex.Array:
     """Lower bound on the mean ``H_pose`` of every completion, all samples sharing one pose per step (``[]``).
 
     The first ``config.bound_lookahead`` steps go through the primitives' exact end points (open space), the
@@ -573,17 +585,54 @@ def _coupled_pose_bound(prob: _Problem, tangents: _Tangents, node: _Node, config
             ahead = jnp.max(tangents.gain_near[:, k + 1, b1][:, :, None] + tangents.step_to_go_near[:, k + 2, b2],
                             axis=(-2, -1))
         gain = jnp.minimum(gain, ahead)
+    if tangents.frame is not None:  # both are upper bounds of the same gain
+        z = bnb_frame.relative_target(node.pose, prob.mean)
+        gain = jnp.minimum(gain, bnb_frame.node_gain(tangents.frame, z, k, prob.ends1, prob.turns, gain))
+    gain = jnp.minimum(gain, _dark_chain_gain(prob, tangents, node, first))
     bounds = jnp.mean(tangents.const + tangents.slope * node.added[None, :], axis=-1) - gain
     return jnp.max(bounds)
+
+
+def _dark_chain_gain(prob: _Problem, tangents: _Tangents, node: _Node, first: chex.Array) -> chex.Array:
+    """The distance chain's gain ``[G]`` when nothing can be seen before step ``first``: the largest ``to_go``
+    at step ``first - 1`` over the bins reachable by then (``_step_bins`` per step)."""
+    k = node.depth
+    j = jnp.clip(first - 1, k, tangents.to_go.shape[1] - 1)
+    b = _distance_bin(prob, jnp.linalg.norm(prob.mean[:2] - node.pose[:2]))
+    size = tangents.to_go.shape[-1]
+    reach = (j - k) * _step_bins(prob)
+    lo, hi = jnp.maximum(b - reach, 0), jnp.minimum(b + reach, size - 1)
+    levels = tangents.to_go_max.shape[2]
+    level = jnp.sum((hi - lo + 1) >= 2 ** jnp.arange(1, levels))  # floor(log2(length))
+    return jnp.maximum(tangents.to_go_max[:, j, level, lo], tangents.to_go_max[:, j, level, hi - 2 ** level + 1])
 
 
 def _lower_bound(prob: _Problem, bounds: _Bounds, node: _Node, config: PlannerConfig) -> chex.Array:
     """Lower bound on ``J_K`` of every completion of ``node`` (module docstring); inf if invalid."""
     lb_pose, lb_class = _per_sample_bounds(prob, bounds.sample, node)
-    pose = jnp.maximum(jnp.mean(lb_pose), _coupled_pose_bound(prob, bounds.tangent, node, config))
+    first = _first_visible_step(prob, bounds.shadow, node, config)
+    coupled = _coupled_pose_bound(prob, bounds.tangent, node, config, first)
+    pose = jnp.maximum(jnp.mean(lb_pose), coupled)
     lb = config.w_pose * pose + config.w_class * jnp.mean(lb_class)
+    lb = jnp.where(first > config.horizon, _value(prob, node, config), lb)  # nothing more can be seen: exact
     lb = lb - _LB_SLACK * (1.0 + jnp.abs(lb))
     return jnp.where(node.valid, lb, jnp.inf)
+
+
+def _sees_nothing(prob: _Problem, bounds: _Bounds, node: _Node, config: PlannerConfig) -> chex.Array:
+    """Whether no step after the node can see the target, so that every completion has the node's own value
+    (``[]`` bool; always False without ``include_stop``, the completion by standing still)."""
+    if not config.include_stop:
+        return jnp.array(False)
+    return _first_visible_step(prob, bounds.shadow, node, config) > config.horizon
+
+
+def _first_visible_step(prob: _Problem, sight, node: _Node, config: PlannerConfig) -> chex.Array:
+    """The first step ``m > depth`` from which the target may be in sight (``T + 1``: none), ``[]`` int32
+    (``bnb_shadow.first_visible_step``; ``depth + 1`` without a grid)."""
+    if sight is None:
+        return node.depth + 1
+    return bnb_shadow.first_visible_step(sight, node.pose[:2], node.depth, prob.step_max, config.horizon)
 
 
 def _prefix_node(prob, robot_pose, class_probs, prefix, depth, grid, params, config, *, root=None) -> _Node:
@@ -617,7 +666,7 @@ def node_lower_bound(mean, cov, class_probs, robot_pose, grid, params: SensorPar
         ref_added = _prefix_node(prob, robot_pose, class_probs, reference, config.horizon, grid, params,
                                  config).added
     node = _prefix_node(prob, robot_pose, class_probs, prefix, depth, grid, params, config)
-    return _lower_bound(prob, _Bounds(sample=sample, tangent=_tangents(prob, ref_added, config)), node, config)
+    return _lower_bound(prob, _Bounds(sample=sample, tangent=_tangents(prob, ref_added, params, config), shadow=_shadow(prob, grid, params, config)), node, config)
 
 
 # ----------------------------------------------------------------------------- exhaustive
@@ -729,6 +778,15 @@ def _start_cost(config: PlannerConfig) -> int:
     return 2 * config.horizon * config.beam_width
 
 
+def _shadow(prob: _Problem, grid, params: SensorParams, config: PlannerConfig) -> Optional[bnb_shadow.Sight]:
+    """The moves-to-sight map of the call (``bnb_shadow``); None without a grid or with ``shadow_bins == 0``."""
+    if grid is None or config.shadow_bins == 0:
+        return None
+    dz = jnp.abs(prob.robot_z - prob.mean[2])
+    return bnb_shadow.sight_distance(grid, prob.mean[:2], dz, params.max_range, config.shadow_bins,
+                                     config.shadow_moves)
+
+
 def _first_incumbent(prob, root, grid, params, config,
                      sample: _SampleTables) -> tuple[_Incumbent, chex.Array, chex.Array]:
     """The incumbent the loop starts from, the expansions it took and a lower bound of the root.
@@ -739,11 +797,32 @@ def _first_incumbent(prob, root, grid, params, config,
     bound of its children, which the second beam computes anyway."""
     width = config.beam_width
     first, c1, _ = _beam(prob, root, grid, params, config, width, lambda kids: _values(prob, kids, config))
-    bounds = _Bounds(sample=sample, tangent=_tangents(prob, first.added, config))
+    bounds = _Bounds(sample=sample, tangent=_tangents(prob, first.added, params, config),
+                     shadow=_shadow(prob, grid, params, config))
     bound = jax.vmap(jax.vmap(lambda nd: _lower_bound(prob, bounds, nd, config)))
     second, c2, root_lb = _beam(prob, root, grid, params, config, width, bound)
     inc = jax.tree_util.tree_map(lambda a, b: jnp.where(second.value < first.value, a, b), second, first)
-    return inc, c1 + c2, root_lb
+    return _local_search(prob, root, inc, grid, params, config), c1 + c2, root_lb
+
+
+def _local_search(prob, root, inc: _Incumbent, grid, params, config) -> _Incumbent:
+    """``config.local_search_rounds`` rounds of coordinate descent on the incumbent: every sequence that differs
+    from it in one step (``T n`` of them) is scored and the best replaces it when better."""
+    horizon, n = config.horizon, config.num_primitives
+    steps, prims = jnp.arange(horizon), jnp.arange(n, dtype=jnp.int32)
+    leaf = lambda path: _prefix_node(prob, None, None, path, horizon, grid, params, config, root=root)  # noqa: E731
+
+    def round_(_, cur: _Incumbent) -> _Incumbent:
+        paths = jnp.where(steps[None, None, :] == steps[:, None, None], prims[None, :, None], cur.path[None, None, :])
+        leaves = jax.vmap(leaf)(paths.reshape(horizon * n, horizon))
+        values = _values(prob, leaves, config)
+        j = jnp.argmin(values)
+        better = values[j] < cur.value
+        return _Incumbent(value=jnp.where(better, values[j], cur.value),
+                          path=jnp.where(better, leaves.path[j], cur.path),
+                          added=jnp.where(better, leaves.added[j], cur.added))
+
+    return jax.lax.fori_loop(0, config.local_search_rounds, round_, inc)
 
 
 def _evict(lb: chex.Array, active: chex.Array, bounds: chex.Array, keep: chex.Array):
@@ -799,7 +878,7 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
     root = _root(robot_pose, class_probs, config)
     sample = _sample_tables(prob, params, config)
     inc, start_count, root_lb = _first_incumbent(prob, root, grid, params, config, sample)
-    bounds = _Bounds(sample=sample, tangent=_tangents(prob, inc.added, config))
+    bounds = _Bounds(sample=sample, tangent=_tangents(prob, inc.added, params, config), shadow=_shadow(prob, grid, params, config))
     bound = jax.vmap(jax.vmap(lambda nd: _lower_bound(prob, bounds, nd, config)))
 
     empty = jax.tree_util.tree_map(lambda x: jnp.zeros((cap,) + x.shape, x.dtype), root)
@@ -824,25 +903,29 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
             values = _values(prob, kids, config)
             # A child's completions are its parent's: the parent's bound holds for them too (and keeps the
             # smallest open bound, so the certified gap, monotone in the budget).
-            bounds = jnp.maximum(bound(kids), -top[:, None])  # top: minus the parents' bounds
+            kid_lb = jnp.maximum(bound(kids), -top[:, None])  # top: minus the parents' bounds
+            # A child that can see nothing more is closed: standing still completes it at its own value.
+            dark = jax.vmap(jax.vmap(lambda nd: _sees_nothing(prob, bounds, nd, config)))(kids)
+            leaf = leaf | dark
         leaf_values = jnp.where(ok & leaf, values, jnp.inf).reshape(-1)
         j = jnp.argmin(leaf_values)
         better = leaf_values[j] < st.best_value
         best_value = jnp.where(better, leaf_values[j], st.best_value)
-        best_path = jnp.where(better, kids.path.reshape(-1, horizon)[j], st.best_path)
+        path_j = kids.path.reshape(-1, horizon)[j]
+        best_path = jnp.where(better, jnp.where(path_j == NO_PRIMITIVE, 0, path_j), st.best_path)
 
         with jax.named_scope("bnb_insert"):
-            bounds = bounds.reshape(-1)
-            keep = (ok & ~leaf).reshape(-1) & (bounds < best_value)
+            kid_lb = kid_lb.reshape(-1)
+            keep = (ok & ~leaf).reshape(-1) & (kid_lb < best_value)
             active = active.at[idx].set(False)
-            active, keep, evicted_lb = _evict(st.lb, active, bounds, keep)
+            active, keep, evicted_lb = _evict(st.lb, active, kid_lb, keep)
             free = jnp.nonzero(~active, size=batch * n, fill_value=cap)[0]
             rank = jnp.cumsum(keep) - 1
             target = jnp.where(keep, free[jnp.clip(rank, 0, batch * n - 1)], cap)
             flat = jax.tree_util.tree_map(lambda x: x.reshape((batch * n,) + x.shape[2:]), kids)
             nodes = jax.tree_util.tree_map(lambda f, c: f.at[target].set(c, mode="drop"), st.nodes, flat)
         return _LoopState(
-            nodes=nodes, lb=st.lb.at[target].set(bounds, mode="drop"),
+            nodes=nodes, lb=st.lb.at[target].set(kid_lb, mode="drop"),
             active=active.at[target].set(True, mode="drop"), best_value=best_value, best_path=best_path,
             dropped_lb=jnp.minimum(st.dropped_lb, evicted_lb),
             nodes_expanded=st.nodes_expanded + jnp.sum(selected).astype(jnp.int32))

@@ -239,10 +239,17 @@ class PlannerConfig:
     expansion_batch: int = 64  # nodes expanded together per while-loop iteration (each with n children)
     frontier_capacity: int = 16384  # fixed size of the open-node arrays; overflow drops the worst, reported as a gap
     beam_width: int = 8  # width of the two beam rollouts that give the first incumbent
+    local_search_rounds: int = 4  # coordinate-descent rounds on the beams' incumbent (T n sequences each)
     bound_lookahead: int = 2  # steps of the coupled bound through the primitives' exact end points (0, 1, 2)
     distance_bins: int = 96  # planar-distance bins of the per-sample bound tables (bnb module docstring)
     bound_bins: int = 1024  # distance bins over [0, max_range] of the coupled pose bound (bnb module docstring)
     tangent_scales: tuple = (1.0, 0.7, 1.4)  # supporting lines of H_pose at these multiples of the incumbent's
+    frame_cells: int = 128  # C: side of the robot-frame bound's grid in cells (0: no robot-frame bound)
+    frame_cell: float = 0.125  # side of one robot-frame cell (m)
+    frame_angles: int = 16  # off-axis angles of the robot-frame step-gain table
+    shadow_bins: int = 2048  # bearing bins of the occlusion table seen from the belief mean (0: no occlusion bound)
+    shadow_moves: int = 48  # cap of the moves-to-sight map (grid cells; its cost is this many 3 x 3 passes)
+    frame_distance_bins: int = 256  # distance bins over [0, max_range] of the robot-frame step-gain table
 
     @classmethod
     def for_robot(cls, robot: RobotModel, **kwargs) -> "PlannerConfig":
@@ -271,6 +278,12 @@ class PlannerConfig:
                      "frontier_capacity", "beam_width", "bound_bins"):
             need(name, lambda v: is_int(v) and v >= 1, "an int >= 1")
         need("distance_bins", lambda v: is_int(v) and v >= 2, "an int >= 2")
+        for name in ("frame_cells", "shadow_bins"):
+            need(name, lambda v: is_int(v) and v >= 0, "an int >= 0")
+        for name in ("frame_angles", "frame_distance_bins", "shadow_moves"):
+            need(name, lambda v: is_int(v) and v >= 1, "an int >= 1")
+        need("frame_cell", lambda v: is_num(v) and math.isfinite(v) and v > 0, "a finite number > 0 (m)")
+        need("local_search_rounds", lambda v: is_int(v) and v >= 0, "an int >= 0")
         need("bound_lookahead", lambda v: is_int(v) and 0 <= v <= 2, "0, 1 or 2")
         need("dt", lambda v: is_num(v) and math.isfinite(v) and v > 0, "a finite number > 0 (seconds)")
         for name in ("max_forward_speed", "max_backward_speed", "max_lateral_speed", "max_yaw_rate"):
