@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sb2g_jax import SensorParams, bnb, entropy
+from sb2g_jax import SensorParams, bnb, bnb_bounds, bnb_frame, bnb_tree, entropy
 from sb2g_jax.config import PlannerConfig
 from sb2g_jax.grid import OccupancyGrid
 
@@ -284,7 +284,7 @@ def test_bound_tables_hold_at_sampled_poses():
 
     @_jit
     def check(params, key, mean, cov, probs, poses, steps, ref_added):
-        prob = bnb._make_problem(mean, cov, probs, poses[0], params, config, key)
+        prob = bnb_tree.make_problem(mean, cov, probs, poses[0], params, config, key)
 
         def gained(pose, m):
             tables = entropy.step_tables(mean, pose, params, None)
@@ -295,7 +295,7 @@ def test_bound_tables_hold_at_sampled_poses():
             return added, jnp.where(b < num_bins, prob.info_ub[:, m - 1, jnp.minimum(b, num_bins - 1)], 0.0)
 
         added, ub = jax.vmap(gained)(poses, steps)
-        tangents = bnb._tangents(prob, ref_added, params, config)
+        tangents = bnb_bounds.supporting_lines(prob, ref_added, params, config)
         h = jax.vmap(lambda x: entropy.pose_entropy_from_information(prob.eig, x))(grid_a)  # [A]
         line = tangents.const[..., None] + tangents.slope[..., None] * grid_a  # [G, K, A]
         return added, ub, line, h
@@ -319,7 +319,7 @@ def test_bound_tables_hold_at_sampled_poses():
     assert detections > 200, "too few detections to test the table"
     for size, half in ((1, 0), (7, 2), (40, 3), (33, 40)):
         v = rng.normal(size=(2, size)).astype(np.float32)
-        got = np.asarray(bnb.window_max(jnp.asarray(v), jnp.int32(half)))
+        got = np.asarray(bnb_frame.window_max(jnp.asarray(v), jnp.int32(half)))
         want = np.stack([[v[g, max(0, b - half):b + half + 1].max() for b in range(size)] for g in range(2)])
         np.testing.assert_array_equal(got, want)
 
