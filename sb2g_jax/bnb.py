@@ -62,7 +62,8 @@ import jax.numpy as jnp
 
 from sb2g_jax import checks, entropy
 from sb2g_jax.batching import where_needed
-from sb2g_jax.bnb_bounds import LB_SLACK, SampleTables, lower_bound, make_bounds, sample_tables, sees_nothing
+from sb2g_jax.bnb_bounds import (LB_SLACK, SampleTables, lower_bound, make_bounds, sample_tables, sees_nothing,
+                                 sight_map)
 from sb2g_jax.bnb_tree import (NO_PRIMITIVE, Node, all_sequences, children, make_problem, motion_primitives,
                                node_values, prefix_node, rollout, root_node, step_pose, step_valid)
 from sb2g_jax.config import PlannerConfig, SensorParams
@@ -99,14 +100,16 @@ def node_lower_bound(mean, cov, class_probs, robot_pose, grid, params: SensorPar
     """
     prob = make_problem(mean, cov, class_probs, robot_pose, params, config, key)
     sample = sample_tables(prob, params, config)
+    shadow = sight_map(prob, grid, params, config)
     if reference is None:
-        inc, _, _ = _first_incumbent(prob, root_node(robot_pose, class_probs, config), grid, params, config, sample)
+        inc, _, _ = _first_incumbent(prob, root_node(robot_pose, class_probs, config), grid, params, config, sample,
+                                     shadow)
         ref_added = inc.added
     else:
         ref_added = prefix_node(prob, robot_pose, class_probs, reference, config.horizon, grid, params,
                                  config).added
     node = prefix_node(prob, robot_pose, class_probs, prefix, depth, grid, params, config)
-    return lower_bound(prob, make_bounds(prob, sample, ref_added, grid, params, config), node, config)
+    return lower_bound(prob, make_bounds(prob, sample, ref_added, shadow, params, config), node, config)
 
 
 # ----------------------------------------------------------------------------- exhaustive
@@ -204,8 +207,8 @@ def _start_cost(config: PlannerConfig) -> int:
     """Expansions ``_first_incumbent`` takes at most: two beams."""
     return 2 * config.horizon * config.beam_width
 
-def _first_incumbent(prob, root, grid, params, config,
-                     sample: SampleTables) -> tuple[_Incumbent, chex.Array, chex.Array]:
+def _first_incumbent(prob, root, grid, params, config, sample: SampleTables,
+                     shadow) -> tuple[_Incumbent, chex.Array, chex.Array]:
     """The incumbent the loop starts from, the expansions it took and a lower bound of the root.
 
     A beam ranked by the prefix's own ``J_K`` gives a first sequence; its per-sample informations anchor
@@ -214,7 +217,7 @@ def _first_incumbent(prob, root, grid, params, config,
     bound of its children, which the second beam computes anyway."""
     width = config.beam_width
     first, c1, _ = _beam(prob, root, grid, params, config, width, lambda kids: node_values(prob, kids, config))
-    bounds = make_bounds(prob, sample, first.added, grid, params, config)
+    bounds = make_bounds(prob, sample, first.added, shadow, params, config)
     bound = jax.vmap(jax.vmap(lambda nd: lower_bound(prob, bounds, nd, config)))
     second, c2, root_lb = _beam(prob, root, grid, params, config, width, bound)
     inc = jax.tree_util.tree_map(lambda a, b: jnp.where(second.value < first.value, a, b), second, first)
@@ -290,8 +293,9 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
     prob = make_problem(mean, cov, class_probs, robot_pose, params, config, key)
     root = root_node(robot_pose, class_probs, config)
     sample = sample_tables(prob, params, config)
-    inc, start_count, root_lb = _first_incumbent(prob, root, grid, params, config, sample)
-    bounds = make_bounds(prob, sample, inc.added, grid, params, config)
+    shadow = sight_map(prob, grid, params, config)
+    inc, start_count, root_lb = _first_incumbent(prob, root, grid, params, config, sample, shadow)
+    bounds = make_bounds(prob, sample, inc.added, shadow, params, config)
     bound = jax.vmap(jax.vmap(lambda nd: lower_bound(prob, bounds, nd, config)))
 
     empty = jax.tree_util.tree_map(lambda x: jnp.zeros((cap,) + x.shape, x.dtype), root)

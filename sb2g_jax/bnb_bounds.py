@@ -363,8 +363,8 @@ def sight_map(prob: Problem, grid, params: SensorParams, config: PlannerConfig) 
                                      config.shadow_moves)
 
 
-def make_bounds(prob: Problem, sample: SampleTables, reference_added: chex.Array, grid, params: SensorParams,
+def make_bounds(prob: Problem, sample: SampleTables, reference_added: chex.Array, shadow, params: SensorParams,
                 config: PlannerConfig) -> Bounds:
-    """The bound tables of one call, the supporting lines anchored at ``reference_added [K]``."""
-    return Bounds(sample=sample, tangent=supporting_lines(prob, reference_added, params, config),
-                  shadow=sight_map(prob, grid, params, config))
+    """The bound tables of one call, the supporting lines anchored at ``reference_added [K]``; ``shadow`` is
+    ``sight_map``'s (computed once per call)."""
+    return Bounds(sample=sample, tangent=supporting_lines(prob, reference_added, params, config), shadow=shadow)

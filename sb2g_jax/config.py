@@ -261,8 +261,10 @@ class PlannerConfig:
         """The CPU setting for short runs and tests: ``T = 4``, ``n = 12``, ``K = 16`` (a 2-core CPU plans this
         tree in tens of milliseconds and proves most decisions optimal; Table I's ``T = 8``, ``n = 20``,
         ``K = 32`` default is sized for a GPU). ``changes`` override fields."""
-        small = dict(horizon=4, num_primitives=12, num_samples=16, node_budget=1024, expansion_batch=32,
-                     frontier_capacity=4096, beam_width=4, bound_bins=512, distance_bins=48)
+        small = dict(horizon=4, num_primitives=12, num_samples=16, node_budget=1024, expansion_batch=16,
+                     frontier_capacity=2048, beam_width=4, bound_bins=256, distance_bins=48, bound_lookahead=1,
+                     local_search_rounds=2, frame_cells=64, frame_distance_bins=128, shadow_bins=1024,
+                     shadow_moves=24)
         return dataclasses.replace(cls(**small), **changes)
 
     def validate(self) -> "PlannerConfig":

@@ -324,6 +324,66 @@ def test_bound_tables_hold_at_sampled_poses():
         np.testing.assert_array_equal(got, want)
 
 
+def test_frame_gains_and_sight_map_hold_at_sampled_poses():
+    """The robot-frame programme and the occlusion map, checked directly: (1) at random poses and steps, the
+    weighted precision the samples' outcomes add never exceeds the step-gain table's entry for the pose's
+    robot-frame cell (bearing, field of view and off-axis noise included); (2) no point of a cell the sight map
+    calls dark (``dist > 0``) sees the belief mean by ``grid.line_of_sight``."""
+    from sb2g_jax import bnb_shadow
+    from sb2g_jax.grid import line_of_sight
+
+    config = _config(5, 3, num_samples=32)
+    rng = np.random.RandomState(11)
+
+    @_jit
+    def gains_check(params, key, mean, cov, probs, poses, steps, neg_slope):
+        prob = bnb_tree.make_problem(mean, cov, probs, poses[0], params, config, key)
+        cell = jnp.float32(config.frame_cell)
+        dz = jnp.abs(prob.robot_z - mean[2])
+        table = bnb_frame.step_gains(params, neg_slope, prob.frame_can, prob.frame_s0, prob.frame_width,
+                                     config.frame_cells, cell, dz, config.frame_angles)  # [G, T, M]
+
+        def one(pose, m):
+            tables = entropy.step_tables(mean, pose, params, None)
+            added, _ = jax.vmap(entropy.sample_step, in_axes=(0, 0, 0, 0, None))(
+                jnp.zeros(32), jnp.zeros((32, 4)), prob.classes, prob.u[:, m], tables)
+            i, on = bnb_frame.cell_index(bnb_frame.relative_target(pose, mean), config.frame_cells, cell)
+            return neg_slope @ added / 32, table[:, m - 1, i], on
+
+        return jax.vmap(one)(poses, steps)
+
+    hits = 0
+    for trial in range(4):
+        params = _PARAMS if trial % 2 == 0 else SensorParams(
+            **{k: jnp.asarray(v, jnp.float32) for k, v in ref.random_params(rng).items()})
+        a = rng.normal(size=(3, 3))
+        poses = np.concatenate([rng.uniform(-3, 9, (400, 2)), np.full((400, 1), 0.5),
+                                rng.uniform(-np.pi, np.pi, (400, 1))], 1)
+        gain, ub, on = (np.asarray(x) for x in gains_check(
+            params, jax.random.PRNGKey(trial), jnp.asarray([3.0, 3.0, rng.uniform(0, 1)], jnp.float32),
+            jnp.asarray(a @ a.T + 0.05 * np.eye(3), jnp.float32), jnp.asarray(rng.dirichlet(np.ones(4)), jnp.float32),
+            jnp.asarray(poses, jnp.float32), jnp.asarray(rng.randint(1, config.horizon + 1, 400)),
+            jnp.asarray(rng.uniform(0.01, 2.0, (2, 32)), jnp.float32)))
+        assert np.all(gain[on] <= ub[on] * (1 + 1e-5) + 1e-6)
+        hits += int(np.sum(on & (gain.max(axis=-1) > 0)))
+    assert hits > 100, "too few detections on the frame grid to test it"
+
+    sight_fn = _jit(lambda g, t: bnb_shadow.sight_distance(g, t, jnp.float32(0.3), _PARAMS.max_range, 1024, 24))
+    los = _jit(jax.vmap(line_of_sight, in_axes=(None, 0, None)))
+    dark_cells = 0
+    for trial in range(6):
+        data = _random_grid(rng)
+        grid = OccupancyGrid.create(data, _RES)
+        target = jnp.asarray(rng.uniform((0.0, 0.0), (_W * _RES, _H * _RES)), jnp.float32)
+        dist = np.asarray(sight_fn(grid, target).dist)
+        rows, cols = np.nonzero(dist > 0)
+        dark_cells += rows.size
+        pts = np.stack([cols, rows], -1)[:, None, :] + rng.uniform(0, 1, (rows.size, 16, 2))
+        seen = np.asarray(los(grid, jnp.asarray(pts.reshape(-1, 2) * _RES, jnp.float32), target))
+        assert not np.any(seen), "a dark cell has a point in sight of the target"
+    assert dark_cells > 100, "too few dark cells to test the sight map"
+
+
 @pytest.mark.parametrize("n,horizon,num", _GROUPS)
 def test_returned_paths_never_cross_walls(n, horizon, num):
     out = _run_group(n, horizon, num)
@@ -373,7 +433,7 @@ def test_budget_small_frontier_and_anytime():
     small = dict(expansion_batch=2, frontier_capacity=8, beam_width=1)
     start = bnb._start_cost(_config(n, horizon, **small))
     results = []
-    for extra in (6, 60):
+    for extra in (6, 20, 60):
         config = _config(n, horizon, node_budget=start + extra, **small)
         res = jax.tree_util.tree_map(np.asarray, _jit(_batched(bnb.search, config))(*args))
         assert np.all(res.lower_bound <= best + _VALUE_RTOL * np.abs(best))  # == value when optimal
@@ -383,10 +443,11 @@ def test_budget_small_frontier_and_anytime():
         np.testing.assert_allclose(res.value[opt], best[opt], rtol=_VALUE_RTOL)
         assert np.all(res.nodes_expanded <= config.node_budget + config.expansion_batch - 1)
         results.append(res)
-    tiny, more = results
+    tiny, more = results[0], results[-1]
     assert np.any(~tiny.optimal), "the tiny budget should leave some instances unproven"
-    assert np.all(more.value <= tiny.value)
-    assert np.all(more.lower_bound >= tiny.lower_bound - 1e-6)
+    for less, larger in zip(results, results[1:]):  # anytime: more budget, never a worse plan or a looser gap
+        assert np.all(larger.value <= less.value)
+        assert np.all(larger.lower_bound >= less.lower_bound - 1e-6)
     assert np.sum(more.optimal) > np.sum(tiny.optimal)
 
 
