@@ -466,7 +466,10 @@ def bench_config(args, params, n, horizon, k, budget, count, mctx, pomdp_py):
     if beam_out is not None:
         same = sum(bool(np.array_equal(np.asarray(a.indices), np.asarray(b.indices))) for a, b in zip(bnb_out, beam_out))
         beam = f"bnb's plan is its beam incumbent on {same}/{count} instances; "
-    print(f"\n{beam}bnb proven optimal on {optimal}/{count}; |result.value - rescored value| <= {rescored:.1e}.")
+    gaps = np.array([float(o.value - o.lower_bound) for o in bnb_out])
+    print(f"\n{beam}bnb proven optimal on {optimal}/{count}; certified gap (value - lower_bound) <= 0.05 nats on "
+          f"{int(np.sum(gaps <= 0.05))}/{count}, median {np.median(gaps):.4f}, max {np.max(gaps):.4f}; "
+          f"|result.value - rescored value| <= {rescored:.1e}.")
     beaters = [r["name"] for r in rows[1:] if any(v < b - TOL for v, b in zip(r["values"], rows[0]["values"]))]
     print(f"Planners better than bnb by more than {TOL:g} on some instance: {', '.join(beaters) or 'none'}.")
     if n ** horizon <= args.exhaustive_max:

@@ -31,20 +31,22 @@ Lower bound: ``sb2g_jax.bnb_bounds`` derives it (valid for every completion of a
 
 Search: best-first branch and bound on fixed-size arrays (mctx style). The first incumbent: a beam
 (width ``config.beam_width``) ranked by the prefixes' own ``J_K``; its per-sample informations anchor
-the supporting lines of a second beam ranked by the lower bound (which looks past the prefix);
-the better of the two is the incumbent, and the loop's supporting lines are anchored at it (the root's
-bound is the smallest of its children's, computed by the second beam). The frontier is
-``frontier_capacity`` slots with a sentinel ``lb = inf`` / ``active = False``; each ``lax.while_loop``
-iteration prunes nodes with
-``LB >= incumbent``, takes the ``expansion_batch`` open nodes with the smallest bounds, computes
-all their ``n`` children at once (``vmap``; a child's per-sample posterior is its parent's plus
-one step), updates the incumbent from valid leaves and writes the surviving non-leaf children into
-free slots. When the open nodes and the new children do not fit, those with the largest bounds
-among both are dropped (best-first would open them last) and the smallest dropped bound is
-remembered, so the reported ``lower_bound = min(open bounds, dropped bounds, value)`` stays valid.
-The loop stops when nothing open can beat the incumbent (``optimal``) or once ``nodes_expanded >=
-node_budget`` (checked before each batch; the start's beams count too, ``2 T beam_width`` expansions
-at most).
+the supporting lines of a second beam ranked by the lower bound (which looks past the prefix); the
+better of the two (the second on a tie) is the incumbent, refined by ``config.local_search_rounds``
+rounds of local search (every sequence one step away), and the loop's supporting lines are anchored
+at it (the root's bound is the smallest of its children's, computed by the second beam). The
+frontier is ``frontier_capacity`` slots with a sentinel ``lb = inf`` / ``active = False``; each
+``lax.while_loop`` iteration prunes nodes with ``LB >= incumbent``, takes the ``expansion_batch``
+open nodes with the smallest bounds, computes all their ``n`` children at once (``vmap``; a child's
+per-sample posterior is its parent's plus one step), updates the incumbent from valid leaves (and
+from children that can see nothing more, completed by standing still at their own value) and
+writes the surviving non-leaf children into free slots. When the open nodes and the new children
+do not fit, those with the largest bounds among both are dropped (best-first would open them last)
+and the smallest dropped bound is remembered, so the reported ``lower_bound = min(open bounds,
+dropped bounds, value)`` stays valid. The loop stops when nothing open can beat the incumbent
+(``optimal``) or once ``nodes_expanded >= node_budget`` (checked before each batch; the start's
+beams count too, ``2 T beam_width`` expansions at most; the local search's ``T n`` sequences per
+round are not counted).
 
 *Anytime.* The budget is a node count: a search with a larger budget runs the same iterations first
 (everything is deterministic), so its incumbent is never worse and its ``value - lower_bound`` is a
@@ -213,14 +215,17 @@ def _first_incumbent(prob, root, grid, params, config, sample: SampleTables,
 
     A beam ranked by the prefix's own ``J_K`` gives a first sequence; its per-sample informations anchor
     the supporting lines of a second beam ranked by the lower bound (optimistic: it looks past the
-    horizon of the prefix); the better of the two is the incumbent. The root's bound is the smallest
-    bound of its children, which the second beam computes anyway."""
+    horizon of the prefix); the better of the two (the second on a tie) is the incumbent, refined by
+    ``_local_search``. The root's bound is the smallest bound of its children, which the second beam
+    computes anyway."""
     width = config.beam_width
     first, c1, _ = _beam(prob, root, grid, params, config, width, lambda kids: node_values(prob, kids, config))
     bounds = make_bounds(prob, sample, first.added, shadow, params, config)
     bound = jax.vmap(jax.vmap(lambda nd: lower_bound(prob, bounds, nd, config)))
     second, c2, root_lb = _beam(prob, root, grid, params, config, width, bound)
-    inc = jax.tree_util.tree_map(lambda a, b: jnp.where(second.value < first.value, a, b), second, first)
+    # Ties go to the bound-ranked beam: among equal values (nothing seen either way, say) it heads to where the
+    # bound says information may be, where the value-ranked one stands still (primitive 0 comes first).
+    inc = jax.tree_util.tree_map(lambda a, b: jnp.where(second.value <= first.value, a, b), second, first)
     return _local_search(prob, root, inc, grid, params, config), c1 + c2, root_lb
 
 def _local_search(prob, root, inc: _Incumbent, grid, params, config) -> _Incumbent:
