@@ -26,77 +26,31 @@ Choices DESIGN leaves open:
   pose repeated. A search that ran out of budget before finding any valid leaf reports
   ``feasible=False``, ``value=inf``, ``optimal=False`` and the lower bound it has.
 
-Lower bound (valid for every completion of a node; ``node_lower_bound`` exposes it):
+Lower bound: ``sb2g_jax.bnb_bounds`` derives it (valid for every completion of a node;
+``node_lower_bound`` exposes it). Nodes, primitives and the problem's tables: ``sb2g_jax.bnb_tree``.
 
-Fix a node at depth ``k`` (poses ``x_1..x_k`` fixed). With common random numbers, sample ``s`` has a
-fixed class ``c_s`` and fixed uniforms, so its outcomes on the prefix, hence its posterior after
-``k`` steps (added precision ``A_k``, class weights ``q_k``), are determined: the node carries them
-exactly. ``J_K`` of a completion is the sample mean of ``w_pose H_pose + w_class H_class`` of the
-final posteriors, so with ``w_pose, w_class >= 0`` it suffices to bound both terms per sample,
-whatever the completion's poses and outcomes are.
+Search: best-first branch and bound on fixed-size arrays (mctx style). The first incumbent: a beam
+(width ``config.beam_width``) ranked by the prefixes' own ``J_K``; its per-sample informations anchor
+the supporting lines of a second beam ranked by the lower bound (which looks past the prefix); the
+better of the two (the second on a tie) is the incumbent, refined by ``config.local_search_rounds``
+rounds of local search (every sequence one step away), and the loop's supporting lines are anchored
+at it (the root's bound is the smallest of its children's, computed by the second beam). The
+frontier is ``frontier_capacity`` slots with a sentinel ``lb = inf`` / ``active = False``; each
+``lax.while_loop`` iteration prunes nodes with ``LB >= incumbent``, takes the ``expansion_batch``
+open nodes with the smallest bounds, computes all their ``n`` children at once (``vmap``; a child's
+per-sample posterior is its parent's plus one step), updates the incumbent from valid leaves (and
+from children that can see nothing more, completed by standing still at their own value) and
+writes the surviving non-leaf children into free slots. When the open nodes and the new children
+do not fit, those with the largest bounds among both are dropped (best-first would open them last)
+and the smallest dropped bound is remembered, so the reported ``lower_bound = min(open bounds,
+dropped bounds, value)`` stays valid. The loop stops when nothing open can beat the incumbent
+(``optimal``) or once ``nodes_expanded >= node_budget`` (checked before each batch; the start's
+beams count too, ``2 T beam_width`` expansions at most; the local search's ``T n`` sequences per
+round are not counted).
 
-*Reachable distances.* A step moves the robot by at most ``l_max = max_i |dp_i|`` (the displacement
-length of primitive ``i`` does not depend on the heading), and ``pz`` is fixed. Let ``rho`` be the
-planar distance from the node's pose to the belief mean and ``dz`` the vertical offset. At step
-``m > k`` the 3-D distance lies in ``[d_lo(m), d_hi(m)]`` with
-``d_lo = hypot(max(rho - (m-k) l_max, 0), dz)`` and ``d_hi = hypot(rho + (m-k) l_max, dz)``
-(triangle inequality). A detection at step ``m`` needs the object in the FoV, so
-``d <= max_range``: if ``d_lo(m) > max_range`` step ``m`` can only be a miss with ``p_d = 0`` for
-every class, which changes nothing.
-
-*Outcomes a sample can still have (CRN).* With ``p_bar(m) = max p_d[c_s](d)`` over the reachable
-distances (``p0 exp(-dist(m0, [d_lo, d_hi]) / v0)``), sample ``s`` detects at step ``m`` only if
-``u[s, m] >= 1 - p_d[c_s](x_m) >= 1 - p_bar(m)``; otherwise step ``m`` is a miss whatever the pose.
-The inverse-CDF outcome index is non-decreasing in ``p_d`` for a fixed ``u`` (the detection label is
-drawn at ``1 - (1 - u) / p_d``), so a detection's label is at most ``j_hi``, the label drawn at
-``p_bar``. A detection also needs ``p_d[c_s](d) >= 1 - u``, i.e. ``d >= m0[c_s] - v0[c_s] log(p0[c_s] /
-(1 - u))``. All of these are widened by small margins (``_MARGIN``, ``_LABEL_MARGIN``) against
-float32 rounding.
-
-*Pose part.* A detection with label ``j`` adds precision ``1/sigma^2``, ``sigma = sigma_pd d +
-sigma_pb beta + sigma_pl gamma_j >= sigma_pd d_det + sigma_pl min_{j <= j_hi} gamma_j`` (``beta >= 0``,
-``d >= d_det = max(d_lo, m0 - window)``). Information only adds, so ``A_T <= A_k + sum over the
-remaining steps where sample s can detect of 1 / that^2``, and ``H_pose`` (see ``entropy``:
-``0.5 sum log(lam / (1 + lam A))``) is decreasing in ``A``; ``H_pose`` at that largest ``A`` is a
-lower bound.
-
-*Class part.* ``q_T(c) = q_k(c) L_c / sum_c' q_k(c') L_c'`` with ``L_c = prod_{m>k} P(o_m | c, x_m)``.
-For every outcome ``o`` that has positive probability under ``c`` at step ``m``, the ratio
-``P(o | c', x_m) / P(o | c, x_m) >= rho_m(c', c)`` with
-``rho_m = min(1, rho_det, rho_miss)``:
-
-* detection with label ``j`` (only where sample ``s`` can detect, and only ``j <= j_hi``):
-  ``(p_d[c'](d) / p_d[c](d)) * (C[c', j] / C[c, j])``; the first factor
-  is ``exp(g(d))`` with ``g`` piecewise linear in ``d`` with kinks at ``m0[c], m0[c']``, so its
-  minimum over ``[d_lo, min(d_hi, max_range)]`` is attained at an end point or a kink (we take the
-  minimum over the end points and every class's ``m0`` clipped into the interval); the second
-  factor is at least ``min_{j <= j_hi, C[c,j] > 0} C[c', j] / C[c, j]``;
-* miss in the FoV: ``(1 - p_d[c'](d)) / (1 - p_d[c](d)) >= 1 - max_d p_d[c'](d)`` (zero, hence a
-  useless but valid bound, when ``p_d[c']`` can reach 1);
-* miss out of the FoV (or occluded): ratio 1.
-
-Hence (per sample) ``L_c' / L_c >= R(c', c) = prod_{m>k} rho_m(c', c)`` whenever ``L_c > 0`` and
-``q_T(c) <= b_c = q_k(c) / sum_c' q_k(c') R(c', c)`` (``R(c, c) = 1``; ``b_c = 0`` if ``q_k(c) = 0``).
-Shannon entropy is Schur-concave, and among distributions with ``p_c <= b_c`` the greedy one
-(sort ``b`` descending, give each class ``min(b_c, 1 - mass so far)``) majorises all others (its
-partial sums are ``min(1, sum of the largest caps)``, an upper bound on any feasible partial sum).
-Its entropy is a lower bound on ``H_class(q_T)``. At a leaf (``k = T``) both bounds are exact.
-
-Finally ``LB = mean_s [w_pose LB_pose(s) + w_class LB_class(s)] - slack`` with
-``slack = _LB_SLACK * (1 + |LB|)``, which absorbs float32 rounding so that the bound also holds for
-values computed in floating point; ``optimal`` is therefore "optimal up to that slack".
-
-Search: best-first branch and bound on fixed-size arrays (mctx style). The incumbent comes first
-from a beam rollout (width ``config.beam_width``, children ranked by the mean of their current
-objective and their lower bound). The frontier is ``frontier_capacity`` slots with a sentinel
-``lb = inf`` / ``active = False``; each ``lax.while_loop`` iteration prunes nodes with
-``LB >= incumbent``, takes the ``expansion_batch`` open nodes with the smallest bounds, computes
-all their ``n`` children at once (``vmap``; a child's per-sample posterior is its parent's plus
-one step), updates the incumbent from valid leaves and writes the surviving non-leaf children into
-free slots. Children that find no free slot are dropped and their smallest bound is remembered,
-so the reported ``lower_bound = min(open bounds, dropped bounds, value)`` stays valid. The loop
-stops when nothing open can beat the incumbent (``optimal``) or once ``nodes_expanded >=
-node_budget`` (checked before each batch; the beam's expansions count too).
+*Anytime.* The budget is a node count: a search with a larger budget runs the same iterations first
+(everything is deterministic), so its incumbent is never worse and its ``value - lower_bound`` is a
+certified gap at any budget.
 """
 
 from __future__ import annotations
@@ -107,24 +61,16 @@ from typing import NamedTuple, Optional
 import chex
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from sb2g_jax import checks, entropy
 from sb2g_jax.batching import where_needed
+from sb2g_jax.bnb_bounds import (LB_SLACK, SampleTables, lower_bound, make_bounds, sample_tables, sees_nothing,
+                                 sight_map)
+from sb2g_jax.bnb_tree import (NO_PRIMITIVE, Node, all_sequences, children, make_problem, motion_primitives,
+                               node_values, prefix_node, rollout, root_node, step_pose, step_valid)
 from sb2g_jax.config import PlannerConfig, SensorParams
-from sb2g_jax.grid import OccupancyGrid, segment_free
-from sb2g_jax.observation import wrap_angle
-from sb2g_jax.robot import velocity_bounds
 
-NO_PRIMITIVE = -1  # sentinel index in paths and in the indices of an infeasible result
-# Relative slack subtracted from every lower bound: float32 rounding of the objective (a few
-# hundred operations on values of order 1-10 nats) stays well below 1e-5 relative.
-_LB_SLACK = 1e-5
-# Geometric / probability margins (m, relative) that keep the reachable-set reasoning of the bound
-# conservative under float32 rounding of poses, distances and detection probabilities.
-_MARGIN = 1e-5
-# Slack on the label inverse CDF of the bound (a larger label range is always valid).
-_LABEL_MARGIN = 1e-4
+_LB_SLACK = LB_SLACK  # the bound's relative float slack (tests and benchmarks read it from here)
 # Largest n^T that exhaustive() enumerates (memory of all sequences at once).
 _MAX_EXHAUSTIVE = 2_000_000
 
@@ -144,219 +90,31 @@ class SearchResult:
 
 # ----------------------------------------------------------------------------- primitives, rollout
 
-
-def motion_primitives(key: chex.PRNGKey, config: PlannerConfig) -> chex.Array:
-    """``n`` body-frame controls ``(vx, vy, wz)`` uniform in the velocity box. ``[n, 3]``. Consumes ``key``."""
-    lo, hi = velocity_bounds(config)
-    prims = lo + jax.random.uniform(key, (config.num_primitives, 3)) * (hi - lo)
-    if config.include_stop:
-        prims = prims.at[0].set(0.0)
-    return prims
-
-
-def step_pose(pose: chex.Array, control: chex.Array, dt) -> chex.Array:
-    """Pose ``[4]`` after holding body twist ``control = (vx, vy, wz)`` for ``dt`` (exact arc)."""
-    vx, vy, wz = control[0], control[1], control[2]
-    half = 0.5 * wz * dt
-    heading = pose[3] + half
-    scale = dt * jnp.sinc(half / jnp.pi)  # jnp.sinc(x) = sin(pi x) / (pi x)
-    c, s = jnp.cos(heading), jnp.sin(heading)
-    return jnp.stack([pose[0] + scale * (vx * c - vy * s), pose[1] + scale * (vx * s + vy * c), pose[2],
-                      wrap_angle(pose[3] + wz * dt)])
-
-
-def step_valid(grid: Optional[OccupancyGrid], start: chex.Array, end: chex.Array) -> chex.Array:
-    """Whether the straight step ``start [>=2] -> end [>=2]`` is free (always True without a grid)."""
-    if grid is None:
-        return jnp.array(True)
-    return segment_free(grid, start[:2], end[:2])
-
-
-def rollout(robot_pose: chex.Array, primitives: chex.Array, indices: chex.Array,
-            grid: Optional[OccupancyGrid], dt) -> tuple[chex.Array, chex.Array]:
-    """Poses ``[T, 4]`` of a primitive index sequence ``[T]`` and whether every step so far is valid ``[T]``."""
-    def body(carry, i):
-        pose, ok = carry
-        nxt = step_pose(pose, primitives[i], dt)
-        ok = ok & step_valid(grid, pose, nxt)
-        return (nxt, ok), (nxt, ok)
-
-    _, (poses, valid) = jax.lax.scan(body, (robot_pose, jnp.array(True)), indices)
-    return poses, valid
-
-
-def all_sequences(num_primitives: int, horizon: int) -> np.ndarray:
-    """All ``n^T`` index sequences in lexicographic order (reshape values to ``[n]*T``). ``[n^T, T]``."""
-    grids = np.meshgrid(*[np.arange(num_primitives, dtype=np.int32)] * horizon, indexing="ij")
-    return np.stack([g.reshape(-1) for g in grids], axis=-1)
-
-
-# ----------------------------------------------------------------------------- planning problem
-
-
-class _Problem(NamedTuple):
-    """Arrays shared by every node of one planning call."""
-
-    mean: chex.Array  # [3]
-    eig: chex.Array  # [3] prior covariance eigenvalues
-    classes: chex.Array  # [K] CRN class of each sample
-    u: chex.Array  # [K, T+1] CRN uniforms
-    primitives: chex.Array  # [n, 3]
-    step_max: chex.Array  # [] largest planar displacement of one step (m)
-    log_conf_ratio: chex.Array  # [L, L, L] min over labels j' <= j with C[c, j'] > 0 of log C[c', j'] / C[c, j'], [c', c, j]
-
-
-class _Node(NamedTuple):
-    """One tree node (a prefix of length ``depth``) with its per-sample posteriors."""
-
-    pose: chex.Array  # [4] last pose of the prefix
-    depth: chex.Array  # [] int32
-    added: chex.Array  # [K] precision added per sample
-    log_w: chex.Array  # [K, L] log class weights per sample (max 0)
-    path: chex.Array  # [T] int32 primitive indices, NO_PRIMITIVE beyond depth
-    valid: chex.Array  # [] bool: every step of the prefix is valid
-
-
-def _make_problem(mean, cov, class_probs, params: SensorParams, config: PlannerConfig, key) -> _Problem:
-    key_prim, key_obs = jax.random.split(key)
-    prims = motion_primitives(key_prim, config)
-    u = entropy.crn_uniforms(key_obs, config.num_samples, config.horizon)
-    disp = jax.vmap(lambda c: step_pose(jnp.zeros(4), c, config.dt))(prims)
-    log_c = jnp.log(params.confusion)  # [c, j]
-    ratio = log_c[:, None, :] - log_c[None, :, :]  # [c', c, j]
-    ratio = jnp.where(params.confusion[None, :, :] > 0, ratio, jnp.inf)
-    ratio = jax.lax.cummin(ratio, axis=2)  # [c', c, j]: min over labels 0..j
-    return _Problem(mean=mean, eig=entropy.prior_eigenvalues(cov),
-                    classes=entropy.sample_classes(u[:, 0], class_probs), u=u, primitives=prims,
-                    step_max=jnp.max(jnp.linalg.norm(disp[:, :2], axis=-1)),
-                    log_conf_ratio=ratio)
-
-
-def _root(robot_pose, class_probs, config: PlannerConfig) -> _Node:
-    k, num_classes = config.num_samples, class_probs.shape[-1]
-    return _Node(pose=robot_pose, depth=jnp.array(0, jnp.int32), added=jnp.zeros((k,), jnp.float32),
-                 log_w=jnp.broadcast_to(jnp.log(class_probs), (k, num_classes)),
-                 path=jnp.full((config.horizon,), NO_PRIMITIVE, jnp.int32), valid=jnp.array(True))
-
-
-def _child(prob: _Problem, node: _Node, index, grid, params: SensorParams, config: PlannerConfig) -> _Node:
-    """The child of ``node`` by primitive ``index``: one more pose and one more step per sample."""
-    pose = step_pose(node.pose, prob.primitives[index], config.dt)
-    valid = node.valid & step_valid(grid, node.pose, pose)
-    tables = entropy.step_tables(prob.mean, pose, params, grid)
-    u_k = jnp.take(prob.u, node.depth + 1, axis=1)  # [K]
-    added, log_w = jax.vmap(entropy.sample_step, in_axes=(0, 0, 0, 0, None))(
-        node.added, node.log_w, prob.classes, u_k, tables)
-    return _Node(pose=pose, depth=node.depth + 1, added=added, log_w=log_w,
-                 path=node.path.at[node.depth].set(index, mode="drop"), valid=valid)
-
-
-def _children(prob, node, grid, params, config) -> _Node:
-    idx = jnp.arange(config.num_primitives, dtype=jnp.int32)
-    return jax.vmap(lambda i: _child(prob, node, i, grid, params, config))(idx)
-
-
-def _value(prob: _Problem, node: _Node, config: PlannerConfig) -> chex.Array:
-    """``J_K`` of the node's prefix taken as a full sequence (exact at a leaf); inf if invalid."""
-    v = jnp.mean(entropy.sample_value(prob.eig, node.added, node.log_w, config.w_pose, config.w_class))
-    return jnp.where(node.valid, v, jnp.inf)
-
-
-def _min_entropy_given_caps(caps: chex.Array) -> chex.Array:
-    """Smallest Shannon entropy of a distribution with ``p_c <= caps_c`` (greedy fill). ``[..., L]``."""
-    b = -jnp.sort(-caps, axis=-1)
-    before = jnp.cumsum(b, axis=-1) - b
-    return entropy.categorical_entropy(jnp.clip(jnp.minimum(b, 1.0 - before), 0.0, 1.0))
-
-
-def _lower_bound(prob: _Problem, node: _Node, params: SensorParams, config: PlannerConfig) -> chex.Array:
-    """Lower bound on ``J_K`` of every completion of ``node`` (module docstring); inf if invalid."""
-    horizon = config.horizon
-    step = jnp.arange(1, horizon + 1)
-    ahead = (step - node.depth).astype(jnp.float32)
-    remaining = step > node.depth  # [T] steps m = depth+1..T
-    rho = jnp.linalg.norm(node.pose[:2] - prob.mean[:2])
-    dz = jnp.abs(node.pose[2] - prob.mean[2])
-    reach = ahead * (prob.step_max * (1.0 + _MARGIN) + _MARGIN)
-    d_lo = jnp.maximum(jnp.hypot(jnp.maximum(rho - reach, 0.0), dz) - _MARGIN, 0.0)
-    d_hi = jnp.minimum(jnp.hypot(rho + reach, dz) + _MARGIN, params.max_range)
-    visible = remaining & (d_lo <= params.max_range)  # [T]
-    d_hi = jnp.maximum(d_hi, d_lo)
-
-    # Largest detection probability per class over each step's reachable distances. [T, L]
-    has_p0 = params.p0 > 0
-    gap = jnp.maximum(jnp.maximum(d_lo[:, None] - params.m0, params.m0 - d_hi[:, None]), 0.0)
-    p_max = jnp.where(has_p0, params.p0 * jnp.exp(-gap / params.v0), 0.0)
-    p_max = jnp.minimum(p_max * (1.0 + _MARGIN) + _MARGIN, 1.0)
-
-    # Which outcomes each sample can still have (CRN): a detection at step m needs u >= 1 - p_d[c_s]
-    # and then its label is at most the one drawn at p_d = p_max; it also needs p_d[c_s](d) >= 1 - u,
-    # i.e. |m0 - d| <= v0 log(p0 / (1 - u)).
-    cls = prob.classes  # [K]
-    u = prob.u[:, 1:]  # [K, T]
-    p_bar = p_max[:, cls].T  # [K, T]
-    can_detect = visible[None, :] & (u >= 1.0 - p_bar)
-    r = (u - (1.0 - p_bar)) / jnp.maximum(p_bar, 1e-30)
-    cum_conf = jnp.cumsum(params.confusion, axis=-1)[cls]  # [K, L]
-    j_hi = jnp.sum(cum_conf[:, None, :-1] <= (r + _LABEL_MARGIN)[..., None], axis=-1)  # [K, T]
-    window = params.v0[cls][:, None] * (jnp.log(jnp.where(has_p0[cls], params.p0[cls], 1.0))[:, None]
-                                       - jnp.log(jnp.maximum(1.0 - u - _MARGIN, 1e-30))) + _MARGIN
-    d_det = jnp.maximum(d_lo[None, :], params.m0[cls][:, None] - window)  # [K, T]
-
-    # Pose part: the most precision the remaining steps can add, per sample.
-    gamma_min = jax.lax.cummin(params.gamma)[j_hi]  # [K, T] smallest gamma among labels 0..j_hi
-    s_min = params.sigma_pd * d_det + params.sigma_pl * gamma_min
-    extra = jnp.sum(jnp.where(can_detect, 1.0 / (s_min * s_min), 0.0), axis=-1)  # [K]
-    lb_pose = entropy.pose_entropy_from_information(prob.eig, node.added + extra)  # [K]
-
-    # Class part: per-step lower bounds on likelihood ratios P(o | c') / P(o | c), indexed [.., c', c].
-    pts = jnp.concatenate([d_lo[:, None], d_hi[:, None],
-                           jnp.clip(params.m0[None, :], d_lo[:, None], d_hi[:, None])], axis=1)  # [T, P]
-    log_p0 = jnp.log(jnp.where(has_p0, params.p0, 1.0))
-    log_pd = jnp.where(has_p0, log_p0 - jnp.abs(params.m0 - pts[..., None]) / params.v0, -jnp.inf)  # [T, P, L]
-    g = jnp.where(has_p0[None, None, None, :], log_pd[..., :, None] - log_pd[..., None, :], jnp.inf)
-    log_pd_ratio = jnp.min(g, axis=1)  # [T, c', c]
-    log_rho_det = log_pd_ratio[None] + jnp.moveaxis(prob.log_conf_ratio[:, :, j_hi], (2, 3), (0, 1))  # [K,T,c',c]
-    log_rho_det = jnp.where(can_detect[..., None, None], log_rho_det, jnp.inf)
-    log_rho_miss = jnp.log1p(-p_max)  # [T, c']
-    log_rho = jnp.minimum(jnp.minimum(log_rho_det, log_rho_miss[None, :, :, None]), 0.0)
-    log_rho = jnp.where(visible[None, :, None, None], log_rho, 0.0)
-    num_classes = params.p0.shape[-1]
-    log_r = jnp.where(jnp.eye(num_classes, dtype=bool), 0.0, jnp.sum(log_rho, axis=1))  # [K, c', c]
-    denom = jax.scipy.special.logsumexp(node.log_w[:, :, None] + log_r, axis=1)  # [K, c]
-    zero = node.log_w == -jnp.inf
-    caps = jnp.where(zero, 0.0, jnp.exp(jnp.minimum(node.log_w - jnp.where(zero, 0.0, denom), 0.0)))
-    lb_class = _min_entropy_given_caps(caps)  # [K]
-
-    lb = jnp.mean(config.w_pose * lb_pose + config.w_class * lb_class)
-    lb = lb - _LB_SLACK * (1.0 + jnp.abs(lb))
-    return jnp.where(node.valid, lb, jnp.inf)
-
-
-def _prefix_node(prob, robot_pose, class_probs, prefix, depth, grid, params, config) -> _Node:
-    """The node of ``prefix[:depth]`` (``depth`` may be traced)."""
-    def body(node, m):
-        nxt = _child(prob, node, jnp.maximum(prefix[m], 0), grid, params, config)
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(m < depth, a, b), nxt, node), None
-
-    node, _ = jax.lax.scan(body, _root(robot_pose, class_probs, config), jnp.arange(config.horizon))
-    return node
-
-
 def node_lower_bound(mean, cov, class_probs, robot_pose, grid, params: SensorParams, config: PlannerConfig,
-                     key, prefix: chex.Array, depth) -> chex.Array:
-    """The lower bound ``search`` uses for the node ``prefix[:depth]`` (``prefix [T]`` int32).
+                     key, prefix: chex.Array, depth, *, reference: Optional[chex.Array] = None) -> chex.Array:
+    """A lower bound on ``J_K`` of every completion of the node ``prefix[:depth]`` (``prefix [T]`` int32).
 
     Same problem (primitives and samples from ``key``) as ``search``; ``+inf`` if the prefix has an
-    invalid step. Every completion's ``J_K`` (``exhaustive_values``) is ``>=`` this.
+    invalid step. Every completion's ``J_K`` (``exhaustive_values``) is ``>=`` this, whatever the
+    ``reference`` ``[T]`` (the index sequence whose per-sample informations anchor the supporting lines of
+    the coupled pose bound); by default it is the incumbent ``search`` starts its loop with, so the bound is
+    the one ``search`` computes for that node.
     """
-    prob = _make_problem(mean, cov, class_probs, params, config, key)
-    node = _prefix_node(prob, robot_pose, class_probs, prefix, depth, grid, params, config)
-    return _lower_bound(prob, node, params, config)
+    prob = make_problem(mean, cov, class_probs, robot_pose, params, config, key)
+    sample = sample_tables(prob, params, config)
+    shadow = sight_map(prob, grid, params, config)
+    if reference is None:
+        inc, _, _ = _first_incumbent(prob, root_node(robot_pose, class_probs, config), grid, params, config, sample,
+                                     shadow)
+        ref_added = inc.added
+    else:
+        ref_added = prefix_node(prob, robot_pose, class_probs, reference, config.horizon, grid, params,
+                                 config).added
+    node = prefix_node(prob, robot_pose, class_probs, prefix, depth, grid, params, config)
+    return lower_bound(prob, make_bounds(prob, sample, ref_added, shadow, params, config), node, config)
 
 
 # ----------------------------------------------------------------------------- exhaustive
-
 
 def exhaustive_values(mean, cov, class_probs, robot_pose, grid, params: SensorParams, config: PlannerConfig,
                       key) -> tuple[chex.Array, chex.Array, chex.Array]:
@@ -372,7 +130,6 @@ def exhaustive_values(mean, cov, class_probs, robot_pose, grid, params: SensorPa
                                       w_pose=config.w_pose, w_class=config.w_class)
     return indices, poses, jnp.where(valid[:, -1], values, jnp.inf)
 
-
 def _result(mean, cov, class_probs, robot_pose, grid, params, config, key, path, found, optimal, lower,
             nodes_expanded) -> SearchResult:
     key_prim, key_obs = jax.random.split(key)
@@ -387,7 +144,6 @@ def _result(mean, cov, class_probs, robot_pose, grid, params, config, key, path,
         value=value, lower_bound=jnp.where(optimal, value, jnp.minimum(lower, value)),
         nodes_expanded=jnp.asarray(nodes_expanded, jnp.int32), optimal=jnp.asarray(optimal),
         feasible=jnp.asarray(found))
-
 
 def exhaustive(mean, cov, class_probs, robot_pose, grid, params: SensorParams, config: PlannerConfig,
                key) -> SearchResult:
@@ -408,11 +164,17 @@ def exhaustive(mean, cov, class_probs, robot_pose, grid, params: SensorParams, c
 
 # ----------------------------------------------------------------------------- branch and bound
 
+class _Incumbent(NamedTuple):
+    """The best complete sequence found so far."""
+
+    value: chex.Array  # [] J_K (inf if none is valid)
+    path: chex.Array  # [T] int32 primitive indices
+    added: chex.Array  # [K] per-sample precision it adds (anchors the supporting lines of the bound)
 
 class _LoopState(NamedTuple):
     """Carry of the branch-and-bound ``lax.while_loop``."""
 
-    nodes: _Node  # leaves [F, ...]: the frontier slots
+    nodes: Node  # leaves [F, ...]: the frontier slots
     lb: chex.Array  # [F] lower bound per slot (inf for empty slots)
     active: chex.Array  # [F] bool: slot holds an open node
     best_value: chex.Array  # [] incumbent J_K
@@ -420,29 +182,91 @@ class _LoopState(NamedTuple):
     dropped_lb: chex.Array  # [] smallest bound of children dropped for lack of slots
     nodes_expanded: chex.Array  # [] int32
 
-
-def _beam(prob, root, grid, params, config) -> tuple[chex.Array, chex.Array, chex.Array]:
-    """Incumbent ``(value, path, nodes expanded)`` from a beam rollout of width ``beam_width``."""
-    width, n = config.beam_width, config.num_primitives
+def _beam(prob, root, grid, params, config, width: int, score) -> tuple[_Incumbent, chex.Array, chex.Array]:
+    """Beam rollout of ``width`` nodes ranked by ``score(children [W, n]) -> [W, n]``: ``(incumbent, expansions,
+    smallest score of the root's valid children)`` (the last is a lower bound of the root when ``score`` is
+    one)."""
+    n = config.num_primitives
     beam = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (width,) + x.shape), root)
     alive = jnp.arange(width) == 0
 
     def body(carry, _):
         nodes, alive = carry
-        kids = jax.vmap(lambda nd: _children(prob, nd, grid, params, config))(nodes)  # [W, n]
+        kids = jax.vmap(lambda nd: children(prob, nd, grid, params, config))(nodes)  # [W, n]
         ok = alive[:, None] & kids.valid
-        score = 0.5 * (jax.vmap(jax.vmap(lambda nd: _value(prob, nd, config)))(kids)
-                       + jax.vmap(jax.vmap(lambda nd: _lower_bound(prob, nd, params, config)))(kids))
-        score = jnp.where(ok, score, jnp.inf).reshape(-1)
-        top, idx = jax.lax.top_k(-score, width)
+        ranked = jnp.where(ok, score(kids), jnp.inf).reshape(-1)
+        top, idx = jax.lax.top_k(-ranked, width)
         flat = jax.tree_util.tree_map(lambda x: x.reshape((width * n,) + x.shape[2:])[idx], kids)
-        return (flat, top > -jnp.inf), jnp.sum(alive)
+        return (flat, top > -jnp.inf), (jnp.sum(alive), jnp.min(ranked))
 
-    (leaves, alive), counts = jax.lax.scan(body, (beam, alive), None, length=config.horizon)
-    values = jnp.where(alive, jax.vmap(lambda nd: _value(prob, nd, config))(leaves), jnp.inf)
+    (leaves, alive), (counts, smallest) = jax.lax.scan(body, (beam, alive), None, length=config.horizon)
+    values = jnp.where(alive, node_values(prob, leaves, config), jnp.inf)
     best = jnp.argmin(values)
-    return values[best], leaves.path[best], jnp.sum(counts).astype(jnp.int32)
+    return (_Incumbent(value=values[best], path=leaves.path[best], added=leaves.added[best]),
+            jnp.sum(counts).astype(jnp.int32), smallest[0])
 
+def _start_cost(config: PlannerConfig) -> int:
+    """Expansions ``_first_incumbent`` takes at most: two beams."""
+    return 2 * config.horizon * config.beam_width
+
+def _first_incumbent(prob, root, grid, params, config, sample: SampleTables,
+                     shadow) -> tuple[_Incumbent, chex.Array, chex.Array]:
+    """The incumbent the loop starts from, the expansions it took and a lower bound of the root.
+
+    A beam ranked by the prefix's own ``J_K`` gives a first sequence; its per-sample informations anchor
+    the supporting lines of a second beam ranked by the lower bound (optimistic: it looks past the
+    horizon of the prefix); the better of the two (the second on a tie) is the incumbent, refined by
+    ``_local_search``. The root's bound is the smallest bound of its children, which the second beam
+    computes anyway."""
+    width = config.beam_width
+    first, c1, _ = _beam(prob, root, grid, params, config, width, lambda kids: node_values(prob, kids, config))
+    bounds = make_bounds(prob, sample, first.added, shadow, params, config)
+    bound = jax.vmap(jax.vmap(lambda nd: lower_bound(prob, bounds, nd, config)))
+    second, c2, root_lb = _beam(prob, root, grid, params, config, width, bound)
+    # Ties go to the bound-ranked beam: among equal values (nothing seen either way, say) it heads to where the
+    # bound says information may be, where the value-ranked one stands still (primitive 0 comes first).
+    inc = jax.tree_util.tree_map(lambda a, b: jnp.where(second.value <= first.value, a, b), second, first)
+    return _local_search(prob, root, inc, grid, params, config), c1 + c2, root_lb
+
+def _local_search(prob, root, inc: _Incumbent, grid, params, config) -> _Incumbent:
+    """``config.local_search_rounds`` rounds of coordinate descent on the incumbent: every sequence that differs
+    from it in one step (``T n`` of them) is scored and the best replaces it when better."""
+    horizon, n = config.horizon, config.num_primitives
+    steps, prims = jnp.arange(horizon), jnp.arange(n, dtype=jnp.int32)
+    leaf = lambda path: prefix_node(prob, None, None, path, horizon, grid, params, config, root=root)  # noqa: E731
+
+    def round_(_, cur: _Incumbent) -> _Incumbent:
+        paths = jnp.where(steps[None, None, :] == steps[:, None, None], prims[None, :, None], cur.path[None, None, :])
+        leaves = jax.vmap(leaf)(paths.reshape(horizon * n, horizon))
+        values = node_values(prob, leaves, config)
+        j = jnp.argmin(values)
+        better = values[j] < cur.value
+        return _Incumbent(value=jnp.where(better, values[j], cur.value),
+                          path=jnp.where(better, leaves.path[j], cur.path),
+                          added=jnp.where(better, leaves.added[j], cur.added))
+
+    return jax.lax.fori_loop(0, config.local_search_rounds, round_, inc)
+
+def _evict(lb: chex.Array, active: chex.Array, bounds: chex.Array, keep: chex.Array):
+    """Makes room for the kept children: when open nodes plus kept children exceed the frontier, the ones
+    with the largest bounds among both go (a best-first search would open them last).
+
+    Args: frontier bounds ``lb [F]`` and ``active [F]``; children ``bounds [M]`` and ``keep [M]``.
+    Returns ``(active, keep, smallest evicted bound)`` (``inf`` if none was evicted).
+    """
+    cap, m = lb.shape[0], bounds.shape[0]
+    need = jnp.sum(keep) - (cap - jnp.sum(active))  # <= m: at most the kept children must go
+
+    def evict(args):
+        active, keep = args
+        pool = jnp.concatenate([jnp.where(active, lb, -jnp.inf), jnp.where(keep, bounds, -jnp.inf)])
+        worst, where = jax.lax.top_k(pool, m)  # largest first; the first ``need`` are finite
+        out = jnp.arange(m) < need
+        active = active.at[jnp.where(out & (where < cap), where, cap)].set(False, mode="drop")
+        keep = keep.at[jnp.where(out & (where >= cap), where - cap, m)].set(False, mode="drop")
+        return active, keep, jnp.min(jnp.where(out, worst, jnp.inf))
+
+    return jax.lax.cond(need > 0, evict, lambda args: (*args, jnp.array(jnp.inf, lb.dtype)), (active, keep))
 
 def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, config: PlannerConfig,
            key) -> SearchResult:
@@ -471,16 +295,20 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
     checks.planner_inputs("bnb.search", mean, cov, class_probs, robot_pose, grid, params, config)
     horizon, n, batch = config.horizon, config.num_primitives, config.expansion_batch
     cap = config.frontier_capacity
-    prob = _make_problem(mean, cov, class_probs, params, config, key)
-    root = _root(robot_pose, class_probs, config)
-    best_value, best_path, beam_count = _beam(prob, root, grid, params, config)
+    prob = make_problem(mean, cov, class_probs, robot_pose, params, config, key)
+    root = root_node(robot_pose, class_probs, config)
+    sample = sample_tables(prob, params, config)
+    shadow = sight_map(prob, grid, params, config)
+    inc, start_count, root_lb = _first_incumbent(prob, root, grid, params, config, sample, shadow)
+    bounds = make_bounds(prob, sample, inc.added, shadow, params, config)
+    bound = jax.vmap(jax.vmap(lambda nd: lower_bound(prob, bounds, nd, config)))
 
     empty = jax.tree_util.tree_map(lambda x: jnp.zeros((cap,) + x.shape, x.dtype), root)
     nodes = jax.tree_util.tree_map(lambda f, x: f.at[0].set(x), empty, root)
-    lb = jnp.full((cap,), jnp.inf).at[0].set(_lower_bound(prob, root, params, config))
+    lb = jnp.full((cap,), jnp.inf).at[0].set(root_lb)
     state = _LoopState(nodes=nodes, lb=lb, active=jnp.zeros((cap,), bool).at[0].set(True),
-                       best_value=best_value, best_path=best_path, dropped_lb=jnp.array(jnp.inf),
-                       nodes_expanded=beam_count)
+                       best_value=inc.value, best_path=inc.path, dropped_lb=jnp.array(jnp.inf),
+                       nodes_expanded=start_count)
 
     def cond(st: _LoopState):
         return jnp.any(st.active & (st.lb < st.best_value)) & (st.nodes_expanded < config.node_budget)
@@ -491,31 +319,37 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
         selected = top > -jnp.inf
         parents = jax.tree_util.tree_map(lambda x: x[idx], st.nodes)
         with jax.named_scope("bnb_expand"):
-            kids = jax.vmap(lambda nd: _children(prob, nd, grid, params, config))(parents)  # [E, n]
+            kids = jax.vmap(lambda nd: children(prob, nd, grid, params, config))(parents)  # [E, n]
             ok = selected[:, None] & kids.valid
             leaf = kids.depth == horizon
-            values = jax.vmap(jax.vmap(lambda nd: _value(prob, nd, config)))(kids)
-            bounds = jax.vmap(jax.vmap(lambda nd: _lower_bound(prob, nd, params, config)))(kids)
+            values = node_values(prob, kids, config)
+            # A child's completions are its parent's: the parent's bound holds for them too (and keeps the
+            # smallest open bound, so the certified gap, monotone in the budget).
+            kid_lb = jnp.maximum(bound(kids), -top[:, None])  # top: minus the parents' bounds
+            # A child that can see nothing more is closed: standing still completes it at its own value.
+            dark = jax.vmap(jax.vmap(lambda nd: sees_nothing(prob, bounds, nd, config)))(kids)
+            leaf = leaf | dark
         leaf_values = jnp.where(ok & leaf, values, jnp.inf).reshape(-1)
         j = jnp.argmin(leaf_values)
         better = leaf_values[j] < st.best_value
         best_value = jnp.where(better, leaf_values[j], st.best_value)
-        best_path = jnp.where(better, kids.path.reshape(-1, horizon)[j], st.best_path)
+        path_j = kids.path.reshape(-1, horizon)[j]
+        best_path = jnp.where(better, jnp.where(path_j == NO_PRIMITIVE, 0, path_j), st.best_path)
 
         with jax.named_scope("bnb_insert"):
-            bounds = bounds.reshape(-1)
-            keep = (ok & ~leaf).reshape(-1) & (bounds < best_value)
+            kid_lb = kid_lb.reshape(-1)
+            keep = (ok & ~leaf).reshape(-1) & (kid_lb < best_value)
             active = active.at[idx].set(False)
+            active, keep, evicted_lb = _evict(st.lb, active, kid_lb, keep)
             free = jnp.nonzero(~active, size=batch * n, fill_value=cap)[0]
             rank = jnp.cumsum(keep) - 1
             target = jnp.where(keep, free[jnp.clip(rank, 0, batch * n - 1)], cap)
-            dropped = keep & (target >= cap)
             flat = jax.tree_util.tree_map(lambda x: x.reshape((batch * n,) + x.shape[2:]), kids)
             nodes = jax.tree_util.tree_map(lambda f, c: f.at[target].set(c, mode="drop"), st.nodes, flat)
         return _LoopState(
-            nodes=nodes, lb=st.lb.at[target].set(bounds, mode="drop"),
+            nodes=nodes, lb=st.lb.at[target].set(kid_lb, mode="drop"),
             active=active.at[target].set(True, mode="drop"), best_value=best_value, best_path=best_path,
-            dropped_lb=jnp.minimum(st.dropped_lb, jnp.min(jnp.where(dropped, bounds, jnp.inf))),
+            dropped_lb=jnp.minimum(st.dropped_lb, evicted_lb),
             nodes_expanded=st.nodes_expanded + jnp.sum(selected).astype(jnp.int32))
 
     st = jax.lax.while_loop(cond, body, state)
@@ -525,7 +359,6 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
     optimal = open_lb >= st.best_value
     return checks.poison_search(_result(mean, cov, class_probs, robot_pose, grid, params, config, key, st.best_path,
                                         found, optimal, open_lb, st.nodes_expanded), mean, cov, class_probs, robot_pose)
-
 
 def no_plan(robot_pose: chex.Array, config: PlannerConfig) -> SearchResult:
     """The result of a planning call that was not made (``search_where`` where nothing is needed).
@@ -539,7 +372,6 @@ def no_plan(robot_pose: chex.Array, config: PlannerConfig) -> SearchResult:
                         poses=jnp.broadcast_to(jnp.asarray(robot_pose, jnp.float32), (h, 4)),
                         value=jnp.float32(jnp.inf), lower_bound=jnp.float32(-jnp.inf),
                         nodes_expanded=jnp.int32(0), optimal=jnp.zeros((), bool), feasible=jnp.zeros((), bool))
-
 
 def search_where(need, mean, cov, class_probs, robot_pose, grid, params: SensorParams, config: PlannerConfig,
                  key, *, fraction: float = 0.25) -> SearchResult:
@@ -559,7 +391,6 @@ def search_where(need, mean, cov, class_probs, robot_pose, grid, params: SensorP
         raise ValueError(f"search_where: fraction must be in (0, 1], got {fraction!r}")
     fn = _search_where_fn(config, float(fraction), grid is None)
     return fn(jnp.asarray(need, bool), mean, cov, class_probs, robot_pose, grid, params, key)
-
 
 @functools.lru_cache(maxsize=16)
 def _search_where_fn(config: PlannerConfig, fraction: float, no_grid: bool):
