@@ -65,6 +65,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import importlib
 import random
@@ -378,10 +379,11 @@ def _matched(build, size, target_s, inst, repeats, quantum, name, tries=4):
 
 def bench_config(args, params, n, horizon, k, budget, count, mctx, pomdp_py):
     kw = dict(horizon=horizon, num_primitives=n, num_samples=k, node_budget=budget)
-    for name in ("expansion_batch", "frontier_capacity", "beam_width"):
+    for name in ("expansion_batch", "frontier_capacity", "beam_width", "dive_batch", "shooting_samples"):
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
-    config = PlannerConfig(**kw).validate()
+    base = PlannerConfig.cpu_small() if args.preset == "cpu_small" else PlannerConfig()
+    config = dataclasses.replace(base, **kw).validate()
     assert config.include_stop, "mctx's and POUCT's values complete a prefix with primitive 0 (stand still)"
     instances = _instances(count, args.seed)
     final = jax.jit(lambda m, c, p, r, g, kk, idx: _values((m, c, p, r, g, kk), idx[None], params, config)[0])
@@ -500,6 +502,10 @@ def main(argv=None):
     parser.add_argument("--no-beam", action="store_true", help="skip the beam-only row (one compile less)")
     parser.add_argument("--fixed-sizes", default=None, metavar="S,P,SIMS",
                         help="shooting S, CEM population P, mctx simulations, instead of matching bnb's time")
+    parser.add_argument("--preset", choices=("default", "cpu_small"), default="default",
+                        help="bnb's other settings: PlannerConfig() or PlannerConfig.cpu_small()")
+    parser.add_argument("--dive-batch", dest="dive_batch", type=int, default=None)
+    parser.add_argument("--shooting", dest="shooting_samples", type=int, default=None)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     if args.fixed_sizes is not None:

@@ -32,21 +32,23 @@ Lower bound: ``sb2g_jax.bnb_bounds`` derives it (valid for every completion of a
 Search: best-first branch and bound on fixed-size arrays (mctx style). The first incumbent: a beam
 (width ``config.beam_width``) ranked by the prefixes' own ``J_K``; its per-sample informations anchor
 the supporting lines of a second beam ranked by the lower bound (which looks past the prefix); the
-better of the two (the second on a tie) is the incumbent, refined by ``config.local_search_rounds``
-rounds of local search (every sequence one step away), and the loop's supporting lines are anchored
-at it (the root's bound is the smallest of its children's, computed by the second beam). The
-frontier is ``frontier_capacity`` slots with a sentinel ``lb = inf`` / ``active = False``; each
-``lax.while_loop`` iteration prunes nodes with ``LB >= incumbent``, takes the ``expansion_batch``
-open nodes with the smallest bounds, computes all their ``n`` children at once (``vmap``; a child's
-per-sample posterior is its parent's plus one step), updates the incumbent from valid leaves (and
-from children that can see nothing more, completed by standing still at their own value) and
-writes the surviving non-leaf children into free slots. When the open nodes and the new children
-do not fit, those with the largest bounds among both are dropped (best-first would open them last)
-and the smallest dropped bound is remembered, so the reported ``lower_bound = min(open bounds,
-dropped bounds, value)`` stays valid. The loop stops when nothing open can beat the incumbent
-(``optimal``) or once ``nodes_expanded >= node_budget`` (checked before each batch; the start's
-beams count too, ``2 T beam_width`` expansions at most; the local search's ``T n`` sequences per
-round are not counted).
+better of the two (the second on a tie), or the best of ``config.shooting_samples`` uniform random
+sequences (key ``fold_in(key, 1)``) if better still, is the incumbent, refined by
+``config.local_search_rounds`` rounds of local search (every sequence one step away), and the loop's
+supporting lines are anchored at it (the root's bound is the smallest of its children's, computed by the
+second beam). The frontier is ``frontier_capacity`` slots with a sentinel ``lb = inf`` / ``active =
+False``; each ``lax.while_loop`` iteration prunes nodes with ``LB >= incumbent``, takes the
+``expansion_batch`` open nodes to expand (``min(dive_batch, expansion_batch)`` of the deepest, the rest
+with the smallest bounds: ``_select``), computes all their ``n`` children at once (``vmap``; a child's
+per-sample posterior is its parent's plus one step), updates the incumbent from valid leaves (and from
+children that can see nothing more, completed by standing still at their own value) and writes the
+surviving non-leaf children into free slots. When the open nodes and the new children do not fit, those
+with the largest bounds among both are dropped (best-first would open them last) and the smallest
+dropped bound is remembered, so the reported ``lower_bound = min(open bounds, dropped bounds, value)``
+stays valid. The loop stops when nothing open can beat the incumbent (``optimal``) or once
+``nodes_expanded >= node_budget`` (checked before each batch; the start's beams count too, ``2 T
+beam_width`` expansions at most; the random sequences and the local search's ``T n`` sequences per round
+are not counted).
 
 *Anytime.* The budget is a node count: a search with a larger budget runs the same iterations first
 (everything is deterministic), so its incumbent is never worse and its ``value - lower_bound`` is a
@@ -105,7 +107,7 @@ def node_lower_bound(mean, cov, class_probs, robot_pose, grid, params: SensorPar
     shadow = sight_map(prob, grid, params, config)
     if reference is None:
         inc, _, _ = _first_incumbent(prob, root_node(robot_pose, class_probs, config), grid, params, config, sample,
-                                     shadow)
+                                     shadow, _shooting_key(key))
         ref_added = inc.added
     else:
         ref_added = prefix_node(prob, robot_pose, class_probs, reference, config.horizon, grid, params,
@@ -205,18 +207,35 @@ def _beam(prob, root, grid, params, config, width: int, score) -> tuple[_Incumbe
     return (_Incumbent(value=values[best], path=leaves.path[best], added=leaves.added[best]),
             jnp.sum(counts).astype(jnp.int32), smallest[0])
 
+def _shooting_key(key):
+    """The random sequences' key, apart from ``split(key)``'s primitives and samples."""
+    return jax.random.fold_in(key, 1)
+
 def _start_cost(config: PlannerConfig) -> int:
     """Expansions ``_first_incumbent`` takes at most: two beams."""
     return 2 * config.horizon * config.beam_width
 
+def _shoot(prob, root, key, grid, params, config) -> _Incumbent:
+    """The best of ``config.shooting_samples`` uniform random sequences (the beams rank prefixes, and where no
+    short prefix sees the target, as behind a wall, every beam stands in the dark; a few hundred random
+    sequences nearly always include one that walks into sight)."""
+    horizon, n = config.horizon, config.num_primitives
+    paths = jax.random.randint(key, (config.shooting_samples, horizon), 0, n, jnp.int32)
+    leaves = jax.vmap(lambda path: prefix_node(prob, None, None, path, horizon, grid, params, config,
+                                               root=root))(paths)
+    values = node_values(prob, leaves, config)
+    j = jnp.argmin(values)
+    return _Incumbent(value=values[j], path=leaves.path[j], added=leaves.added[j])
+
 def _first_incumbent(prob, root, grid, params, config, sample: SampleTables,
-                     shadow) -> tuple[_Incumbent, chex.Array, chex.Array]:
+                     shadow, key) -> tuple[_Incumbent, chex.Array, chex.Array]:
     """The incumbent the loop starts from, the expansions it took and a lower bound of the root.
 
     A beam ranked by the prefix's own ``J_K`` gives a first sequence; its per-sample informations anchor
     the supporting lines of a second beam ranked by the lower bound (optimistic: it looks past the
-    horizon of the prefix); the better of the two (the second on a tie) is the incumbent, refined by
-    ``_local_search``. The root's bound is the smallest bound of its children, which the second beam
+    horizon of the prefix); the better of the two (the second on a tie), or the best of
+    ``config.shooting_samples`` random sequences (drawn from ``key``) when that is better still, is the
+    incumbent, refined by ``_local_search``. The root's bound is the smallest bound of its children, which the second beam
     computes anyway."""
     width = config.beam_width
     first, c1, _ = _beam(prob, root, grid, params, config, width, lambda kids: node_values(prob, kids, config))
@@ -226,6 +245,9 @@ def _first_incumbent(prob, root, grid, params, config, sample: SampleTables,
     # Ties go to the bound-ranked beam: among equal values (nothing seen either way, say) it heads to where the
     # bound says information may be, where the value-ranked one stands still (primitive 0 comes first).
     inc = jax.tree_util.tree_map(lambda a, b: jnp.where(second.value <= first.value, a, b), second, first)
+    if config.shooting_samples > 0:
+        shot = _shoot(prob, root, key, grid, params, config)
+        inc = jax.tree_util.tree_map(lambda a, b: jnp.where(shot.value < inc.value, a, b), shot, inc)
     return _local_search(prob, root, inc, grid, params, config), c1 + c2, root_lb
 
 def _local_search(prob, root, inc: _Incumbent, grid, params, config) -> _Incumbent:
@@ -268,6 +290,28 @@ def _evict(lb: chex.Array, active: chex.Array, bounds: chex.Array, keep: chex.Ar
 
     return jax.lax.cond(need > 0, evict, lambda args: (*args, jnp.array(jnp.inf, lb.dtype)), (active, keep))
 
+def _select(lb: chex.Array, active: chex.Array, depth: chex.Array, batch: int, dive: int):
+    """The open nodes one iteration expands: ``dive`` of the deepest (smallest bound among equals), then the
+    ``batch - dive`` smallest bounds of the rest. Returns ``(idx [batch], selected [batch] bool)``.
+
+    Diving is what finds leaves: with bounds far below the incumbent (a first incumbent that sees nothing,
+    say), pure best-first opens the shallow levels (``n + n^2 + n^3`` nodes) and never completes a sequence.
+    The order of expansion never affects validity, only how soon the incumbent improves.
+    """
+    if dive > 0:
+        # Lexicographic (depth, -lb) in one float key; |lb| stays far below the clip (bounds are in nats).
+        key = jnp.where(active, depth.astype(lb.dtype) * 4096.0 - jnp.clip(lb, -2000.0, 2000.0), -jnp.inf)
+        dtop, didx = jax.lax.top_k(key, dive)
+        dsel = dtop > -jnp.inf
+        active = active.at[didx].set(False)
+    if dive >= batch:
+        return didx, dsel
+    top, idx = jax.lax.top_k(jnp.where(active, -lb, -jnp.inf), batch - dive)
+    sel = top > -jnp.inf
+    if dive > 0:
+        return jnp.concatenate([didx, idx]), jnp.concatenate([dsel, sel])
+    return idx, sel
+
 def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, config: PlannerConfig,
            key) -> SearchResult:
     """Branch and bound over the ``n^T`` primitive sequences, minimising ``J_K`` (module docstring).
@@ -299,7 +343,8 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
     root = root_node(robot_pose, class_probs, config)
     sample = sample_tables(prob, params, config)
     shadow = sight_map(prob, grid, params, config)
-    inc, start_count, root_lb = _first_incumbent(prob, root, grid, params, config, sample, shadow)
+    inc, start_count, root_lb = _first_incumbent(prob, root, grid, params, config, sample, shadow,
+                                                      _shooting_key(key))
     bounds = make_bounds(prob, sample, inc.added, shadow, params, config)
     bound = jax.vmap(jax.vmap(lambda nd: lower_bound(prob, bounds, nd, config)))
 
@@ -315,8 +360,8 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
 
     def body(st: _LoopState) -> _LoopState:
         active = st.active & (st.lb < st.best_value)  # prune
-        top, idx = jax.lax.top_k(jnp.where(active, -st.lb, -jnp.inf), batch)
-        selected = top > -jnp.inf
+        idx, selected = _select(st.lb, active, st.nodes.depth, batch, min(config.dive_batch, batch))
+        parent_lb = jnp.where(selected, st.lb[idx], jnp.inf)
         parents = jax.tree_util.tree_map(lambda x: x[idx], st.nodes)
         with jax.named_scope("bnb_expand"):
             kids = jax.vmap(lambda nd: children(prob, nd, grid, params, config))(parents)  # [E, n]
@@ -325,7 +370,7 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
             values = node_values(prob, kids, config)
             # A child's completions are its parent's: the parent's bound holds for them too (and keeps the
             # smallest open bound, so the certified gap, monotone in the budget).
-            kid_lb = jnp.maximum(bound(kids), -top[:, None])  # top: minus the parents' bounds
+            kid_lb = jnp.maximum(bound(kids), parent_lb[:, None])
             # A child that can see nothing more is closed: standing still completes it at its own value.
             dark = jax.vmap(jax.vmap(lambda nd: sees_nothing(prob, bounds, nd, config)))(kids)
             leaf = leaf | dark

@@ -237,8 +237,10 @@ class PlannerConfig:
     w_class: float = 1.0  # weight of the class entropy in J (>= 0)
     node_budget: int = 8192  # branch and bound stops after expanding this many nodes (anytime)
     expansion_batch: int = 64  # nodes expanded together per while-loop iteration (each with n children)
+    dive_batch: int = 16  # of those, up to this many deepest-first (the rest best-first): dives complete sequences
     frontier_capacity: int = 16384  # fixed size of the open-node arrays; overflow drops the worst, reported as a gap
     beam_width: int = 8  # width of the two beam rollouts that give the first incumbent
+    shooting_samples: int = 1024  # random sequences scored at the start, the best a candidate incumbent (0: none)
     local_search_rounds: int = 4  # coordinate-descent rounds on the beams' incumbent (T n sequences each)
     bound_lookahead: int = 2  # steps of the coupled bound through the primitives' exact end points (0, 1, 2)
     distance_bins: int = 96  # planar-distance bins of the per-sample bound tables (bnb module docstring)
@@ -264,7 +266,7 @@ class PlannerConfig:
         small = dict(horizon=4, num_primitives=12, num_samples=16, node_budget=1024, expansion_batch=16,
                      frontier_capacity=2048, beam_width=4, bound_bins=256, distance_bins=48, bound_lookahead=1,
                      local_search_rounds=2, frame_cells=64, frame_distance_bins=128, shadow_bins=1024,
-                     shadow_moves=24)
+                     shadow_moves=24, dive_batch=4, shooting_samples=128)
         return dataclasses.replace(cls(**small), **changes)
 
     def validate(self) -> "PlannerConfig":
@@ -286,6 +288,8 @@ class PlannerConfig:
             need(name, lambda v: is_int(v) and v >= 1, "an int >= 1")
         need("frame_cell", lambda v: is_num(v) and math.isfinite(v) and v > 0, "a finite number > 0 (m)")
         need("local_search_rounds", lambda v: is_int(v) and v >= 0, "an int >= 0")
+        for name in ("dive_batch", "shooting_samples"):
+            need(name, lambda v: is_int(v) and v >= 0, "an int >= 0")
         need("bound_lookahead", lambda v: is_int(v) and 0 <= v <= 2, "0, 1 or 2")
         need("dt", lambda v: is_num(v) and math.isfinite(v) and v > 0, "a finite number > 0 (seconds)")
         for name in ("max_forward_speed", "max_backward_speed", "max_lateral_speed", "max_yaw_rate"):

@@ -29,8 +29,12 @@ class EpisodeConfig:
     # Sensing at 5 Hz. Odometry: the yaw drift of a legged robot's visual-inertial odometry (about
     # 1 degree over an episode); SimConfig's default (10x more) is a wheel-odometry worst case.
     sim: sim.SimConfig = sim.SimConfig(sense_every=2, lidar_beams=128, odom_floor_noise=2e-4)
+    # The closed loop's planner: T = 4, n = 12, K = 16 (a 2-core CPU runs the 20-office study with it; Table I's
+    # T = 8 is PlannerConfig()'s default). No dives, no random sequences: at this size the beams and the
+    # local search give the start incumbent and the loop proves most plans optimal (bench_planner_peers).
     planner: PlannerConfig = PlannerConfig(horizon=4, num_primitives=12, num_samples=16, node_budget=256,
-                                           expansion_batch=32, frontier_capacity=2048, beam_width=4)
+                                           expansion_batch=32, frontier_capacity=2048, beam_width=4,
+                                           dive_batch=0, shooting_samples=0)
     behavior: beh.BehaviorParams = beh.BehaviorParams()
     clearance: float = ROBOT.radius  # m: planned paths keep cell centres this far from mapped walls (see decide)
     clearance_cells: int = 1  # static dilation half-width (cells); exact for clearance <= 1.5 cells

@@ -50,8 +50,9 @@ _GROUPS = ((3, 4, 17), (5, 3, 17), (6, 2, 16))  # (n, T, instances): 50 in all
 
 
 def _config(n, horizon, **kw):
+    # Few random sequences and a mixed selection (2 dives + 6 best-first), so the loop does the work here.
     base = dict(horizon=horizon, num_primitives=n, num_samples=16, node_budget=100_000, expansion_batch=8,
-                frontier_capacity=512, beam_width=3)
+                dive_batch=2, shooting_samples=8, frontier_capacity=512, beam_width=3)
     base.update(kw)
     return PlannerConfig(**base).validate()
 
@@ -430,7 +431,7 @@ def test_budget_small_frontier_and_anytime():
     args = (out["means"][:num], out["covs"][:num], out["probs"][:num], out["poses"][:num], sub(out["grid"]),
             out["keys"][:num])
     best = out["values"][:num].min(axis=1)  # same (n, T, K, limits): same primitives and samples
-    small = dict(expansion_batch=2, frontier_capacity=8, beam_width=1)
+    small = dict(expansion_batch=2, dive_batch=1, frontier_capacity=8, beam_width=1)
     start = bnb._start_cost(_config(n, horizon, **small))
     results = []
     for extra in (6, 20, 60):
@@ -480,8 +481,11 @@ def test_primitives_and_kinematics():
 def test_config_validation():
     PlannerConfig().validate()
     hash(PlannerConfig())  # static argument of jit
+    small = PlannerConfig.cpu_small(node_budget=64).validate()
+    assert (small.horizon, small.num_primitives, small.num_samples, small.node_budget) == (4, 12, 16, 64)
     for field, bad in (("horizon", 0), ("num_primitives", 2.5), ("dt", -1.0), ("w_pose", -0.1),
-                       ("max_lateral_speed", float("nan")), ("include_stop", 1), ("expansion_batch", 0)):
+                       ("max_lateral_speed", float("nan")), ("include_stop", 1), ("expansion_batch", 0),
+                       ("dive_batch", -1), ("shooting_samples", 1.5)):
         with pytest.raises(ValueError, match=f"PlannerConfig.{field}"):
             PlannerConfig(**{field: bad}).validate()
     with pytest.raises(ValueError, match="frontier_capacity"):
@@ -521,3 +525,50 @@ def test_search_where_plans_only_where_needed():
     with pytest.raises(ValueError, match="fraction"):
         bnb.search_where(True, out["means"][i], out["covs"][i], out["probs"][i], out["poses"][i], None, _PARAMS,
                          config, out["keys"][i], fraction=0.0)
+
+
+def test_select_dives_then_best_first():
+    """``_select`` against a sort: the dive slots hold the deepest open nodes (smallest bound among equal
+    depths), the others the smallest bounds of the remaining open nodes; never a closed node, never twice."""
+    rng = np.random.RandomState(7)
+    fn = _jit(bnb._select, static_argnums=(3, 4))
+    for trial in range(6):
+        cap, batch, dive = 40, 8, [0, 3, 8][trial % 3]
+        lb = np.round(rng.normal(size=cap), 1).astype(np.float32)  # ties in the bound too
+        depth = rng.randint(0, 5, cap).astype(np.int32)
+        active = rng.rand(cap) < [0.1, 0.5, 0.9][trial // 2]
+        idx, sel = (np.asarray(a) for a in fn(jnp.asarray(lb), jnp.asarray(active), jnp.asarray(depth), batch, dive))
+        open_ = np.flatnonzero(active)
+        chosen = idx[sel]
+        assert len(set(chosen.tolist())) == len(chosen) and np.all(active[chosen])
+        assert len(chosen) == min(batch, len(open_))
+        by_depth = sorted(open_, key=lambda i: (-depth[i], lb[i]))
+        d = min(dive, len(open_))
+        np.testing.assert_array_equal(sorted((-depth[i], lb[i]) for i in idx[:dive][sel[:dive]]),
+                                      sorted((-depth[i], lb[i]) for i in by_depth[:d]))
+        rest = sorted(set(open_) - set(idx[:dive][sel[:dive]].tolist()), key=lambda i: lb[i])
+        np.testing.assert_array_equal(np.sort(lb[idx[dive:][sel[dive:]]]), np.sort(lb[rest[:batch - dive]]))
+
+
+def test_random_sequences_give_the_start_incumbent():
+    """With the loop off (``node_budget`` 1) and one-wide beams without local search, the plan is never worse
+    than the best of the ``shooting_samples`` random sequences (scored by brute force from the exhaustive
+    table), and on some instance strictly better than the beams alone: the random sequences are used."""
+    n, horizon, num = _GROUPS[0]
+    out = _run_group(n, horizon, num)
+    sub = lambda x: jax.tree_util.tree_map(lambda a: a[:num], x)  # noqa: E731
+    args = (out["means"][:num], out["covs"][:num], out["probs"][:num], out["poses"][:num], sub(out["grid"]),
+            out["keys"][:num])
+    plans = {}
+    for shots in (0, 24):
+        config = _config(n, horizon, node_budget=1, beam_width=1, local_search_rounds=0, shooting_samples=shots)
+        plans[shots] = jax.tree_util.tree_map(np.asarray, _jit(_batched(bnb.search, config))(*args))
+    values = out["values"][:num]
+    paths = np.stack([np.asarray(jax.random.randint(bnb._shooting_key(k), (24, horizon), 0, n, jnp.int32))
+                      for k in out["keys"][:num]])  # [B, 24, T]: the draws search makes
+    shot_best = np.min(np.take_along_axis(values, np.ravel_multi_index(tuple(np.moveaxis(paths, -1, 0)),
+                                                                       (n,) * horizon), axis=1), axis=1)
+    with_shots, without = plans[24].value, plans[0].value
+    tol = _VALUE_RTOL * np.where(np.isfinite(shot_best), np.maximum(np.abs(shot_best), 1.0), 0.0)
+    assert np.all(with_shots <= np.minimum(shot_best, without) + tol)
+    assert np.any(with_shots < without - 1e-4), "the random sequences should beat a one-wide beam somewhere"
