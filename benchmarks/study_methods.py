@@ -15,6 +15,7 @@ Usage:
   python benchmarks/study_methods.py --worlds 2 --duration 60          # a CPU smoke run
   python benchmarks/study_methods.py --worlds 20 --out runs/methods    # also save per-episode arrays
   python benchmarks/study_methods.py --from runs/methods               # the tables of saved runs
+  python benchmarks/study_methods.py --planner paper --out runs/t8     # the loop at Table I's planner
 
 With ``--out DIR`` each method's episodes are saved to ``DIR/{method}.npz`` for per-object analysis:
 the per-decision trace (``trace_<field>``, ``[E, T, ...]``), the final per-slot metrics
@@ -26,6 +27,7 @@ run in separate processes, on the same ``--worlds`` and ``--seed``) without runn
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import os
 import time
@@ -37,6 +39,7 @@ import numpy as np
 from sb2g_jax import episode as ep
 from sb2g_jax import measure
 from sb2g_jax import world
+from sb2g_jax.config import PlannerConfig
 
 
 PAPER_ORDER = ("sb2g", "coverage_inspect", "coverage")  # the paper's finding: each beats the next
@@ -139,6 +142,9 @@ def main(argv=None):
                     help="stair traversal rules to compare, comma separated COVERAGE:FRONTIER_M (e.g. "
                          "'0.8:inf,0:inf,0.8:10'; MethodFlags.traverse_coverage / traverse_frontier); each method "
                          "runs once per rule on the same worlds, in the same compiled program, named method@rule")
+    ap.add_argument("--planner", choices=("loop", "paper"), default="loop",
+                    help="loop: EpisodeConfig's planner (T = 4, n = 12, K = 16); paper: PlannerConfig() (Table I's "
+                         "T = 8, n = 20, K = 32, sized for a GPU)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="folder for per-episode arrays ({method}.npz); none by default")
     ap.add_argument("--from", dest="saved", default=None,
@@ -161,13 +167,17 @@ def main(argv=None):
         print(f"study_methods: saved runs in {args.saved}, methods {found}")
         print_tables([(m, summarize_saved(saved[m]), None) for m in found])
         return
-    cfg = ep.EpisodeConfig(duration=args.duration).validate()
+    cfg = ep.EpisodeConfig(duration=args.duration)
+    if args.planner == "paper":
+        cfg = dataclasses.replace(cfg, planner=PlannerConfig())
+    cfg = cfg.validate()
     worlds = world.stack_worlds([world.office(k) for k in jax.random.split(jax.random.PRNGKey(args.seed), args.worlds)])
     keys = jax.random.split(jax.random.PRNGKey(args.seed + 1), args.worlds)
     run = jax.jit(jax.vmap(lambda w, k, f: ep.run_episode(w, k, f, config=cfg), in_axes=(0, 0, None)))
     device = jax.devices()[0].device_kind
     print(f"study_methods on {device}, {datetime.date.today()}: {args.worlds} offices x {args.duration:.0f} s, "
-          f"methods {methods}", flush=True)
+          f"methods {methods}, planner T = {cfg.planner.horizon}, n = {cfg.planner.num_primitives}, "
+          f"K = {cfg.planner.num_samples}", flush=True)
     rules = [None] if not args.rules else [tuple(float(v) for v in r.split(":")) for r in args.rules.split(",")]
     runs = [(m if r is None else f"{m}@{r[0]:g}:{r[1]:g}", m, r) for m in methods for r in rules]
     rows = []

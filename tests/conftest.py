@@ -15,6 +15,14 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 else:
     _CACHE = None
 
+# Under pytest-xdist (pyproject's addopts: two workers, one test file per worker at a time) each
+# worker is its own JAX process: on a GPU neither may take most of the card's memory up front.
+if "PYTEST_XDIST_WORKER" in os.environ:
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import gc  # noqa: E402
+
+import jax  # noqa: E402
 import pytest  # noqa: E402
 
 import sb2g_jax  # noqa: E402
@@ -36,3 +44,14 @@ def pytest_configure(config):
 def pytest_unconfigure(config):
     if _CACHE is not None:
         shutil.rmtree(_CACHE, ignore_errors=True)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drops every in-memory compiled program after each test file. A process runs many files, each
+    compiling its own episode programs; kept all session they only accumulate (in one whole-suite run
+    the XLA serializer aborted writing a cache entry late in the run, in a test that passes alone).
+    The persistent cache still serves a later file that needs the same program."""
+    yield
+    jax.clear_caches()
+    gc.collect()
