@@ -275,6 +275,17 @@ def test_property_no_completion_beats_its_bound(seed, random_model):
         assert bad.size == 0, [(i, pref[j, :depth[j]], b[i, j], best[i, j]) for i, j in bad[:5]]
 
 
+def _trial_inputs(rng, trial):
+    """A sensor model (the default on even trials, a random one on odd), a covariance factor ``[3, 3]`` and
+    400 robot poses ``[400, 4]`` around the target."""
+    params = _PARAMS if trial % 2 == 0 else SensorParams(
+        **{k: jnp.asarray(v, jnp.float32) for k, v in ref.random_params(rng).items()})
+    a = rng.normal(size=(3, 3))
+    poses = np.concatenate([rng.uniform(-3, 9, (400, 2)), np.full((400, 1), 0.5),
+                            rng.uniform(-np.pi, np.pi, (400, 1))], 1)
+    return params, a, poses
+
+
 def test_bound_tables_hold_at_sampled_poses():
     """The two building blocks of the coupled pose bound, checked directly at 400 random poses per sensor
     model: (1) the precision a sample's outcome adds at a pose never exceeds the bin table's entry for that
@@ -304,11 +315,7 @@ def test_bound_tables_hold_at_sampled_poses():
     rng = np.random.RandomState(5)
     detections = 0
     for trial in range(4):
-        params = _PARAMS if trial % 2 == 0 else SensorParams(
-            **{k: jnp.asarray(v, jnp.float32) for k, v in ref.random_params(rng).items()})
-        a = rng.normal(size=(3, 3))
-        poses = np.concatenate([rng.uniform(-3, 9, (400, 2)), np.full((400, 1), 0.5),
-                                rng.uniform(-np.pi, np.pi, (400, 1))], 1)
+        params, a, poses = _trial_inputs(rng, trial)
         added, ub, line, h = (np.asarray(x) for x in check(
             params, jax.random.PRNGKey(trial), jnp.asarray([3.0, 3.0, rng.uniform(0, 1)], jnp.float32),
             jnp.asarray(a @ a.T + 0.05 * np.eye(3), jnp.float32), jnp.asarray(rng.dirichlet(np.ones(4)), jnp.float32),
@@ -355,11 +362,7 @@ def test_frame_gains_and_sight_map_hold_at_sampled_poses():
 
     hits = 0
     for trial in range(4):
-        params = _PARAMS if trial % 2 == 0 else SensorParams(
-            **{k: jnp.asarray(v, jnp.float32) for k, v in ref.random_params(rng).items()})
-        a = rng.normal(size=(3, 3))
-        poses = np.concatenate([rng.uniform(-3, 9, (400, 2)), np.full((400, 1), 0.5),
-                                rng.uniform(-np.pi, np.pi, (400, 1))], 1)
+        params, a, poses = _trial_inputs(rng, trial)
         gain, ub, on = (np.asarray(x) for x in gains_check(
             params, jax.random.PRNGKey(trial), jnp.asarray([3.0, 3.0, rng.uniform(0, 1)], jnp.float32),
             jnp.asarray(a @ a.T + 0.05 * np.eye(3), jnp.float32), jnp.asarray(rng.dirichlet(np.ones(4)), jnp.float32),
