@@ -16,6 +16,7 @@ Usage:
   python benchmarks/study_methods.py --worlds 20 --out runs/methods    # also save per-episode arrays
   python benchmarks/study_methods.py --from runs/methods               # the tables of saved runs
   python benchmarks/study_methods.py --planner paper --out runs/t8     # the loop at Table I's planner
+  python benchmarks/study_methods.py --planner cpu --out runs/t4       # the CPU setting (T = 4) on a GPU
 
 With ``--out DIR`` each method's episodes are saved to ``DIR/{method}.npz`` for per-object analysis:
 the per-decision trace (``trace_<field>``, ``[E, T, ...]``), the final per-slot metrics
@@ -40,6 +41,7 @@ from sb2g_jax import episode as ep
 from sb2g_jax import measure
 from sb2g_jax import world
 from sb2g_jax.config import PlannerConfig
+from sb2g_jax.episode_config import CPU_LOOP_PLANNER
 
 
 PAPER_ORDER = ("sb2g", "coverage_inspect", "coverage")  # the paper's finding: each beats the next
@@ -142,9 +144,10 @@ def main(argv=None):
                     help="stair traversal rules to compare, comma separated COVERAGE:FRONTIER_M (e.g. "
                          "'0.8:inf,0:inf,0.8:10'; MethodFlags.traverse_coverage / traverse_frontier); each method "
                          "runs once per rule on the same worlds, in the same compiled program, named method@rule")
-    ap.add_argument("--planner", choices=("loop", "paper"), default="loop",
-                    help="loop: EpisodeConfig's planner (T = 4, n = 12, K = 16); paper: PlannerConfig() (Table I's "
-                         "T = 8, n = 20, K = 32, sized for a GPU)")
+    ap.add_argument("--planner", choices=("loop", "paper", "cpu"), default="loop",
+                    help="loop: EpisodeConfig's default, the backend's (episode_config.loop_planner: Table I's on a "
+                         "GPU, the CPU setting on a CPU); paper: PlannerConfig() (Table I's T = 8, n = 20, K = 32); "
+                         "cpu: episode_config.CPU_LOOP_PLANNER (T = 4, n = 12, K = 16)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="folder for per-episode arrays ({method}.npz); none by default")
     ap.add_argument("--from", dest="saved", default=None,
@@ -170,6 +173,8 @@ def main(argv=None):
     cfg = ep.EpisodeConfig(duration=args.duration)
     if args.planner == "paper":
         cfg = dataclasses.replace(cfg, planner=PlannerConfig())
+    elif args.planner == "cpu":
+        cfg = dataclasses.replace(cfg, planner=CPU_LOOP_PLANNER)
     cfg = cfg.validate()
     worlds = world.stack_worlds([world.office(k) for k in jax.random.split(jax.random.PRNGKey(args.seed), args.worlds)])
     keys = jax.random.split(jax.random.PRNGKey(args.seed + 1), args.worlds)

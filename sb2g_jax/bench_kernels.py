@@ -285,7 +285,7 @@ def bench_planner(cfg: BenchConfig) -> list[Row]:
     from sb2g_jax import episode as ep
 
     params = SensorParams.default()
-    pc = ep.EpisodeConfig().planner
+    pc = ep.CPU_LOOP_PLANNER  # the CPU setting on every backend: brute force checks it (n^T = 12^4)
     grid = _room()
     rng = np.random.default_rng(cfg.seed + 1)
     cases = []

@@ -53,7 +53,8 @@ from sb2g_jax.config import NUM_CLASSES, STAIRS, SensorParams, TransitionThresho
 from sb2g_jax.coverage import coverage_exclusion, drop_blocked_goal, goal_progress, no_motion
 from sb2g_jax.grid import world_to_cell
 from sb2g_jax.observation import wrap_angle
-from sb2g_jax.episode_config import EPISODE_PARAMS, EpisodeConfig, EpisodeParams, config_for
+from sb2g_jax.episode_config import (CPU_LOOP_PLANNER, EPISODE_PARAMS, EpisodeConfig, EpisodeParams, config_for,
+                                     loop_planner)
 from sb2g_jax.referee import CLOSEST_CAP, Metrics, Trace, interest_mask
 from sb2g_jax.sb2g_graph import NODES, build_graph
 
@@ -232,7 +233,7 @@ def _validate_concrete(where: str, name: str, value) -> None:
 
 def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None = None,
                 belief_params: SensorParams | None = None, thresholds: TransitionThresholds | None = None,
-                config: EpisodeConfig = EpisodeConfig(), stages: Stages = STAGES, graph: Callable = build_graph,
+                config: EpisodeConfig | None = None, stages: Stages = STAGES, graph: Callable = build_graph,
                 behavior: beh.BehaviorParams | None = None, episode_params: EpisodeParams | None = None):
     """Runs one episode (Algorithm 1) and returns ``(final EpisodeState, Trace)``. Consumes ``key``.
 
@@ -244,7 +245,8 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
       belief_params: the sensor model the robot believes in (belief updates, planner, camera
         coverage), e.g. one fitted by ``calibrate``; default ``params``.
       thresholds: the belief-set thresholds (default Table I).
-      config: static episode settings.
+      config: static episode settings (default ``EpisodeConfig()``: the backend's planner,
+        ``episode_config.loop_planner``).
       stages: the stage functions (``Stages``; default the library's).
       graph: ``graph(config) -> graph.Graph``, the method's behaviours and edges (``methods.Method.graph``;
         default the SB2G graph of the built-in methods).
@@ -264,6 +266,7 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
       over a stacked World for a batch), ``flags`` not ``MethodFlags``, or concrete sensor models or
       thresholds out of range.
     """
+    config = EpisodeConfig() if config is None else config
     _check_episode_inputs(world, flags, params, belief_params, thresholds, config, behavior, episode_params)
     state = init_episode(world, key, flags, config, graph)
     step = functools.partial(decide, world, flags=flags, params=params, belief_params=belief_params,
@@ -274,7 +277,7 @@ def run_episode(world, key, flags: MethodFlags, *, params: SensorParams | None =
 
 def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorParams | None = None,
            belief_params: SensorParams | None = None, thresholds: TransitionThresholds | None = None,
-           config: EpisodeConfig = EpisodeConfig(), stages: Stages = STAGES, graph: Callable = build_graph,
+           config: EpisodeConfig | None = None, stages: Stages = STAGES, graph: Callable = build_graph,
            behavior: beh.BehaviorParams | None = None, episode_params: EpisodeParams | None = None):
     """One decision period of Algorithm 1: the stages of the module docstring, in order.
 
@@ -289,6 +292,7 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
     params = SensorParams.default() if params is None else params
     belief_params = params if belief_params is None else belief_params
     thresholds = TransitionThresholds.default() if thresholds is None else thresholds
+    config = EpisodeConfig() if config is None else config
     if behavior is not None:  # traced settings in place of the config's constants
         config = dataclasses.replace(config, behavior=behavior)
     if episode_params is not None:
@@ -394,6 +398,6 @@ def _simulate(world, state: EpisodeState, belief, metrics, plan, field, v: beh.A
 
 
 __all__ = ["METHODS", "MethodFlags", "method_flags", "TRAVERSE_COVERAGE", "TRAVERSE_FRONTIER", "traversal_allowed",
-           "EpisodeConfig", "EpisodeParams", "EPISODE_PARAMS", "config_for", "Stages", "STAGES", "NODES", "build_graph", "Metrics", "EpisodeState", "Trace", "interest_mask",
+           "EpisodeConfig", "EpisodeParams", "EPISODE_PARAMS", "config_for", "CPU_LOOP_PLANNER", "loop_planner", "Stages", "STAGES", "NODES", "build_graph", "Metrics", "EpisodeState", "Trace", "interest_mask",
            "init_episode", "run_episode", "decide", "mark_arrival", "drift_growth", "reopen_rejected",
            "coverage_exclusion", "drop_blocked_goal", "no_motion", "goal_progress", "CLOSEST_CAP"]

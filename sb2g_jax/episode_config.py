@@ -20,21 +20,42 @@ from sb2g_jax.config import NUM_CLASSES, PlannerConfig
 from sb2g_jax.robot import ROBOT
 
 
+# The closed loop's planner on a CPU backend: T = 4, n = 12, K = 16 (a 2-core CPU runs the 20-office
+# study with it in minutes; Table I's planner takes seconds a decision there). No dives, no random
+# sequences: at this size the beams and the local search give the start incumbent and the loop proves
+# most plans optimal (bench_planner_peers).
+CPU_LOOP_PLANNER = PlannerConfig(horizon=4, num_primitives=12, num_samples=16, node_budget=256, expansion_batch=32,
+                                 frontier_capacity=2048, beam_width=4, dive_batch=0, shooting_samples=0)
+
+
+def loop_planner(backend: str | None = None) -> PlannerConfig:
+    """The closed loop's default planner on ``backend`` (default ``jax.default_backend()``).
+
+    On an accelerator, Table I's ``PlannerConfig()`` (T = 8, n = 20, K = 32): on the 20 default offices
+    it inspects as many objects as the CPU setting and finishes sooner (benchmarks/RESULTS.md, "T = 8 in
+    the closed loop"). On a CPU, ``CPU_LOOP_PLANNER`` (T = 4, n = 12, K = 16), the setting for the 2-core
+    CI machine and laptops. Pass ``EpisodeConfig(planner=...)`` to choose either anywhere.
+    """
+    backend = jax.default_backend() if backend is None else backend
+    return CPU_LOOP_PLANNER if backend == "cpu" else PlannerConfig()
+
+
 @dataclasses.dataclass(frozen=True)
 class EpisodeConfig:
-    """Static episode settings. ``planner.dt`` is the decision period."""
+    """Static episode settings. ``planner.dt`` is the decision period.
+
+    ``planner`` left ``None`` becomes ``loop_planner()`` (the backend's: Table I's on a GPU, ``T = 4`` on a
+    CPU) when the config is made, so ``EpisodeConfig()`` asks JAX for its backend: make configs after
+    ``jax.distributed.initialize`` in a multi-process job.
+    """
 
     duration: float = 700.0  # s (DESIGN section 8)
     num_slots: int = 32  # object slots of the belief
     # Sensing at 5 Hz. Odometry: the yaw drift of a legged robot's visual-inertial odometry (about
     # 1 degree over an episode); SimConfig's default (10x more) is a wheel-odometry worst case.
     sim: sim.SimConfig = sim.SimConfig(sense_every=2, lidar_beams=128, odom_floor_noise=2e-4)
-    # The closed loop's planner: T = 4, n = 12, K = 16 (a 2-core CPU runs the 20-office study with it; Table I's
-    # T = 8 is PlannerConfig()'s default). No dives, no random sequences: at this size the beams and the
-    # local search give the start incumbent and the loop proves most plans optimal (bench_planner_peers).
-    planner: PlannerConfig = PlannerConfig(horizon=4, num_primitives=12, num_samples=16, node_budget=256,
-                                           expansion_batch=32, frontier_capacity=2048, beam_width=4,
-                                           dive_batch=0, shooting_samples=0)
+    # The closed loop's planner; None: the backend's (``loop_planner``), resolved when the config is made.
+    planner: PlannerConfig | None = None
     behavior: beh.BehaviorParams = beh.BehaviorParams()
     clearance: float = ROBOT.radius  # m: planned paths keep cell centres this far from mapped walls (see decide)
     clearance_cells: int = 1  # static dilation half-width (cells); exact for clearance <= 1.5 cells
@@ -95,6 +116,10 @@ class EpisodeConfig:
     # Under vmap the planner runs on sub-batches of this fraction of the batch, holding the
     # episodes that search at that decision (bnb.search_where); speed only, not results.
     search_fraction: float = 0.25
+
+    def __post_init__(self):
+        if self.planner is None:
+            object.__setattr__(self, "planner", loop_planner())
 
     @property
     def decision_steps(self) -> int:

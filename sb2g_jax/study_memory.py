@@ -3,6 +3,7 @@ of the outputs, and the check that a batch fits (``check_memory``, which suggest
 
 from __future__ import annotations
 
+import math
 import os
 
 import jax
@@ -35,6 +36,26 @@ def episode_bytes(config: ep.EpisodeConfig, worlds, chunk: int = CHUNK_DECISIONS
     length, _ = chunking(config.num_decisions, chunk)
     return (_EPISODE_BYTES_PER_CELL * f * h * w + _EPISODE_BYTES_PER_BOX * boxes
             + _TRACE_BYTES_PER_DECISION * length)
+
+
+def planner_bytes(planner) -> int:
+    """Estimated device bytes of one search (``bnb.search`` under ``search_where``) with ``planner``
+    (``PlannerConfig``): the open-node arrays and their per-iteration copies, plus the start's tables.
+
+    ``8 * frontier_capacity * node bytes + 12 MiB``, on the safe side of XLA's memory analysis of the
+    vmapped search (temporaries per search, CPU): 14.7 MiB for the CPU loop planner (estimate 17.6 MiB),
+    55 MiB for Table I's (estimate 98 MiB); ``tests/test_study_guards.py`` checks both.
+    """
+    from sb2g_jax.config import NUM_CLASSES
+
+    node = 4 * (4 + 1 + planner.num_samples * (1 + NUM_CLASSES) + planner.horizon) + 1  # bnb_tree.Node
+    return 8 * planner.frontier_capacity * node + 12 * 2**20
+
+
+def searching(config: ep.EpisodeConfig, episodes: int) -> int:
+    """Searches one device holds at once for a batch share of ``episodes``: ``search_where``'s sub-batch,
+    ``ceil(search_fraction * episodes)`` (0 for no episodes)."""
+    return 0 if episodes <= 0 else max(1, min(episodes, math.ceil(config.search_fraction * episodes)))
 
 
 def results_bytes(spec: StudySpec, num_decisions: int, num_objects: int) -> int:
@@ -71,17 +92,26 @@ def available_memory() -> tuple[int, str]:
 def memory_plan(spec: StudySpec, config: ep.EpisodeConfig, worlds, *, limit: int | None = None,
                 chunk: int = CHUNK_DECISIONS) -> dict:
     """The memory estimate of a study: ``episode`` (``episode_bytes``) and ``batch`` bytes on one device
-    (a fixed part plus one ``episode`` per episode of the batch's share of that device), ``results``
+    (a fixed part, one ``episode`` per episode of the batch's share of that device and one ``planner``,
+    ``planner_bytes``, per search it runs at once: ``searching``), ``results``
     bytes on the host, the ``limit`` they are held to (``MEMORY_FRACTION`` of ``available_memory()``,
     one device's, unless given), ``where`` that limit comes from and the largest batch size that
     ``fits`` (a multiple of the device count)."""
     avail, where = available_memory()
     limit = int(MEMORY_FRACTION * avail) if limit is None else int(limit)
     per = episode_bytes(config, worlds, chunk)
+    search = planner_bytes(config.planner)
     n = jax.device_count()  # a batch is split over all devices (every process's): each holds batch_size / n
-    return {"episode": per, "batch": _BATCH_BYTES_FIXED + per * (spec.batch_size // n), "limit": limit,
+
+    def batch(share):  # bytes of a device's share of a batch
+        return _BATCH_BYTES_FIXED + per * share + search * searching(config, share)
+
+    share = max(0, limit - _BATCH_BYTES_FIXED) // (per + search)  # fits (a search per episode at most) ...
+    while batch(share + 1) <= limit:  # ... and the largest share that does
+        share += 1
+    return {"episode": per, "planner": search, "batch": batch(spec.batch_size // n), "limit": limit,
             "where": where, "results": results_bytes(spec, config.num_decisions, int(worlds.obj_mask.shape[-1])),
-            "fits": max(0, limit - _BATCH_BYTES_FIXED) // per * n}
+            "fits": share * n}
 
 
 def _gib(b: float) -> str:
@@ -99,7 +129,8 @@ def check_memory(spec: StudySpec, config: ep.EpisodeConfig, worlds, *, limit: in
         hint = (f"use a batch size of {plan['fits']} or less" if plan["fits"] >= 1 else
                 "even one episode does not fit: use a smaller map or coarser cells")
         raise SpecError("batch_size", f"{spec.batch_size}: a batch needs about {_gib(plan['batch'])} a device "
-                                      f"({_gib(plan['episode'])} per episode of {size}), over the {_gib(plan['limit'])} "
+                                      f"({_gib(plan['episode'])} per episode of {size}, {_gib(plan['planner'])} per search "
+                                      f"of its planner), over the {_gib(plan['limit'])} "
                                       f"it may take ({MEMORY_FRACTION:.0%} of the {plan['where']}); {hint}")
     if plan["results"] > plan["limit"]:
         raise SpecError("episodes", f"{spec.episodes} x {spec.duration:g} s: the per-decision results need about "

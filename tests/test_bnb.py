@@ -575,3 +575,24 @@ def test_random_sequences_give_the_start_incumbent():
     tol = _VALUE_RTOL * np.where(np.isfinite(shot_best), np.maximum(np.abs(shot_best), 1.0), 0.0)
     assert np.all(with_shots <= np.minimum(shot_best, without) + tol)
     assert np.any(with_shots < without - 1e-4), "the random sequences should beat a one-wide beam somewhere"
+
+
+@pytest.mark.parametrize("which", ["cpu_loop", "table_1"])
+def test_the_study_memory_estimate_of_a_search_covers_xla_memory_analysis(which):
+    """``study_memory.planner_bytes`` (what a study counts per search it runs at once) is at least the
+    temporaries XLA's memory analysis gives one search of four vmapped ones, and within 2.5x of them, for
+    the closed loop's planners on both backends (the CPU setting and Table I's)."""
+    from sb2g_jax import study_memory
+    from sb2g_jax.episode_config import CPU_LOOP_PLANNER
+
+    planner = {"cpu_loop": CPU_LOOP_PLANNER, "table_1": PlannerConfig()}[which]
+    rng = np.random.RandomState(5)
+    grid = OccupancyGrid.create(jnp.asarray(_random_grid(rng)), _RES, (0.0, 0.0))
+    b = 4
+    args = (jnp.tile(jnp.array([2.0, 2.0, 0.6]), (b, 1)), jnp.tile(0.3 * jnp.eye(3), (b, 1, 1)),
+            jnp.full((b, 4), 0.25), jnp.tile(jnp.array([1.0, 1.0, 0.5, 0.0]), (b, 1)),
+            jax.random.split(jax.random.PRNGKey(0), b))
+    search = jax.vmap(lambda m, c, p, r, k: bnb.search(m, c, p, r, grid, _PARAMS, planner, k).value)
+    temp = jax.jit(search).lower(*args).compile().memory_analysis().temp_size_in_bytes / b
+    estimate = study_memory.planner_bytes(planner)
+    assert temp <= estimate <= 2.5 * temp, (temp / 2**20, estimate / 2**20)
