@@ -149,6 +149,14 @@ def _lookup(a: chex.Array, cells: chex.Array, off_value) -> chex.Array:
     return jnp.where(inside, vals, jnp.asarray(off_value, a.dtype))
 
 
+def _merge_ascending(a: chex.Array, b: chex.Array) -> chex.Array:
+    """The sorted concatenation of two ascending ``[N]`` and ``[M]`` arrays (ties: ``a``'s first). ``[N + M]``."""
+    rank_a = jnp.arange(a.shape[0]) + jnp.sum(b[None, :] < a[:, None], axis=1)
+    rank_b = jnp.arange(b.shape[0]) + jnp.sum(a[None, :] <= b[:, None], axis=1)
+    out = jnp.zeros(a.shape[0] + b.shape[0], a.dtype)
+    return out.at[rank_a].set(a, unique_indices=True).at[rank_b].set(b, unique_indices=True)
+
+
 def _local_segment_cells(start: chex.Array, end: chex.Array, span: int):
     """Exact traversal of a short segment in continuous cell coordinates ``(x=col, y=row)``.
 
@@ -159,13 +167,18 @@ def _local_segment_cells(start: chex.Array, end: chex.Array, span: int):
     delta = end - start
 
     def crossings(axis):
+        # Ascending: the grid lines' parameters run with the lines (reversed when the step is negative),
+        # clipped to [0, 1]; clipping keeps the order, and the crossings outside (0, 1) only add
+        # zero-length intervals at either end, which ``valid`` drops.
         lines = jnp.floor(start[axis]) + jnp.arange(-span, span + 2, dtype=jnp.float32)
         step = delta[axis]
         safe = jnp.where(step == 0, 1.0, step)
-        t = (lines - start[axis]) / safe
-        return jnp.where((step != 0) & (t > 0) & (t < 1), t, 1.0)
+        t = jnp.clip((lines - start[axis]) / safe, 0.0, 1.0)
+        return jnp.where(step == 0, 1.0, jnp.where(step < 0, t[::-1], t))
 
-    t = jnp.sort(jnp.concatenate([jnp.zeros(1), crossings(0), crossings(1), jnp.ones(1)]))
+    # Merging the two ascending lists (ranks by comparison) gives the sorted parameters without a sort,
+    # which on a CPU cost more than the rest of the stand-off search.
+    t = jnp.concatenate([jnp.zeros(1), _merge_ascending(crossings(0), crossings(1)), jnp.ones(1)])
     t_lo, t_hi = t[:-1], t[1:]
     valid = (t_hi - t_lo) > _T_EPS
     valid = jnp.where(jnp.any(delta != 0), valid, jnp.arange(valid.shape[0]) == 0)

@@ -506,3 +506,45 @@ def test_a_doorway_that_meets_only_diagonally_is_joined():
     before, after = fields(gap=True)
     assert not np.isfinite(before) and np.isfinite(after)
     assert fields(gap=False) == (np.inf, np.inf)
+
+
+def _segment_cells_reference(start, end, span):
+    """The cells a segment crosses, from the sorted grid-line parameters (NumPy, float64): every
+    interval of positive length between consecutive crossings in (0, 1), by its midpoint."""
+    start, end = np.asarray(start, np.float64), np.asarray(end, np.float64)
+    delta = end - start
+    ts = [0.0, 1.0]
+    for axis in (0, 1):
+        if delta[axis] != 0:
+            lines = np.floor(start[axis]) + np.arange(-span, span + 2)
+            t = (lines - start[axis]) / delta[axis]
+            ts += [x for x in t if 0 < x < 1]
+    ts = np.sort(ts)
+    if not np.any(delta != 0):
+        ts = np.array([0.0, 1.0])
+    cells = [np.floor((start + 0.5 * (a + b) * delta)[::-1]).astype(int) for a, b in zip(ts[:-1], ts[1:])
+             if b - a > nav._T_EPS]
+    return np.array(cells).reshape(-1, 2)
+
+
+def test_merge_and_segment_cells_match_a_sorted_reference():
+    """``_merge_ascending`` is the sorted concatenation (ties and clipped ends included), and the cells of
+    ``_local_segment_cells`` (sort-free) are, in order, those of the float64 sorted-crossings reference."""
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        a = np.sort(rng.choice([0.0, 0.25, 0.5, 1.0, rng.uniform()], size=7)).astype(np.float32)
+        b = np.sort(rng.choice([0.0, 0.25, 0.5, 1.0, rng.uniform()], size=5)).astype(np.float32)
+        np.testing.assert_array_equal(np.asarray(nav._merge_ascending(jnp.asarray(a), jnp.asarray(b))),
+                                      np.sort(np.concatenate([a, b])))
+    span = 6
+    fn = jax.jit(jax.vmap(lambda s, e: nav._local_segment_cells(s, e, span)))
+    starts = rng.uniform(10, 20, (400, 2)).astype(np.float32)
+    ends = starts + rng.uniform(-span, span, (400, 2)).astype(np.float32)
+    ends[:20] = starts[:20]  # zero length
+    ends[20:40, 0] = starts[20:40, 0]  # along a grid axis
+    ends[40:60] = np.floor(starts[40:60]) + rng.integers(-span, span, (20, 2))  # through cell corners
+    cells, valid = (np.asarray(x) for x in fn(jnp.asarray(starts), jnp.asarray(ends)))
+    for i in range(len(starts)):
+        ref = _segment_cells_reference(starts[i], ends[i], span)
+        got = cells[i][valid[i]]
+        assert got.shape == ref.shape and np.array_equal(got, ref), (i, starts[i], ends[i], got, ref)
