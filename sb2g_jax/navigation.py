@@ -340,12 +340,17 @@ def distance_field(passable: chex.Array, goals: chex.Array, *, max_iters: int) -
         return None, lax.scan(level, step_ok(d), jnp.arange(levels))[1]
 
     run_ok = lax.scan(run_masks, None, jnp.asarray(dirs))[1].reshape(-1, h, w)  # [8 L, H, W]
+    # A run whose source cell is off the grid is not ok: then the sweeps may read the shifted field
+    # as a plain roll (its wrapped-around part is never used), with no mask of their own.
+    rows = lax.broadcasted_iota(jnp.int32, (h, w), 0)[None] - jnp.asarray(shifts[:, 0])[:, None, None]
+    cols = lax.broadcasted_iota(jnp.int32, (h, w), 1)[None] - jnp.asarray(shifts[:, 1])[:, None, None]
+    run_ok = run_ok & (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
     table = (jnp.asarray(shifts), jnp.asarray(costs), run_ok)
 
     def relax(d):
         def level(d, row):
             shift, cost, ok = row
-            src = _shift_dyn(d, shift[0], shift[1], inf)
+            src = jnp.roll(jnp.roll(d, shift[0], 0), shift[1], 1)
             return jnp.minimum(d, jnp.where(ok, src + cost, inf)), None
 
         return lax.scan(level, d, table)[0]
