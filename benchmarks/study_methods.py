@@ -41,7 +41,6 @@ from sb2g_jax import episode as ep
 from sb2g_jax import measure
 from sb2g_jax import world
 from sb2g_jax.config import PlannerConfig
-from sb2g_jax.episode_config import CPU_LOOP_PLANNER
 
 
 PAPER_ORDER = ("sb2g", "coverage_inspect", "coverage")  # the paper's finding: each beats the next
@@ -174,7 +173,7 @@ def main(argv=None):
     if args.planner == "paper":
         cfg = dataclasses.replace(cfg, planner=PlannerConfig())
     elif args.planner == "cpu":
-        cfg = dataclasses.replace(cfg, planner=CPU_LOOP_PLANNER)
+        cfg = dataclasses.replace(cfg, planner=ep.CPU_LOOP_PLANNER)
     cfg = cfg.validate()
     worlds = world.stack_worlds([world.office(k) for k in jax.random.split(jax.random.PRNGKey(args.seed), args.worlds)])
     keys = jax.random.split(jax.random.PRNGKey(args.seed + 1), args.worlds)

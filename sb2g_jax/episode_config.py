@@ -32,8 +32,8 @@ def loop_planner(backend: str | None = None) -> PlannerConfig:
     """The closed loop's default planner on ``backend`` (default ``jax.default_backend()``).
 
     On an accelerator, Table I's ``PlannerConfig()`` (T = 8, n = 20, K = 32): on the 20 default offices
-    it inspects as many objects as the CPU setting and finishes sooner (benchmarks/RESULTS.md, "T = 8 in
-    the closed loop"). On a CPU, ``CPU_LOOP_PLANNER`` (T = 4, n = 12, K = 16), the setting for the 2-core
+    it inspects as many objects as the CPU setting and finishes sooner (benchmarks/RESULTS.md, "Issue 18.3:
+    the closed loop at Table I's planner"). On a CPU, ``CPU_LOOP_PLANNER`` (T = 4, n = 12, K = 16), the setting for the 2-core
     CI machine and laptops. Pass ``EpisodeConfig(planner=...)`` to choose either anywhere.
     """
     backend = jax.default_backend() if backend is None else backend

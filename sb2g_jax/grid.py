@@ -20,6 +20,10 @@ import chex
 import jax.numpy as jnp
 import numpy as np
 
+# Intervals of a segment shorter than this (in segment parameter) are touches of a line or corner
+# (local_segment_cells).
+T_EPS = 1e-6
+
 UNKNOWN = -1
 FREE = 0
 OCCUPIED = 1
@@ -125,6 +129,43 @@ def segment_cells(grid: OccupancyGrid, start: chex.Array, end: chex.Array) -> Se
     return SegmentCells(cells=cells, valid=valid)
 
 
+def merge_ascending(a: chex.Array, b: chex.Array) -> chex.Array:
+    """The sorted concatenation of two ascending ``[N]`` and ``[M]`` arrays (ties: ``a``'s first). ``[N + M]``."""
+    rank_a = jnp.arange(a.shape[0]) + jnp.sum(b[None, :] < a[:, None], axis=1)
+    rank_b = jnp.arange(b.shape[0]) + jnp.sum(a[None, :] <= b[:, None], axis=1)
+    out = jnp.zeros(a.shape[0] + b.shape[0], a.dtype)
+    return out.at[rank_a].set(a, unique_indices=True).at[rank_b].set(b, unique_indices=True)
+
+
+def local_segment_cells(start: chex.Array, end: chex.Array, span: int):
+    """Exact traversal of a short segment in continuous cell coordinates ``(x=col, y=row)``.
+
+    Like :func:`segment_cells` but with a static number of candidate crossings
+    (``2 * span + 2`` per axis), valid when ``|end - start| <= span + 1`` cells on each axis.
+    Returns ``(cells [M, 2] (row, col) int32, valid [M] bool)``.
+    """
+    delta = end - start
+
+    def crossings(axis):
+        # Ascending: the grid lines' parameters run with the lines (reversed when the step is negative),
+        # clipped to [0, 1]; clipping keeps the order, and the crossings outside (0, 1) only add
+        # zero-length intervals at either end, which ``valid`` drops.
+        lines = jnp.floor(start[axis]) + jnp.arange(-span, span + 2, dtype=jnp.float32)
+        step = delta[axis]
+        safe = jnp.where(step == 0, 1.0, step)
+        t = jnp.clip((lines - start[axis]) / safe, 0.0, 1.0)
+        return jnp.where(step == 0, 1.0, jnp.where(step < 0, t[::-1], t))
+
+    # Merging the two ascending lists (ranks by comparison) gives the sorted parameters without a sort,
+    # which on a CPU cost more than the rest of the stand-off search.
+    t = jnp.concatenate([jnp.zeros(1), merge_ascending(crossings(0), crossings(1)), jnp.ones(1)])
+    t_lo, t_hi = t[:-1], t[1:]
+    valid = (t_hi - t_lo) > T_EPS
+    valid = jnp.where(jnp.any(delta != 0), valid, jnp.arange(valid.shape[0]) == 0)
+    mid = start + 0.5 * (t_lo + t_hi)[:, None] * delta
+    return jnp.floor(mid[:, ::-1]).astype(jnp.int32), valid
+
+
 def line_of_sight(grid: OccupancyGrid, start: chex.Array, end: chex.Array) -> chex.Array:
     """Whether sight from ``start [2]`` to ``end [2]`` is clear (DESIGN.md section 4).
 
@@ -160,5 +201,5 @@ def empty_grid(height: int, width: int, resolution: float = 0.25, origin=(0.0, 0
 
 __all__ = [
     "OccupancyGrid", "SegmentCells", "UNKNOWN", "FREE", "OCCUPIED", "world_to_cell", "on_grid",
-    "cell_value", "segment_cells", "line_of_sight", "segment_free", "empty_grid",
+    "cell_value", "segment_cells", "local_segment_cells", "merge_ascending", "line_of_sight", "segment_free", "empty_grid",
 ]

@@ -92,14 +92,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from sb2g_jax.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid, world_to_cell
+from sb2g_jax.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid, local_segment_cells, world_to_cell
 from sb2g_jax.robot import ROBOT
 
 SQRT2 = math.sqrt(2.0)
 # The 8 propagation directions (dr, dc): value flows from cell (r - dr, c - dc) into (r, c).
 _DIRECTIONS = ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1))
-# Intervals of a segment shorter than this (in segment parameter) are touches of a line or corner.
-_T_EPS = 1e-6
 # Tie-break weight (field cells per cell of Euclidean distance) favouring the nearer of equal cells.
 _TIE_WEIGHT = 1e-3
 # Relative improvement (of 1 + value) below which a sweep iteration counts as no change.
@@ -147,43 +145,6 @@ def _lookup(a: chex.Array, cells: chex.Array, off_value) -> chex.Array:
     inside = (cells[..., 0] >= 0) & (cells[..., 0] < h) & (cells[..., 1] >= 0) & (cells[..., 1] < w)
     vals = a[jnp.clip(cells[..., 0], 0, h - 1), jnp.clip(cells[..., 1], 0, w - 1)]
     return jnp.where(inside, vals, jnp.asarray(off_value, a.dtype))
-
-
-def _merge_ascending(a: chex.Array, b: chex.Array) -> chex.Array:
-    """The sorted concatenation of two ascending ``[N]`` and ``[M]`` arrays (ties: ``a``'s first). ``[N + M]``."""
-    rank_a = jnp.arange(a.shape[0]) + jnp.sum(b[None, :] < a[:, None], axis=1)
-    rank_b = jnp.arange(b.shape[0]) + jnp.sum(a[None, :] <= b[:, None], axis=1)
-    out = jnp.zeros(a.shape[0] + b.shape[0], a.dtype)
-    return out.at[rank_a].set(a, unique_indices=True).at[rank_b].set(b, unique_indices=True)
-
-
-def _local_segment_cells(start: chex.Array, end: chex.Array, span: int):
-    """Exact traversal of a short segment in continuous cell coordinates ``(x=col, y=row)``.
-
-    Like :func:`sb2g_jax.grid.segment_cells` but with a static number of candidate crossings
-    (``2 * span + 2`` per axis), valid when ``|end - start| <= span + 1`` cells on each axis.
-    Returns ``(cells [M, 2] (row, col) int32, valid [M] bool)``.
-    """
-    delta = end - start
-
-    def crossings(axis):
-        # Ascending: the grid lines' parameters run with the lines (reversed when the step is negative),
-        # clipped to [0, 1]; clipping keeps the order, and the crossings outside (0, 1) only add
-        # zero-length intervals at either end, which ``valid`` drops.
-        lines = jnp.floor(start[axis]) + jnp.arange(-span, span + 2, dtype=jnp.float32)
-        step = delta[axis]
-        safe = jnp.where(step == 0, 1.0, step)
-        t = jnp.clip((lines - start[axis]) / safe, 0.0, 1.0)
-        return jnp.where(step == 0, 1.0, jnp.where(step < 0, t[::-1], t))
-
-    # Merging the two ascending lists (ranks by comparison) gives the sorted parameters without a sort,
-    # which on a CPU cost more than the rest of the stand-off search.
-    t = jnp.concatenate([jnp.zeros(1), _merge_ascending(crossings(0), crossings(1)), jnp.ones(1)])
-    t_lo, t_hi = t[:-1], t[1:]
-    valid = (t_hi - t_lo) > _T_EPS
-    valid = jnp.where(jnp.any(delta != 0), valid, jnp.arange(valid.shape[0]) == 0)
-    mid = start + 0.5 * (t_lo + t_hi)[:, None] * delta
-    return jnp.floor(mid[:, ::-1]).astype(jnp.int32), valid
 
 
 def _cell_coords(grid: OccupancyGrid, xy: chex.Array) -> chex.Array:
@@ -404,7 +365,7 @@ def follow_info(distance_field: chex.Array, passable: chex.Array, grid: Occupanc
     centre = cand[:, ::-1].astype(jnp.float32) + 0.5  # [K, 2] (x, y) cells
 
     def clear(end):
-        cells, valid = _local_segment_cells(p, end, span)
+        cells, valid = local_segment_cells(p, end, span)
         ok = _lookup(passable, cells, False) | jnp.all(cells == own, -1)
         return jnp.all(ok | ~valid)
 
@@ -581,7 +542,7 @@ def standoff_goal(grid: OccupancyGrid, target_xy: chex.Array, facing_yaw, stando
 
     def allowed(cell):
         centre = cell[::-1].astype(jnp.float32) + 0.5
-        cells, valid = _local_segment_cells(centre, obj, k + 1)
+        cells, valid = local_segment_cells(centre, obj, k + 1)
         own = jnp.all(cells == cell, -1) | jnp.all(cells == obj_cell, -1)
         blocked = valid & ~own & _lookup(occupied, cells, False)
         return _lookup(passable, cell, False) & ~jnp.any(blocked)

@@ -9,6 +9,7 @@ import os
 import jax
 
 from sb2g_jax import episode as ep
+from sb2g_jax.config import NUM_CLASSES
 from sb2g_jax.study_spec import CHUNK_DECISIONS, SCALARS, TRACED_EPISODES, SpecError, StudySpec, chunking
 
 # Share of the device memory (host memory on a CPU) a batch may be estimated to take.
@@ -44,10 +45,8 @@ def planner_bytes(planner) -> int:
 
     ``8 * frontier_capacity * node bytes + 12 MiB``, on the safe side of XLA's memory analysis of the
     vmapped search (temporaries per search, CPU): 14.7 MiB for the CPU loop planner (estimate 17.6 MiB),
-    55 MiB for Table I's (estimate 98 MiB); ``tests/test_study_guards.py`` checks both.
+    55 MiB for Table I's (estimate 98 MiB); ``tests/test_bnb.py`` checks both.
     """
-    from sb2g_jax.config import NUM_CLASSES
-
     node = 4 * (4 + 1 + planner.num_samples * (1 + NUM_CLASSES) + planner.horizon) + 1  # bnb_tree.Node
     return 8 * planner.frontier_capacity * node + 12 * 2**20
 

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from sb2g_jax import grid as grid_mod
 from sb2g_jax import mapping, navigation as nav, world
 from sb2g_jax.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid, line_of_sight, segment_free
 
@@ -523,21 +524,21 @@ def _segment_cells_reference(start, end, span):
     if not np.any(delta != 0):
         ts = np.array([0.0, 1.0])
     cells = [np.floor((start + 0.5 * (a + b) * delta)[::-1]).astype(int) for a, b in zip(ts[:-1], ts[1:])
-             if b - a > nav._T_EPS]
+             if b - a > grid_mod.T_EPS]
     return np.array(cells).reshape(-1, 2)
 
 
 def test_merge_and_segment_cells_match_a_sorted_reference():
-    """``_merge_ascending`` is the sorted concatenation (ties and clipped ends included), and the cells of
-    ``_local_segment_cells`` (sort-free) are, in order, those of the float64 sorted-crossings reference."""
+    """``grid.merge_ascending`` is the sorted concatenation (ties and clipped ends included), and the cells of
+    ``grid.local_segment_cells`` (sort-free) are, in order, those of the float64 sorted-crossings reference."""
     rng = np.random.default_rng(3)
     for _ in range(50):
         a = np.sort(rng.choice([0.0, 0.25, 0.5, 1.0, rng.uniform()], size=7)).astype(np.float32)
         b = np.sort(rng.choice([0.0, 0.25, 0.5, 1.0, rng.uniform()], size=5)).astype(np.float32)
-        np.testing.assert_array_equal(np.asarray(nav._merge_ascending(jnp.asarray(a), jnp.asarray(b))),
+        np.testing.assert_array_equal(np.asarray(grid_mod.merge_ascending(jnp.asarray(a), jnp.asarray(b))),
                                       np.sort(np.concatenate([a, b])))
     span = 6
-    fn = jax.jit(jax.vmap(lambda s, e: nav._local_segment_cells(s, e, span)))
+    fn = jax.jit(jax.vmap(lambda s, e: grid_mod.local_segment_cells(s, e, span)))
     starts = rng.uniform(10, 20, (400, 2)).astype(np.float32)
     ends = starts + rng.uniform(-span, span, (400, 2)).astype(np.float32)
     ends[:20] = starts[:20]  # zero length
