@@ -147,6 +147,9 @@ def main(argv=None):
                     help="loop: EpisodeConfig's default, the backend's (episode_config.loop_planner: Table I's on a "
                          "GPU, the CPU setting on a CPU); paper: PlannerConfig() (Table I's T = 8, n = 20, K = 32); "
                          "cpu: episode_config.CPU_LOOP_PLANNER (T = 4, n = 12, K = 16)")
+    ap.add_argument("--planner-iterations", type=int, default=None,
+                    help="the planner's PlannerConfig.max_iterations (cap on branch-and-bound loop iterations; 0: "
+                         "none); default: the chosen planner's own")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="folder for per-episode arrays ({method}.npz); none by default")
     ap.add_argument("--from", dest="saved", default=None,
@@ -174,6 +177,8 @@ def main(argv=None):
         cfg = dataclasses.replace(cfg, planner=PlannerConfig())
     elif args.planner == "cpu":
         cfg = dataclasses.replace(cfg, planner=ep.CPU_LOOP_PLANNER)
+    if args.planner_iterations is not None:
+        cfg = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, max_iterations=args.planner_iterations))
     cfg = cfg.validate()
     worlds = world.stack_worlds([world.office(k) for k in jax.random.split(jax.random.PRNGKey(args.seed), args.worlds)])
     keys = jax.random.split(jax.random.PRNGKey(args.seed + 1), args.worlds)
@@ -181,7 +186,8 @@ def main(argv=None):
     device = jax.devices()[0].device_kind
     print(f"study_methods on {device}, {datetime.date.today()}: {args.worlds} offices x {args.duration:.0f} s, "
           f"methods {methods}, planner T = {cfg.planner.horizon}, n = {cfg.planner.num_primitives}, "
-          f"K = {cfg.planner.num_samples}", flush=True)
+          f"K = {cfg.planner.num_samples}, budget {cfg.planner.node_budget} nodes / {cfg.planner.max_iterations or 'no'} "
+          "iteration cap", flush=True)
     rules = [None] if not args.rules else [tuple(float(v) for v in r.split(":")) for r in args.rules.split(",")]
     runs = [(m if r is None else f"{m}@{r[0]:g}:{r[1]:g}", m, r) for m in methods for r in rules]
     rows = []

@@ -45,14 +45,19 @@ children that can see nothing more, completed by standing still at their own val
 surviving non-leaf children into free slots. When the open nodes and the new children do not fit, those
 with the largest bounds among both are dropped (best-first would open them last) and the smallest
 dropped bound is remembered, so the reported ``lower_bound = min(open bounds, dropped bounds, value)``
-stays valid. The loop stops when nothing open can beat the incumbent (``optimal``) or once
-``nodes_expanded >= node_budget`` (checked before each batch; the start's beams count too, ``2 T
+stays valid. The loop stops when nothing open can beat the incumbent (``optimal``), once
+``nodes_expanded >= node_budget`` or after ``config.max_iterations`` iterations when that is set (checked
+before each batch; the start's beams count too, ``2 T
 beam_width`` expansions at most; the random sequences and the local search's ``T n`` sequences per round
 are not counted).
 
-*Anytime.* The budget is a node count: a search with a larger budget runs the same iterations first
-(everything is deterministic), so its incumbent is never worse and its ``value - lower_bound`` is a
-certified gap at any budget.
+*Anytime.* The budget is a node count (and, when set, an iteration count): a search with a larger budget
+runs the same iterations first (everything is deterministic), so its incumbent is never worse and its
+``value - lower_bound`` is a certified gap at any budget. On a GPU an iteration's cost does not depend on
+how many of its ``expansion_batch`` slots hold open nodes, and a vmapped batch of searches runs as many
+iterations as its longest search: a search whose frontier thins out (strong pruning, few open nodes)
+expands few nodes an iteration and can run ``node_budget`` iterations where ``node_budget /
+expansion_batch`` were meant. ``config.max_iterations`` bounds that cost.
 """
 
 from __future__ import annotations
@@ -86,6 +91,7 @@ class SearchResult:
     value: chex.Array  # [] J_K of the returned sequence (inf if none is feasible)
     lower_bound: chex.Array  # [] smallest open lower bound (== value when optimal)
     nodes_expanded: chex.Array  # [] int32 nodes whose n children were computed
+    iterations: chex.Array  # [] int32 branch-and-bound loop iterations (0 for exhaustive; the cost on a GPU)
     optimal: chex.Array  # [] bool: no sequence is better than value (up to the bound slack)
     feasible: chex.Array  # [] bool: a valid sequence was found
 
@@ -133,7 +139,7 @@ def exhaustive_values(mean, cov, class_probs, robot_pose, grid, params: SensorPa
     return indices, poses, jnp.where(valid[:, -1], values, jnp.inf)
 
 def _result(mean, cov, class_probs, robot_pose, grid, params, config, key, path, found, optimal, lower,
-            nodes_expanded) -> SearchResult:
+            nodes_expanded, iterations=0) -> SearchResult:
     key_prim, key_obs = jax.random.split(key)
     prims = motion_primitives(key_prim, config)
     poses, _ = rollout(robot_pose, prims, jnp.maximum(path, 0), grid, config.dt)
@@ -144,8 +150,8 @@ def _result(mean, cov, class_probs, robot_pose, grid, params, config, key, path,
         indices=jnp.where(found, path, NO_PRIMITIVE).astype(jnp.int32),
         poses=jnp.where(found, poses, jnp.broadcast_to(robot_pose, poses.shape)),
         value=value, lower_bound=jnp.where(optimal, value, jnp.minimum(lower, value)),
-        nodes_expanded=jnp.asarray(nodes_expanded, jnp.int32), optimal=jnp.asarray(optimal),
-        feasible=jnp.asarray(found))
+        nodes_expanded=jnp.asarray(nodes_expanded, jnp.int32), iterations=jnp.asarray(iterations, jnp.int32),
+        optimal=jnp.asarray(optimal), feasible=jnp.asarray(found))
 
 def exhaustive(mean, cov, class_probs, robot_pose, grid, params: SensorParams, config: PlannerConfig,
                key) -> SearchResult:
@@ -183,6 +189,7 @@ class _LoopState(NamedTuple):
     best_path: chex.Array  # [T] int32 incumbent indices
     dropped_lb: chex.Array  # [] smallest bound of children dropped for lack of slots
     nodes_expanded: chex.Array  # [] int32
+    iterations: chex.Array  # [] int32 loop iterations run
 
 def _beam(prob, root, grid, params, config, width: int, score) -> tuple[_Incumbent, chex.Array, chex.Array]:
     """Beam rollout of ``width`` nodes ranked by ``score(children [W, n]) -> [W, n]``: ``(incumbent, expansions,
@@ -353,10 +360,12 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
     lb = jnp.full((cap,), jnp.inf).at[0].set(root_lb)
     state = _LoopState(nodes=nodes, lb=lb, active=jnp.zeros((cap,), bool).at[0].set(True),
                        best_value=inc.value, best_path=inc.path, dropped_lb=jnp.array(jnp.inf),
-                       nodes_expanded=start_count)
+                       nodes_expanded=start_count, iterations=jnp.int32(0))
+    max_iterations = config.max_iterations if config.max_iterations > 0 else jnp.iinfo(jnp.int32).max
 
     def cond(st: _LoopState):
-        return jnp.any(st.active & (st.lb < st.best_value)) & (st.nodes_expanded < config.node_budget)
+        return (jnp.any(st.active & (st.lb < st.best_value)) & (st.nodes_expanded < config.node_budget)
+                & (st.iterations < max_iterations))
 
     def body(st: _LoopState) -> _LoopState:
         active = st.active & (st.lb < st.best_value)  # prune
@@ -395,7 +404,7 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
             nodes=nodes, lb=st.lb.at[target].set(kid_lb, mode="drop"),
             active=active.at[target].set(True, mode="drop"), best_value=best_value, best_path=best_path,
             dropped_lb=jnp.minimum(st.dropped_lb, evicted_lb),
-            nodes_expanded=st.nodes_expanded + jnp.sum(selected).astype(jnp.int32))
+            nodes_expanded=st.nodes_expanded + jnp.sum(selected).astype(jnp.int32), iterations=st.iterations + 1)
 
     st = jax.lax.while_loop(cond, body, state)
     open_lb = jnp.min(jnp.where(st.active & (st.lb < st.best_value), st.lb, jnp.inf))
@@ -403,20 +412,22 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
     found = st.best_value < jnp.inf
     optimal = open_lb >= st.best_value
     return checks.poison_search(_result(mean, cov, class_probs, robot_pose, grid, params, config, key, st.best_path,
-                                        found, optimal, open_lb, st.nodes_expanded), mean, cov, class_probs, robot_pose)
+                                        found, optimal, open_lb, st.nodes_expanded, st.iterations), mean, cov, class_probs,
+                                robot_pose)
 
 def no_plan(robot_pose: chex.Array, config: PlannerConfig) -> SearchResult:
     """The result of a planning call that was not made (``search_where`` where nothing is needed).
 
     ``indices`` all ``NO_PRIMITIVE``, ``poses`` the start pose ``[4]`` repeated, ``value`` inf,
-    ``lower_bound`` -inf (nothing is known), ``nodes_expanded`` 0, ``optimal`` and ``feasible``
-    False.
+    ``lower_bound`` -inf (nothing is known), ``nodes_expanded`` and ``iterations`` 0, ``optimal`` and
+    ``feasible`` False.
     """
     h = config.horizon
     return SearchResult(indices=jnp.full(h, NO_PRIMITIVE, jnp.int32),
                         poses=jnp.broadcast_to(jnp.asarray(robot_pose, jnp.float32), (h, 4)),
                         value=jnp.float32(jnp.inf), lower_bound=jnp.float32(-jnp.inf),
-                        nodes_expanded=jnp.int32(0), optimal=jnp.zeros((), bool), feasible=jnp.zeros((), bool))
+                        nodes_expanded=jnp.int32(0), iterations=jnp.int32(0), optimal=jnp.zeros((), bool),
+                        feasible=jnp.zeros((), bool))
 
 def search_where(need, mean, cov, class_probs, robot_pose, grid, params: SensorParams, config: PlannerConfig,
                  key, *, fraction: float = 0.25) -> SearchResult:

@@ -237,6 +237,10 @@ class PlannerConfig:
     w_class: float = 1.0  # weight of the class entropy in J (>= 0)
     node_budget: int = 8192  # branch and bound stops after expanding this many nodes (anytime)
     expansion_batch: int = 64  # nodes expanded together per while-loop iteration (each with n children)
+    # Cap on the loop's iterations (0: none, the node budget alone). An iteration costs the same whether
+    # its batch holds 1 or expansion_batch open nodes, and under vmap the batch runs its slowest search's
+    # iterations: where open nodes are few, the cap bounds the cost the node budget does not.
+    max_iterations: int = 0
     dive_batch: int = 16  # of those, up to this many deepest-first (the rest best-first): dives complete sequences
     frontier_capacity: int = 16384  # fixed size of the open-node arrays; overflow drops the worst, reported as a gap
     beam_width: int = 8  # width of the two beam rollouts that give the first incumbent
@@ -288,7 +292,7 @@ class PlannerConfig:
             need(name, lambda v: is_int(v) and v >= 1, "an int >= 1")
         need("frame_cell", lambda v: is_num(v) and math.isfinite(v) and v > 0, "a finite number > 0 (m)")
         need("local_search_rounds", lambda v: is_int(v) and v >= 0, "an int >= 0")
-        for name in ("dive_batch", "shooting_samples"):
+        for name in ("dive_batch", "shooting_samples", "max_iterations"):
             need(name, lambda v: is_int(v) and v >= 0, "an int >= 0")
         need("bound_lookahead", lambda v: is_int(v) and 0 <= v <= 2, "0, 1 or 2")
         need("dt", lambda v: is_num(v) and math.isfinite(v) and v > 0, "a finite number > 0 (seconds)")

@@ -306,7 +306,10 @@ def distance_field(passable: chex.Array, goals: chex.Array, *, max_iters: int) -
     rows = lax.broadcasted_iota(jnp.int32, (h, w), 0)[None] - jnp.asarray(shifts[:, 0])[:, None, None]
     cols = lax.broadcasted_iota(jnp.int32, (h, w), 1)[None] - jnp.asarray(shifts[:, 1])[:, None, None]
     run_ok = run_ok & (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
-    table = (jnp.asarray(shifts), jnp.asarray(costs), run_ok)
+    # A row whose shift is as long as the grid is masked everywhere (a no-op min): left out of the sweeps
+    # (on an 80 x 152 office grid 6 of 64 rows).
+    keep = np.flatnonzero((np.abs(shifts[:, 0]) < h) & (np.abs(shifts[:, 1]) < w))
+    table = (jnp.asarray(shifts[keep]), jnp.asarray(costs[keep]), run_ok[keep])
 
     def relax(d):
         def level(d, row):

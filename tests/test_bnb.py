@@ -426,8 +426,9 @@ def test_blocked_and_walled_special_cases():
 
 
 def test_budget_small_frontier_and_anytime():
-    """Cut short by its node budget (and with a frontier of 8 slots that overflows) the search still reports a
-    valid certified gap, and a larger budget never gives a worse plan or a looser gap (same key, same tree)."""
+    """Cut short by its node budget or its iteration cap (and with a frontier of 8 slots that overflows) the
+    search still reports a valid certified gap, and a larger budget never gives a worse plan or a looser gap
+    (same key, same tree)."""
     n, horizon, num = _GROUPS[1]
     out = _run_group(n, horizon, num)
     sub = lambda x: jax.tree_util.tree_map(lambda a: a[:num], x)  # noqa: E731
@@ -436,9 +437,10 @@ def test_budget_small_frontier_and_anytime():
     best = out["values"][:num].min(axis=1)  # same (n, T, K, limits): same primitives and samples
     small = dict(expansion_batch=2, dive_batch=1, frontier_capacity=8, beam_width=1)
     start = bnb._start_cost(_config(n, horizon, **small))
-    results = []
-    for extra in (6, 20, 60):
-        config = _config(n, horizon, node_budget=start + extra, **small)
+    cap = 4
+    results = {}
+    for name, extra, iters in (("tiny", 6, 0), ("capped", 60, cap), ("more", 60, 0)):
+        config = _config(n, horizon, node_budget=start + extra, max_iterations=iters, **small)
         res = jax.tree_util.tree_map(np.asarray, _jit(_batched(bnb.search, config))(*args))
         assert np.all(res.lower_bound <= best + _VALUE_RTOL * np.abs(best))  # == value when optimal
         assert np.all(res.value >= best - _VALUE_RTOL * np.abs(best))
@@ -446,12 +448,25 @@ def test_budget_small_frontier_and_anytime():
         opt = res.optimal
         np.testing.assert_allclose(res.value[opt], best[opt], rtol=_VALUE_RTOL)
         assert np.all(res.nodes_expanded <= config.node_budget + config.expansion_batch - 1)
-        results.append(res)
-    tiny, more = results[0], results[-1]
+        # Each iteration expands at most expansion_batch nodes; the start's beams are counted apart.
+        assert np.all(res.nodes_expanded - start <= res.iterations * config.expansion_batch)
+        assert np.all(res.iterations >= 1)
+        results[name] = res
+    tiny, capped, more = results["tiny"], results["capped"], results["more"]
+    assert np.all(capped.iterations <= cap) and np.any(more.iterations > cap), "the cap should bind somewhere"
     assert np.any(~tiny.optimal), "the tiny budget should leave some instances unproven"
-    for less, larger in zip(results, results[1:]):  # anytime: more budget, never a worse plan or a looser gap
-        assert np.all(larger.value <= less.value)
-        assert np.all(larger.lower_bound >= less.lower_bound - 1e-6)
+
+    def never_worse(larger, less, where=True):  # anytime: more budget, never a worse plan or a looser gap
+        assert np.all((larger.value <= less.value) | ~where)
+        assert np.all((larger.lower_bound >= less.lower_bound - 1e-6) | ~where)
+
+    never_worse(more, tiny)
+    never_worse(more, capped)
+    never_worse(capped, tiny, tiny.iterations <= cap)  # the capped search ran tiny's iterations first
+    # Where the cap does not bind, it changes nothing.
+    free = more.iterations <= cap
+    for field in ("indices", "value", "lower_bound", "nodes_expanded", "iterations", "optimal"):
+        np.testing.assert_array_equal(getattr(capped, field)[free], getattr(more, field)[free])
     assert np.sum(more.optimal) > np.sum(tiny.optimal)
 
 
@@ -488,7 +503,7 @@ def test_config_validation():
     assert (small.horizon, small.num_primitives, small.num_samples, small.node_budget) == (4, 12, 16, 64)
     for field, bad in (("horizon", 0), ("num_primitives", 2.5), ("dt", -1.0), ("w_pose", -0.1),
                        ("max_lateral_speed", float("nan")), ("include_stop", 1), ("expansion_batch", 0),
-                       ("dive_batch", -1), ("shooting_samples", 1.5)):
+                       ("dive_batch", -1), ("shooting_samples", 1.5), ("max_iterations", -1), ("max_iterations", 2.0)):
         with pytest.raises(ValueError, match=f"PlannerConfig.{field}"):
             PlannerConfig(**{field: bad}).validate()
     with pytest.raises(ValueError, match="frontier_capacity"):
