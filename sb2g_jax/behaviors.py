@@ -452,7 +452,8 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
         # A viewpoint the robot's body does not fit (a top landing by the building's wall): the
         # passable cell nearest to it, not the staircase's own cell, from which its cameras cannot
         # see the staircase and the precision the climb needs never comes.
-        view = jnp.where(jnp.any(view & data.passable), view, _nearest_cell(data.grid, data.passable, view_xy))
+        fits = jnp.any(view & data.passable)
+        view = jnp.where(fits, view, _nearest_cell(data.grid, data.passable, view_xy))
         view_centre = mask_centre(data.grid, view)
         to_bottom, precise = _stair_phase(ctx, target, params)
         near = to_bottom <= params.stair_view + 0.5
@@ -465,6 +466,11 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
         nav_plan = jax.tree.map(lambda a, b: jnp.where(to_view <= params.stair_view_hold, a, b), hold_plan, nav_plan)
         approach_plan = plan_of(view.shape, APPROACH, goal_yaw=yaw, point=o.mean[t, :2])
         climb_plan = plan_of(view.shape, CLIMB, stair=target)
+        # From a fallback viewpoint beyond the approach distance a precise robot walks the map's path to
+        # the bottom until it is near (a straight approach from there can run into the wall that made the
+        # viewpoint not fit; holding there, it would wait for good).
+        bottom_plan = plan_of(view.shape, NAVIGATE, goal=_stair_goal(data.grid, o.mean[t]), goal_yaw=yaw)
+        nav_plan = jax.tree.map(lambda a, b: jnp.where(precise & ~fits, a, b), bottom_plan, nav_plan)
         plan = jax.tree.map(lambda a, b: jnp.where(precise & near, a, b), approach_plan, nav_plan)
         # Aligned implies started, so ``precise`` is the band here: a climb from a pose error above
         # the simulator's tolerance is catastrophic, and a looser belief sends the robot back to

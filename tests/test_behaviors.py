@@ -143,6 +143,45 @@ def test_stair_viewpoint_the_robot_does_not_fit_falls_back_to_the_nearest_passab
     assert np.argwhere(np.asarray(open_plan.goal)).tolist() == [[8, 9]]  # the viewpoint itself when it fits
 
 
+def test_a_precise_robot_beyond_a_fallback_viewpoint_walks_to_the_stair_bottom():
+    # Evidence (benchmarks/RESULTS.md, session 16): on mit_building31 the oracle stood 560 s at a fallback
+    # viewpoint 2.2 m from a staircase's bottom, its belief precise, holding there for good; sent on a
+    # straight approach from there it pushed at the wall instead.
+    """A viewpoint the body does not fit, its fallback cell beyond ``stair_view + 0.5`` of the bottom: with
+    a precise belief the robot navigates (the map's path) to the bottom cell, and drives the final
+    approach once near; an imprecise belief still sends it to the fallback viewpoint."""
+    params = beh.BehaviorParams()
+    policy = jax.jit(beh.stair_climbing(params).policy)
+    o = bel.init_objects(4)
+    bottom = jnp.array([2.0, 0.1, 0.0])
+    obj = o.replace(active=o.active.at[0].set(True), mean=o.mean.at[0].set(bottom),
+                    cov=o.cov.at[0].set(1e-4 * jnp.eye(3)), yaw=o.yaw.at[0].set(0.0), yaw_var=o.yaw_var.at[0].set(1e-6),
+                    class_probs=o.class_probs.at[0].set(jnp.array([0.0, 0.0, 1.0, 0.0])))
+    # The viewpoint (0.5, 0.1) is cell (8, 9); a wide block around it pushes the nearest passable cell away.
+    passable = jnp.ones((H, W), bool).at[4:13, 6:12].set(False)
+    extra = view(passable=passable)._replace(flags=ep.method_flags("sb2g"))
+    vague_obj = obj.replace(cov=obj.cov.at[0].set(0.5 * jnp.eye(3)))
+
+    def ctx(pose, objects=obj):
+        return gr.Context(objects=objects, robot_pose=jnp.asarray(pose, jnp.float32), floor=jnp.int32(0),
+                          floor_covered=jnp.asarray(True), behavior_done=jnp.asarray(False), thresholds=TH, extra=extra)
+
+    key = jax.random.PRNGKey(0)
+    fallback = policy(ctx([-3.0, 3.0, 0.0, 0.0], vague_obj), jnp.int32(0), key)
+    assert int(fallback.mode) == beh.NAVIGATE
+    centre = np.asarray(beh.mask_centre(extra.grid, fallback.goal))
+    assert np.linalg.norm(centre - np.asarray(bottom[:2])) > params.stair_view + 0.5  # the case of the incident
+    at_view = policy(ctx([centre[0], centre[1], 0.0, 0.0]), jnp.int32(0), key)
+    assert int(at_view.mode) == beh.NAVIGATE
+    # The goal is the bottom's own cell, not the viewpoint.
+    np.testing.assert_array_equal(np.asarray(at_view.goal), np.asarray(beh._stair_goal(extra.grid, bottom)))
+    near = policy(ctx([2.0 - params.stair_view, 0.1, 0.0, 0.0]), jnp.int32(0), key)
+    assert int(near.mode) == beh.APPROACH
+    np.testing.assert_allclose(np.asarray(near.point), np.asarray(bottom[:2]))
+    hold = policy(ctx([centre[0], centre[1], 0.0, 0.0], vague_obj), jnp.int32(0), key)
+    np.testing.assert_allclose(np.asarray(hold.point), centre, atol=1e-5)  # imprecise: hold at the viewpoint
+
+
 def test_the_stair_wait_counts_decisions_at_the_viewpoint_without_better_precision():
     """``stair_climbing``'s memory: a decision holding at the viewpoint (APPROACH, belief not
     precise) adds one to ``wait`` unless the precision improved by 2 %, which restarts it; the final
