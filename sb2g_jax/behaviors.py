@@ -436,7 +436,9 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
     ``stair_pos_tol`` / ``stair_yaw_tol``. The phase follows from where the robot stands, not from a
     clock: closer to the bottom than the viewpoint, the approach continues, and the climb starts
     once aligned, while the belief stays within ``stair_std_hysteresis`` times those precisions;
-    outside that band the robot returns to the viewpoint. The wait at the viewpoint is bounded:
+    outside that band the robot returns to the viewpoint. Where the viewpoint does not fit the body and
+    its fallback cell is farther than the approach distance (``stair_view + 0.5``) from the bottom, a
+    precise robot walks the map's path to the bottom's cell until it is near. The wait at the viewpoint is bounded:
     its memory counts the decisions held there since the precision last improved by 2 %
     (``StartFloor.wait``), and the graph gives the staircase up after ``stair_wait`` of them.
     """
