@@ -37,6 +37,24 @@ def _best_time(fn, args, repeats):
     return fn(*args), t.first_s, t.run_s
 
 
+def warm_states(batch: int, method: str, cfg: ep.EpisodeConfig):
+    """``(worlds, flags, states)``: ``batch`` default offices after ``cfg.num_decisions`` decisions of
+    ``method`` (one compiled call, the compile included in the printed time)."""
+    worlds = world.stack_worlds([world.office(k) for k in jax.random.split(jax.random.PRNGKey(0), batch)])
+    keys = jax.random.split(jax.random.PRNGKey(1), batch)
+    flags = ep.method_flags(method)
+
+    def warm(w, k):
+        s = ep.init_episode(w, k, flags, cfg)
+        return jax.lax.scan(lambda s, _: (ep.decide(w, s, flags=flags, config=cfg)[0], None), s, None,
+                            length=cfg.num_decisions)[0]
+
+    t0 = time.perf_counter()
+    states = jax.block_until_ready(jax.jit(jax.vmap(warm))(worlds, keys))
+    print(f"warm-up ({cfg.num_decisions} decisions, compile included): {time.perf_counter() - t0:.1f} s", flush=True)
+    return worlds, flags, states
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--batch", type=int, default=16, help="episodes at once (default 16)")
@@ -48,18 +66,7 @@ def main() -> None:
     cfg = ep.EpisodeConfig(duration=float(args.warmup))
     b = args.batch
     params = SensorParams.default()
-    worlds = world.stack_worlds([world.office(k) for k in jax.random.split(jax.random.PRNGKey(0), b)])
-    keys = jax.random.split(jax.random.PRNGKey(1), b)
-    flags = ep.method_flags(args.method)
-
-    def warm(w, k):
-        s = ep.init_episode(w, k, flags, cfg)
-        return jax.lax.scan(lambda s, _: (ep.decide(w, s, flags=flags, config=cfg)[0], None), s, None,
-                            length=cfg.num_decisions)[0]
-
-    t0 = time.perf_counter()
-    states = jax.block_until_ready(jax.jit(jax.vmap(warm))(worlds, keys))
-    print(f"warm-up ({args.warmup} decisions, compile included): {time.perf_counter() - t0:.1f} s", flush=True)
+    worlds, flags, states = warm_states(b, args.method, cfg)
 
     def view(w, s):
         # The decision's own view stage (agent.view): the robot's floor map and where it may go.
