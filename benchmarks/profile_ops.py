@@ -75,6 +75,9 @@ def main() -> None:
     ap.add_argument("--decisions", type=int, default=5, help="decisions timed, and as many traced (default 5)")
     ap.add_argument("--planner-iterations", type=int, default=None,
                     help="the loop planner's PlannerConfig.max_iterations (default: the loop planner's own)")
+    ap.add_argument("--search-fraction", type=float, default=None,
+                    help="EpisodeConfig.search_fraction: the planner's sub-batch as a share of the batch "
+                         "(default: EpisodeConfig's own)")
     ap.add_argument("--out", default="/tmp/profile_ops", help="folder for the trace and the HLO text")
     ap.add_argument("--top", type=int, default=40, help="ops listed (default 40)")
     args = ap.parse_args()
@@ -82,8 +85,12 @@ def main() -> None:
     cfg = ep.EpisodeConfig(duration=float(args.warmup))
     if args.planner_iterations is not None:
         cfg = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, max_iterations=args.planner_iterations))
+    if args.search_fraction is not None:
+        cfg = dataclasses.replace(cfg, search_fraction=args.search_fraction)
+    cfg = cfg.validate()
     print(f"{jax.devices()[0].device_kind}: batch {args.batch} of {args.method}, planner T = {cfg.planner.horizon}, "
-          f"budget {cfg.planner.node_budget} nodes, iteration cap {cfg.planner.max_iterations or 'none'}", flush=True)
+          f"budget {cfg.planner.node_budget} nodes, iteration cap {cfg.planner.max_iterations or 'none'}, "
+          f"search fraction {cfg.search_fraction}", flush=True)
     worlds, flags, states = warm_states(args.batch, args.method, cfg)
 
     compiled = jax.jit(jax.vmap(lambda w, s: ep.decide(w, s, flags=flags, config=cfg)[0])).lower(worlds, states).compile()

@@ -150,6 +150,9 @@ def main(argv=None):
     ap.add_argument("--planner-iterations", type=int, default=None,
                     help="the planner's PlannerConfig.max_iterations (cap on branch-and-bound loop iterations; 0: "
                          "none); default: the chosen planner's own")
+    ap.add_argument("--search-fraction", type=float, default=None,
+                    help="EpisodeConfig.search_fraction: the planner's sub-batch as a share of the batch; "
+                         "default: EpisodeConfig's own")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="folder for per-episode arrays ({method}.npz); none by default")
     ap.add_argument("--from", dest="saved", default=None,
@@ -179,6 +182,8 @@ def main(argv=None):
         cfg = dataclasses.replace(cfg, planner=ep.CPU_LOOP_PLANNER)
     if args.planner_iterations is not None:
         cfg = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, max_iterations=args.planner_iterations))
+    if args.search_fraction is not None:
+        cfg = dataclasses.replace(cfg, search_fraction=args.search_fraction)
     cfg = cfg.validate()
     worlds = world.stack_worlds([world.office(k) for k in jax.random.split(jax.random.PRNGKey(args.seed), args.worlds)])
     keys = jax.random.split(jax.random.PRNGKey(args.seed + 1), args.worlds)

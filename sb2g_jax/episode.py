@@ -53,7 +53,7 @@ from sb2g_jax.config import NUM_CLASSES, STAIRS, SensorParams, TransitionThresho
 from sb2g_jax.coverage import coverage_exclusion, drop_blocked_goal, goal_progress, no_motion
 from sb2g_jax.grid import world_to_cell
 from sb2g_jax.observation import wrap_angle
-from sb2g_jax.episode_config import (CPU_LOOP_PLANNER, EPISODE_PARAMS, EpisodeConfig, EpisodeParams, config_for,
+from sb2g_jax.episode_config import (ACCELERATOR_LOOP_PLANNER, CPU_LOOP_PLANNER, EPISODE_PARAMS, EpisodeConfig, EpisodeParams, config_for,
                                      loop_planner)
 from sb2g_jax.referee import CLOSEST_CAP, Metrics, Trace, interest_mask
 from sb2g_jax.sb2g_graph import NODES, build_graph
@@ -398,6 +398,6 @@ def _simulate(world, state: EpisodeState, belief, metrics, plan, field, v: beh.A
 
 
 __all__ = ["METHODS", "MethodFlags", "method_flags", "TRAVERSE_COVERAGE", "TRAVERSE_FRONTIER", "traversal_allowed",
-           "EpisodeConfig", "EpisodeParams", "EPISODE_PARAMS", "config_for", "CPU_LOOP_PLANNER", "loop_planner", "Stages", "STAGES", "NODES", "build_graph", "Metrics", "EpisodeState", "Trace", "interest_mask",
+           "EpisodeConfig", "EpisodeParams", "EPISODE_PARAMS", "config_for", "ACCELERATOR_LOOP_PLANNER", "CPU_LOOP_PLANNER", "loop_planner", "Stages", "STAGES", "NODES", "build_graph", "Metrics", "EpisodeState", "Trace", "interest_mask",
            "init_episode", "run_episode", "decide", "mark_arrival", "drift_growth", "reopen_rejected",
            "coverage_exclusion", "drop_blocked_goal", "no_motion", "goal_progress", "CLOSEST_CAP"]

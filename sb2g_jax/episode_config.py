@@ -28,16 +28,25 @@ CPU_LOOP_PLANNER = PlannerConfig(horizon=4, num_primitives=12, num_samples=16, n
                                  frontier_capacity=2048, beam_width=4, dive_batch=0, shooting_samples=0)
 
 
+# The closed loop's planner on an accelerator: Table I's (T = 8, n = 20, K = 32, budget 8192) with
+# the branch and bound's loop capped at 32 iterations (2048 expansions). A GPU pays an iteration
+# whether it expands 64 nodes or 1, and a vmapped batch of searches runs its longest search's
+# iterations: the cap bounds a decision's time (benchmarks/RESULTS.md, "Session 17").
+ACCELERATOR_LOOP_PLANNER = PlannerConfig(max_iterations=32)
+
+
 def loop_planner(backend: str | None = None) -> PlannerConfig:
     """The closed loop's default planner on ``backend`` (default ``jax.default_backend()``).
 
-    On an accelerator, Table I's ``PlannerConfig()`` (T = 8, n = 20, K = 32): on the 20 default offices
-    it inspects as many objects as the CPU setting and finishes sooner (benchmarks/RESULTS.md, "Issue 18.3:
-    the closed loop at Table I's planner"). On a CPU, ``CPU_LOOP_PLANNER`` (T = 4, n = 12, K = 16), the setting for the 2-core
-    CI machine and laptops. Pass ``EpisodeConfig(planner=...)`` to choose either anywhere.
+    On an accelerator, ``ACCELERATOR_LOOP_PLANNER``: Table I's ``PlannerConfig()`` (T = 8, n = 20,
+    K = 32) with ``max_iterations=32``. On the 20 default offices (H100, 700 s) it inspected 9.60 of 10
+    (all ten in 12 of 20) against 9.20 (9 of 20) uncapped and 9.20 (8 of 20) at the CPU setting, and its
+    decision at 1000 episodes took 0.65 s against 1.77 s uncapped (benchmarks/RESULTS.md, "Session 17").
+    On a CPU, ``CPU_LOOP_PLANNER`` (T = 4, n = 12, K = 16), the setting for the 2-core CI machine and
+    laptops. Pass ``EpisodeConfig(planner=...)`` to choose any planner anywhere.
     """
     backend = jax.default_backend() if backend is None else backend
-    return CPU_LOOP_PLANNER if backend == "cpu" else PlannerConfig()
+    return CPU_LOOP_PLANNER if backend == "cpu" else ACCELERATOR_LOOP_PLANNER
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,7 +7,7 @@ bench_kernel_variants) in this process. Speeds are not
 asserted (benchmarks measure them); the tests check that every part runs, that its rows are
 complete and finite where they must be, and that the files appear.
 
-Not covered here (no tiny mode; each runs whole closed-loop episodes): profile_parts, profile_ops,
+Not covered here (no tiny mode; each runs whole closed-loop episodes): profile_parts, profile_ops, bench_search_fraction,
 profile_decide, memory_estimate, bench_search_where and the study_* scripts; the episode part
 runs in test_cli.
 

@@ -1,5 +1,7 @@
 """Validation of SensorParams and TransitionThresholds: every bad value names its field."""
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -72,17 +74,19 @@ def test_batched_params_validate():
     batch.validate()
 
 
-def test_the_loop_planner_is_table_ones_on_an_accelerator_and_the_cpu_setting_on_a_cpu(monkeypatch):
+def test_the_loop_planner_is_table_ones_capped_on_an_accelerator_and_the_cpu_setting_on_a_cpu(monkeypatch):
     import jax
 
     from sb2g_jax import episode as ep
     from sb2g_jax.config import PlannerConfig
 
-    assert ep.loop_planner("gpu") == PlannerConfig() and ep.loop_planner("tpu") == PlannerConfig()
+    assert ep.loop_planner("gpu") == ep.ACCELERATOR_LOOP_PLANNER and ep.loop_planner("tpu") == ep.ACCELERATOR_LOOP_PLANNER
+    # Table I's planner with the iteration cap: only max_iterations differs from PlannerConfig()
+    assert ep.ACCELERATOR_LOOP_PLANNER == dataclasses.replace(PlannerConfig(), max_iterations=32)
     assert ep.loop_planner("cpu") == ep.CPU_LOOP_PLANNER
     assert (ep.CPU_LOOP_PLANNER.horizon, ep.CPU_LOOP_PLANNER.num_primitives, ep.CPU_LOOP_PLANNER.num_samples) == (4, 12, 16)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    assert ep.EpisodeConfig().planner == PlannerConfig()
+    assert ep.EpisodeConfig().planner == ep.ACCELERATOR_LOOP_PLANNER
     assert ep.EpisodeConfig(planner=ep.CPU_LOOP_PLANNER).planner == ep.CPU_LOOP_PLANNER  # a given planner stays
     monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
     assert ep.EpisodeConfig().planner == ep.CPU_LOOP_PLANNER
