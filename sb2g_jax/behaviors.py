@@ -72,6 +72,11 @@ class BehaviorParams:
     # controller (gain 2/s) closes the last centimetres in about a second.
     stair_pos_tol: float = 0.08  # m
     stair_yaw_tol: float = 0.05  # rad
+    # m: when no cell of the stand-off ring is reachable (a wall object in a pocket behind a gap the
+    # body does not fit), a reachable cell up to this much nearer or farther than the stand-off that
+    # sees the object; below 1 m less the goal tolerance, since the referee reads an inspection from
+    # up to the stand-off + 1 m.
+    standoff_band: float = 0.6
     standoff_window: int = 12  # cells searched around an object for a stand-off cell
     near_goal_cells: int = 1  # cells: a robot this close (Chebyshev) to its goal cells stands there
     min_gain: float = 1e-3  # nats: a search plan expecting less walks to the stand-off instead
@@ -124,6 +129,9 @@ class BehaviorParams:
             if not np.all(ok):
                 raise ValueError(f"BehaviorParams.{f.name} must be finite and {'> 0' if f.name in positive else '>= 0'}, "
                                  f"got {v!r}")
+        if not np.all(np.asarray(self.standoff_band) < 1):
+            raise ValueError(f"BehaviorParams.standoff_band must be < 1 m (the referee reads an inspection from up to "
+                             f"the stand-off + 1 m), got {self.standoff_band!r}")
         if not np.all(np.asarray(self.stair_std_hysteresis) >= 1):
             raise ValueError(f"BehaviorParams.stair_std_hysteresis must be >= 1, got {self.stair_std_hysteresis!r}")
         return self
@@ -253,11 +261,13 @@ def _standoff(ctx: Context[AgentView], target, standoff_m, params: BehaviorParam
     if data.from_robot is not None:
         # A stand-off the robot can walk to through known space first: the ring around a wall-mounted
         # object also holds cells of pockets no path reaches (a corner of the next room, a niche), and
-        # the unreachable goal made the oracle give real extinguishers up in one decision. The
-        # unrestricted choice stays for objects whose ring lies in unexplored space.
+        # the unreachable goal made the oracle give real extinguishers up in one decision. With no
+        # reachable ring cell, a reachable cell of the band (``standoff_band``) that sees the object.
+        # The unrestricted choice stays for objects whose ring lies in unexplored space.
         reach = jnp.isfinite(data.from_robot)
         goal_r, yaw_r = nav.standoff_goal(data.grid, o.mean[t, :2], o.yaw[t], standoff_m,
-                                          passable=data.passable & reach, window_cells=params.standoff_window)
+                                          passable=data.passable & reach, window_cells=params.standoff_window,
+                                          band_halfwidth_cells=params.standoff_band / data.grid.resolution)
         found = jnp.any(goal_r)
         goal, yaw = jnp.where(found, goal_r, goal), jnp.where(found, yaw_r, yaw)
     # No stand-off cell fits (e.g. the object is in unexplored space, or its believed position and

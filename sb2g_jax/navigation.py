@@ -513,7 +513,7 @@ def frontier_goal(grid: OccupancyGrid, robot_pose: chex.Array, passable: chex.Ar
 
 
 def standoff_goal(grid: OccupancyGrid, target_xy: chex.Array, facing_yaw, standoff_m, *, passable=None,
-                  window_cells: int = 12, ring_halfwidth_cells=0.75):
+                  window_cells: int = 12, ring_halfwidth_cells=0.75, band_halfwidth_cells=None):
     """Goal cell from which to inspect an object: ``standoff_m`` in front of it, facing it.
 
     Args:
@@ -528,6 +528,10 @@ def standoff_goal(grid: OccupancyGrid, target_xy: chex.Array, facing_yaw, stando
         for the fallback ring; should exceed ``standoff_m / resolution + 1``.
       ring_halfwidth_cells: ring cells have a centre within this many cells of ``standoff_m`` from
         the object.
+      band_halfwidth_cells: ``None`` (no band), or cells (may be traced): when neither the
+        preferred cell nor any ring cell is allowed, the allowed cell whose centre is within this
+        many cells of ``standoff_m`` from the object and nearest to that distance (then nearest to
+        the facing direction) is the goal. Must stay within ``window_cells`` to be searched whole.
 
     Returns:
       ``(goal_mask [H, W] bool, goal_yaw [])``: one cell (or none when nothing fits) and the yaw to
@@ -557,15 +561,25 @@ def standoff_goal(grid: OccupancyGrid, target_xy: chex.Array, facing_yaw, stando
     centre = cand[:, ::-1].astype(jnp.float32) + 0.5
     rel = centre - obj  # cells
     radial = jnp.linalg.norm(rel, axis=-1)
-    in_ring = jnp.abs(radial - standoff_m / res) <= ring_halfwidth_cells
+    off_ring = jnp.abs(radial - standoff_m / res)
+    in_ring = off_ring <= ring_halfwidth_cells
     ang = jnp.abs(_wrap(jnp.arctan2(rel[:, 1], rel[:, 0]) - facing_yaw))
-    ok = in_ring & jax.vmap(allowed)(cand)
-    score = jnp.where(ok, ang + 1e-3 * jnp.abs(radial - standoff_m / res), jnp.inf)
+    seen = jax.vmap(allowed)(cand)
+    score = jnp.where(in_ring & seen, ang + 1e-3 * off_ring, jnp.inf)
     best = jnp.argmin(score)
     ring_ok = jnp.isfinite(score[best])
-
-    goal_cell = jnp.where(pref_ok, preferred, cand[best])
+    goal_cell = cand[best]
     has = pref_ok | ring_ok
+    if band_halfwidth_cells is not None:
+        # The band, nearest to the stand-off distance first: a narrow passage or a pocket can leave
+        # the ring without an allowed cell while nearer or farther cells still see the object.
+        score_b = jnp.where((off_ring <= band_halfwidth_cells) & seen, off_ring + 1e-3 * ang, jnp.inf)
+        best_b = jnp.argmin(score_b)
+        band_ok = jnp.isfinite(score_b[best_b])
+        goal_cell = jnp.where(ring_ok, cand[best], cand[best_b])
+        has = has | band_ok
+
+    goal_cell = jnp.where(pref_ok, preferred, goal_cell)
     rr, cc = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
     mask = (rr == goal_cell[0]) & (cc == goal_cell[1]) & has
     to_obj = obj - (goal_cell[::-1].astype(jnp.float32) + 0.5)

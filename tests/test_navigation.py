@@ -371,6 +371,50 @@ def test_standoff_goal_in_front_and_fallback_ring():
             assert bool(jax.jit(line_of_sight)(g, jnp.asarray(xy), target))
 
 
+def test_standoff_band_takes_the_nearest_allowed_distance_when_the_ring_has_no_allowed_cell():
+    """A wall object whose ring (1.5 m) lies where the robot may not stand (here: everything nearer
+    than 8 cells to the wall; on ipa_office_stuttgart a pocket behind a gap the body does not fit)
+    gets no goal without the band; with it, the allowed cell nearest to the stand-off distance (a
+    brute force over the window), in front of the object and seeing it. Where the ring has allowed
+    cells the band changes nothing."""
+    data = np.zeros((40, 40), np.int8)
+    data[:, 0] = OCCUPIED
+    g = OccupancyGrid.create(data, _RES, (-1.0, 2.0))
+    target = jnp.array([-1.0 + _RES + 0.025, 2.0 + 20.1 * _RES])
+    standoff, band = 1.5, 0.6
+    far = np.zeros((40, 40), bool)
+    far[:, 8:] = True  # the robot may stand only 8 or more cells from the wall
+    free = np.asarray(nav.traversable(g, clearance=0.3, radius_cells=1))
+
+    def goal(passable, band_cells):
+        return jax.jit(lambda p: nav.standoff_goal(g, target, jnp.float32(0.0), jnp.float32(standoff), passable=p,
+                                                   window_cells=12, band_halfwidth_cells=band_cells))(passable)
+
+    none, _ = goal(jnp.asarray(free & far), None)
+    assert not np.asarray(none).any()
+    mask, yaw = goal(jnp.asarray(free & far), band / _RES)
+    cells = np.argwhere(np.asarray(mask))
+    assert len(cells) == 1
+    origin = np.array([-1.0, 2.0])
+    xy = _centre(origin, cells[0])
+    rel = xy - np.asarray(target)
+    # brute force: every allowed cell of the window (open space: all see the object)
+    obj_cell = np.floor((np.asarray(target) - origin) / _RES)[::-1].astype(int)
+    best = min(abs(np.linalg.norm(_centre(origin, (r, c)) - np.asarray(target)) - standoff)
+               for r in range(obj_cell[0] - 12, obj_cell[0] + 13) for c in range(obj_cell[1] - 12, obj_cell[1] + 13)
+               if 0 <= r < 40 and 0 <= c < 40 and free[r, c] and far[r, c])
+    assert abs(abs(np.linalg.norm(rel) - standoff) - best) < 1e-5
+    assert abs(np.linalg.norm(rel) - standoff) <= band + 1e-6
+    assert rel[0] > 0 and abs(rel[1]) < _RES  # straight in front: the angle breaks the tie
+    assert abs((float(yaw) - math.atan2(-rel[1], -rel[0]) + np.pi) % (2 * np.pi) - np.pi) < 1e-4
+    assert bool(jax.jit(line_of_sight)(g, jnp.asarray(xy), target))
+    # a reachable ring: the band is not used
+    ring, ring_yaw = goal(jnp.asarray(free), None)
+    ring_b, ring_yaw_b = goal(jnp.asarray(free), band / _RES)
+    np.testing.assert_array_equal(np.asarray(ring), np.asarray(ring_b))
+    assert float(ring_yaw) == float(ring_yaw_b)
+
+
 def test_standoff_goal_none_when_everything_blocked():
     grid = OccupancyGrid.create(np.ones((20, 20), np.int8), _RES)
     mask, _ = jax.jit(lambda g: nav.standoff_goal(g, jnp.array([2.5, 2.5]), 0.0, 1.5))(grid)

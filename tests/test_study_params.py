@@ -22,7 +22,7 @@ CONFIG = ep.EpisodeConfig(duration=2.0)
 
 def test_study_params_are_shared_or_per_episode_and_checked():
     b = beh.BehaviorParams()
-    sweep = jax.tree.map(lambda x: np.array([x, 2 * x], np.float32), b)
+    sweep = jax.tree.map(lambda x: np.array([x, 1.5 * x], np.float32), b)
     params, axes = st.study_params(SPEC, behavior=sweep, thresholds=TransitionThresholds.default())
     assert axes == (None, None, None, 0, None) and params.sensor is None
     assert st.study_params(SPEC)[1] == st.NO_AXES == (None,) * 5
@@ -37,6 +37,8 @@ def test_study_params_are_shared_or_per_episode_and_checked():
     bad = dataclasses.replace(sweep, standoff_fe=np.array([1.5, -1.0], np.float32))
     with pytest.raises(st.SpecError, match="episode 1.*standoff_fe"):
         st.study_params(SPEC, behavior=bad)
+    with pytest.raises(st.SpecError, match="episode 1.*standoff_band must be < 1 m"):
+        st.study_params(SPEC, behavior=dataclasses.replace(sweep, standoff_band=np.array([0.6, 1.0], np.float32)))
     with pytest.raises(st.SpecError, match="sensor.*SensorParams"):
         st.study_params(SPEC, sensor=b)
     with pytest.raises(st.SpecError, match="structure"):
