@@ -21,11 +21,11 @@ import datetime
 import time
 
 import jax
-import numpy as np
 
 from profile_parts import warm_states
 from sb2g_jax import episode as ep
 from sb2g_jax.measure import timed
+from sb2g_jax.study_memory import searching
 
 
 def main():
@@ -66,7 +66,7 @@ def main():
             return carry[0]
 
         t = timed(decision, repeats=args.decisions)
-        sub = max(1, min(args.batch, int(np.ceil(f * args.batch))))
+        sub = searching(fcfg, args.batch)
         rows.append((f, sub, compile_s, t.run_s))
         print(f"  fraction {f}: sub-batch {sub}, compile {compile_s:.1f} s, {t.run_s * 1e3:.1f} ms a decision", flush=True)
 

@@ -51,6 +51,10 @@ class Plan(NamedTuple):
     point: chex.Array  # [2] world xy to reach exactly (APPROACH)
 
 
+# m: the referee reads an inspection from up to the larger stand-off plus this (``episode.decide``).
+READ_MARGIN = 1.0
+
+
 @dataclasses.dataclass(frozen=True)
 class BehaviorParams:
     """Behaviour settings: a pytree whose float fields are traced leaves and whose cell counts
@@ -74,8 +78,8 @@ class BehaviorParams:
     stair_yaw_tol: float = 0.05  # rad
     # m: when no cell of the stand-off ring is reachable (a wall object in a pocket behind a gap the
     # body does not fit), a reachable cell up to this much nearer or farther than the stand-off that
-    # sees the object; below 1 m less the goal tolerance, since the referee reads an inspection from
-    # up to the stand-off + 1 m.
+    # sees the object; below READ_MARGIN less the goal tolerance (the referee reads an inspection from
+    # up to the stand-off + READ_MARGIN).
     standoff_band: float = 0.6
     standoff_window: int = 12  # cells searched around an object for a stand-off cell
     near_goal_cells: int = 1  # cells: a robot this close (Chebyshev) to its goal cells stands there
@@ -129,9 +133,9 @@ class BehaviorParams:
             if not np.all(ok):
                 raise ValueError(f"BehaviorParams.{f.name} must be finite and {'> 0' if f.name in positive else '>= 0'}, "
                                  f"got {v!r}")
-        if not np.all(np.asarray(self.standoff_band) < 1):
-            raise ValueError(f"BehaviorParams.standoff_band must be < 1 m (the referee reads an inspection from up to "
-                             f"the stand-off + 1 m), got {self.standoff_band!r}")
+        if not np.all(np.asarray(self.standoff_band) < READ_MARGIN):
+            raise ValueError(f"BehaviorParams.standoff_band must be < {READ_MARGIN:g} m (the referee reads an inspection "
+                             f"from up to the stand-off + {READ_MARGIN:g} m), got {self.standoff_band!r}")
         if not np.all(np.asarray(self.stair_std_hysteresis) >= 1):
             raise ValueError(f"BehaviorParams.stair_std_hysteresis must be >= 1, got {self.stair_std_hysteresis!r}")
         return self
@@ -514,7 +518,6 @@ def stair_climbing(params: BehaviorParams = BehaviorParams()) -> Behavior:
 
 _NAMES = {FIRE_EXTINGUISHER: "fe", DOOR: "door", STAIRS: "stairs"}
 
-__all__ = ["IDLE", "NAVIGATE", "VELOCITY", "CLIMB", "APPROACH", "Plan", "plan_of", "approach_velocity", "BehaviorParams",
+__all__ = ["IDLE", "NAVIGATE", "VELOCITY", "CLIMB", "APPROACH", "Plan", "plan_of", "approach_velocity", "BehaviorParams", "READ_MARGIN",
            "SearchPlan", "AgentView", "MemoryShape", "Outcome", "Hold", "StartFloor", "stair_precision", "target_certain", "mask_centre",
-           
            "active_search", "inspection", "stair_climbing", "at_standoff", "stair_aligned"]

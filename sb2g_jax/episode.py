@@ -53,8 +53,8 @@ from sb2g_jax.config import NUM_CLASSES, STAIRS, SensorParams, TransitionThresho
 from sb2g_jax.coverage import coverage_exclusion, drop_blocked_goal, goal_progress, no_motion
 from sb2g_jax.grid import world_to_cell
 from sb2g_jax.observation import wrap_angle
-from sb2g_jax.episode_config import (ACCELERATOR_LOOP_PLANNER, CPU_LOOP_PLANNER, EPISODE_PARAMS, EpisodeConfig, EpisodeParams, config_for,
-                                     loop_planner)
+from sb2g_jax.episode_config import (ACCELERATOR_LOOP_PLANNER, CPU_LOOP_PLANNER, EPISODE_PARAMS, EpisodeConfig,
+                                     EpisodeParams, config_for, loop_planner)
 from sb2g_jax.referee import CLOSEST_CAP, Metrics, Trace, interest_mask
 from sb2g_jax.sb2g_graph import NODES, build_graph
 
@@ -327,7 +327,7 @@ def _decide(world, state: EpisodeState, flags, params, belief_params, thresholds
                                               thresholds, cfg.max_rejections)
         objects, passing = agent.on_the_way(objects, pose, floor, thresholds, flags.on_the_way)
     with jax.named_scope("referee"):
-        reach = jnp.maximum(cfg.behavior.standoff_fe, cfg.behavior.standoff_door) + 1.0
+        reach = jnp.maximum(cfg.behavior.standoff_fe, cfg.behavior.standoff_door) + beh.READ_MARGIN
         metrics = referee.inspection(world, state.metrics, o, state.target, jnp.asarray(graph.inspected_labels)[state.node],
                                      floor, done_now & (node != state.node), state.sim.time, state.sim, pose,
                                      tolerance=cfg.inspect_tolerance, reach=reach)

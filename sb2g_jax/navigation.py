@@ -576,7 +576,7 @@ def standoff_goal(grid: OccupancyGrid, target_xy: chex.Array, facing_yaw, stando
         score_b = jnp.where((off_ring <= band_halfwidth_cells) & seen, off_ring + 1e-3 * ang, jnp.inf)
         best_b = jnp.argmin(score_b)
         band_ok = jnp.isfinite(score_b[best_b])
-        goal_cell = jnp.where(ring_ok, cand[best], cand[best_b])
+        goal_cell = jnp.where(ring_ok, goal_cell, cand[best_b])
         has = has | band_ok
 
     goal_cell = jnp.where(pref_ok, preferred, goal_cell)
