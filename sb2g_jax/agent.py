@@ -85,11 +85,16 @@ def view(maps: mapping.MapState, pose, floor, *, floor_height, climbing, goal_re
     # excepted): without it a room the robot had walked into was sealed behind it.
     not_wall = grid.data != OCCUPIED
     clearance = jnp.where(squeeze, squeeze_clearance(cfg.clearance, grid.resolution), cfg.clearance)
-    known = nav.join_diagonals(nav.traversable(grid, clearance=clearance, radius_cells=cfg.clearance_cells),
+    # The robot's trail stays passable where the map does not hold it occupied: its body fitted
+    # there, however narrow the LIDAR has since made the passage (update_trail). Without it robots
+    # stood for the rest of their episode in a room whose doorway their map had closed behind them
+    # (benchmarks/RESULTS.md, "Incidents behind the closed loop's rules").
+    trail = fmap.trail & not_wall
+    known = nav.join_diagonals(nav.traversable(grid, clearance=clearance, radius_cells=cfg.clearance_cells) | trail,
                                grid.data == FREE) | (escape & (grid.data == FREE))
     known = known.at[cell[0], cell[1]].set(True)
     strict = nav.join_diagonals(nav.traversable(grid, clearance=clearance, radius_cells=cfg.clearance_cells,
-                                                unknown_is_free=True), not_wall).at[cell[0], cell[1]].set(True)
+                                                unknown_is_free=True) | trail, not_wall).at[cell[0], cell[1]].set(True)
     # Paths may start through the escape cells; goals (stand-offs) are chosen on the strict map,
     # where the robot's body fits.
     no_plan = beh.SearchPlan(velocity=jnp.zeros(3), feasible=jnp.zeros((), bool), gain=jnp.zeros(()))
@@ -179,13 +184,35 @@ def update_maps(maps: mapping.MapState, sensor, *, flags, belief_params, floor_h
     return set_floor_map(maps, f_now, fm_new)
 
 
+def trail_window(config) -> int:
+    """Static half-width (cells) of the trail's candidate square: ``trail_radius`` is below the
+    robot's radius (``EpisodeConfig.validate``), so ``ceil(robot_radius / cell_size)`` cells hold it."""
+    return int(np.ceil(config.sim.robot_radius / config.cell_size - 1e-6))
+
+
+def update_trail(maps: mapping.MapState, sensor, *, floor_height, config) -> mapping.MapState:
+    """The robot's trail after one control step: the cells within ``config.trail_radius`` of its
+    pose estimate on the floor it believes it is on, except mid-climb (between two floors' maps).
+
+    A doorway the robot walked through narrows in its map (a LIDAR return marks its whole cell,
+    returns grazing a jamb mark the free cell beyond it), until no path with the body's clearance
+    leads back through it; the trail keeps the cells its body covered passable (``view``).
+    """
+    f = floor_of(sensor.odom_pose[2], floor_height, maps.log_odds.shape[0])
+    rows, cols, inside = mapping.trail_cells(sensor.odom_pose[:2], maps.resolution[f], maps.origin[f],
+                                             config.trail_radius, window=trail_window(config))
+    on = inside & ~sensor.climbing
+    return maps.replace(trail=maps.trail.at[f, rows, cols].max(on, mode="drop"))
+
+
 def perceive(b: bel.Belief, maps: mapping.MapState, sensor, odom_cov_at_decision, *, flags, belief_params,
              floor_height, config, sense_step: bool):
     """The robot's belief and maps after one control step's sensor output: ``(belief, maps)``.
 
     The robot's pose belief is the odometry with the drift since the decision started (objects are
     believed in the odometry frame and moved to the present by ``drift_growth`` at the end of
-    every decision); on a sensing step (static ``sense_step``) the detections update the object
+    every decision); every step adds the cells under the robot to its floor's trail
+    (``update_trail``); on a sensing step (static ``sense_step``) the detections update the object
     belief (``update_belief``) and the LIDAR and cameras the floor's maps (``update_maps``).
     """
     # What a detection's robot-pose uncertainty adds (belief.update's R + J P J^T) is the
@@ -194,6 +221,7 @@ def perceive(b: bel.Belief, maps: mapping.MapState, sensor, odom_cov_at_decision
     # (benchmarks/RESULTS.md, "Incidents behind the closed loop's rules").
     drift = jnp.diag(jnp.maximum(jnp.diag(sensor.odom_cov - odom_cov_at_decision), 0.0))
     b = b.replace(robot=bel.RobotBelief(mean=sensor.odom_pose, cov=drift))
+    maps = update_trail(maps, sensor, floor_height=floor_height, config=config)
     if not sense_step:
         return b, maps
     kw = dict(flags=flags, belief_params=belief_params, floor_height=floor_height, config=config)
@@ -370,6 +398,6 @@ def drift_growth(objects: bel.ObjectBelief, robot_pose: chex.Array, d_odom_cov: 
 
 
 __all__ = ["floor_of", "floor_map", "set_floor_map", "view", "plan", "command", "update_belief", "update_maps",
-           "perceive", "track", "Progress",
+           "trail_window", "update_trail", "perceive", "track", "Progress",
            "init_progress", "monitor", "on_the_way", "mark_arrival", "reopen_rejected", "traversal_allowed",
            "drift_growth"]

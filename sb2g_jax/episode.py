@@ -183,6 +183,7 @@ def init_episode(world, key, flags: MethodFlags, config: EpisodeConfig, graph: C
     b = jax.tree.map(lambda a, c: jnp.where(flags.oracle, a, c), _oracle_belief(world, b0, config.num_slots), b0)
     f, h, w = world.occupancy.shape
     blank = mapping.MapState(log_odds=jnp.zeros((f, h, w)), coverage=jnp.zeros((f, h, w), bool),
+                             trail=jnp.zeros((f, h, w), bool),
                              resolution=jnp.broadcast_to(world.resolution, (f,)),
                              origin=jnp.broadcast_to(world.origin, (f, 2)))
     truth = jnp.where(world.occupancy == 1, mapping.L_MAX, mapping.L_MIN)

@@ -73,6 +73,10 @@ class EpisodeConfig:
     # config to a finer world.
     cell_size: float = 0.25
     escape_cells: int = 2  # free cells this close to the robot stay passable (it may stand in a margin)
+    # m: cells whose centre lies this close to the robot's pose estimate at a control step join its
+    # trail (agent.update_trail), which stays passable in its map unless mapped occupied (agent.view):
+    # the body fitted there. Below sim.robot_radius (the body covers the cells); 0: no trail.
+    trail_radius: float = 0.2
     frontier_min_cells: int = 4  # frontier cells a 5x5 window needs to count (mapping.informative_frontier)
     uncovered_window: int = 2  # camera-uncovered free cells count as coverage targets where a
     uncovered_min_cells: int = 12  # (2 w + 1)^2 window holds at least this many of them
@@ -169,6 +173,9 @@ class EpisodeConfig:
         if not (self.visit_radius >= 0 and self.frontier_min_dist >= 0):
             raise ValueError(f"EpisodeConfig.visit_radius and frontier_min_dist must be >= 0 m, got {self.visit_radius}, "
                              f"{self.frontier_min_dist}")
+        if not 0 <= self.trail_radius < self.sim.robot_radius:
+            raise ValueError(f"EpisodeConfig.trail_radius must be in [0, sim.robot_radius = {self.sim.robot_radius}) m "
+                             f"(cells the robot's body covers), got {self.trail_radius}")
         if not (self.stuck_move >= 0 and self.stuck_turn >= 0):
             raise ValueError(f"EpisodeConfig.stuck_move and stuck_turn must be >= 0, got {self.stuck_move}, "
                              f"{self.stuck_turn}")
@@ -231,7 +238,7 @@ def config_for(config: EpisodeConfig, world) -> EpisodeConfig:
 # Python branch (coverage_range sets the coverage rays' samples, clearance the dilation, recycle_prob
 # may be None, search_fraction the planner's sub-batch).
 EPISODE_PARAMS = ("visit_radius", "frontier_min_dist", "stuck_move", "stuck_turn", "stuck_progress",
-                  "turn_in_place", "inspect_tolerance", "arrival_radius", "merge_radius", "merge_prob")
+                  "turn_in_place", "inspect_tolerance", "arrival_radius", "merge_radius", "merge_prob", "trail_radius")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -255,6 +262,7 @@ class EpisodeParams:
     arrival_radius: Any  # [] m: stair slots this close to where a traversal ends are that staircase
     merge_radius: Any  # [L] m per class: slots this close are one object
     merge_prob: Any  # []: class probability both slots need to merge
+    trail_radius: Any  # [] m: cells this close to the pose estimate join the robot's trail
 
     def validate(self) -> "EpisodeParams":
         """Raises ``ValueError`` naming the field when a concrete value is out of range (the ranges

@@ -78,10 +78,12 @@ FREE_THRESHOLD = -0.2
 
 @chex.dataclass(frozen=True)
 class MapState:
-    """A robot's map of one floor: occupancy log-odds and camera coverage (same geometry as the floor)."""
+    """A robot's map of one floor: occupancy log-odds, camera coverage and the robot's trail (same
+    geometry as the floor)."""
 
     log_odds: chex.Array  # [H, W] float32; 0 = unknown (p = 0.5), > 0 occupied, < 0 free
     coverage: chex.Array  # [H, W] bool; free cells some camera has seen within the coverage range
+    trail: chex.Array  # [H, W] bool; cells the robot's body covered (agent.update_trail): it fits there
     resolution: chex.Array  # [] metres per cell
     origin: chex.Array  # [2] world (x, y) of the corner of cell (0, 0)
 
@@ -109,12 +111,12 @@ def init_map(height: int, width: int, resolution=0.25, origin=(0.0, 0.0)) -> Map
       origin: world ``(x, y)`` of the corner of cell ``(0, 0)`` ([2]).
 
     Returns:
-      A :class:`MapState` with ``log_odds`` zero and ``coverage`` False.
+      A :class:`MapState` with ``log_odds`` zero and ``coverage`` and ``trail`` False.
     """
     if not all(isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 1 for n in (height, width)):
         raise ValueError(f"init_map: height and width must be ints >= 1, got {height!r}, {width!r}")
     return MapState(log_odds=jnp.zeros((height, width), jnp.float32),
-                    coverage=jnp.zeros((height, width), bool),
+                    coverage=jnp.zeros((height, width), bool), trail=jnp.zeros((height, width), bool),
                     resolution=jnp.asarray(resolution, jnp.float32),
                     origin=jnp.asarray(origin, jnp.float32))
 
@@ -122,9 +124,37 @@ def init_map(height: int, width: int, resolution=0.25, origin=(0.0, 0.0)) -> Map
 def init_map_like(grid: OccupancyGrid) -> MapState:
     """An all-unknown map with the geometry of ``grid`` (works on a batch of grids too)."""
     return MapState(log_odds=jnp.zeros(grid.data.shape, jnp.float32),
-                    coverage=jnp.zeros(grid.data.shape, bool),
+                    coverage=jnp.zeros(grid.data.shape, bool), trail=jnp.zeros(grid.data.shape, bool),
                     resolution=jnp.asarray(grid.resolution, jnp.float32),
                     origin=jnp.asarray(grid.origin, jnp.float32))
+
+
+def trail_cells(xy: chex.Array, resolution, origin, radius, *, window: int):
+    """The cells whose centre lies within ``radius`` of the point ``xy [2]``.
+
+    Args:
+      xy: ``[2]`` world point (the robot's pose estimate).
+      resolution: ``[]`` metres per cell; origin: ``[2]`` world (x, y) of cell (0, 0)'s corner.
+      radius: ``[]`` metres (may be traced); at most ``window * resolution`` for an exact answer.
+      window: static int >= 0, half-width in cells of the square of candidate cells.
+
+    Returns:
+      ``(rows [K] int32, cols [K] int32, inside [K] bool)`` with ``K = (2 window + 1)^2``: the
+      candidate cells around the point's cell (indices clipped to >= 0, not to the grid's far edge:
+      the caller's scatter drops cells past it) and whether each one's centre is within ``radius``
+      and on the near side of the grid.
+    """
+    if not (isinstance(window, int) and not isinstance(window, bool) and window >= 0):
+        raise ValueError(f"trail_cells: window must be a static int >= 0, got {window!r}")
+    rel = (xy - origin) / resolution  # [2] (x, y) in cells
+    base = jnp.floor(rel[::-1]).astype(jnp.int32)  # (row, col)
+    d = jnp.arange(-window, window + 1, dtype=jnp.int32)
+    dr, dc = jnp.meshgrid(d, d, indexing="ij")
+    rows, cols = base[0] + dr.ravel(), base[1] + dc.ravel()
+    dx = (cols + 0.5 - rel[0]) * resolution
+    dy = (rows + 0.5 - rel[1]) * resolution
+    inside = (dx * dx + dy * dy <= radius * radius) & (rows >= 0) & (cols >= 0)
+    return jnp.maximum(rows, 0), jnp.maximum(cols, 0), inside
 
 
 def _geometry(map_state: MapState, data: chex.Array) -> OccupancyGrid:
@@ -389,7 +419,7 @@ def informative_frontier(grid: OccupancyGrid, *, min_cells: int = 4, window: int
 
 
 __all__ = [
-    "MapState", "LidarScan", "init_map", "init_map_like", "cast_rays", "update_occupancy",
+    "MapState", "LidarScan", "init_map", "init_map_like", "trail_cells", "cast_rays", "update_occupancy",
     "occupancy_grid", "camera_ray_angles", "update_coverage", "coverage_fraction", "frontier_cells", "informative_frontier",
     "HIT_DEPTH", "L_FREE", "L_OCC", "L_MIN", "L_MAX", "OCC_THRESHOLD", "FREE_THRESHOLD",
 ]

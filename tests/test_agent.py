@@ -1,6 +1,7 @@
 """The robot's own stages (``sb2g_jax.agent``): the arrival end of a staircase marked traversed,
 odometry drift grown into the belief, rejected slots reopened."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -86,3 +87,91 @@ def test_rejection_is_per_class_and_bounded():
     o11 = o10.replace(class_probs=o10.class_probs.at[0].set(jnp.array([0.02, 0.02, 0.02, 0.94])))
     o12, _ = agent.reopen_rejected(o11, o11, jnp.zeros((N, 4), jnp.int32), jnp.int32(-1), th)
     assert int(o12.status[0]) == REJECTED
+
+
+def test_trail_cells_are_the_cells_whose_centre_is_within_the_radius():
+    """``mapping.trail_cells`` against brute force over a grid (float64 NumPy), points anywhere in a cell."""
+    from hypothesis import given, settings, strategies as hs
+
+    from sb2g_jax import mapping
+
+    res, origin, h, w = 0.25, np.array([-1.0, 2.0]), 12, 10
+    rr, cc = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    centres = np.stack([origin[0] + (cc + 0.5) * res, origin[1] + (rr + 0.5) * res], -1)
+
+    @settings(max_examples=40, deadline=None)
+    @given(hs.floats(-1.2, 1.7), hs.floats(1.8, 5.2), hs.floats(0.0, 0.29))
+    def check(x, y, radius):
+        rows, cols, inside = mapping.trail_cells(jnp.array([x, y]), res, jnp.asarray(origin), radius, window=2)
+        got = np.zeros((h, w), bool)
+        for r, c, i in zip(np.asarray(rows), np.asarray(cols), np.asarray(inside)):
+            if i and r < h and c < w:
+                got[r, c] = True
+        d = np.hypot(centres[..., 0] - x, centres[..., 1] - y)
+        want = d <= radius
+        # Float32 rounding may flip a centre lying on the circle.
+        assert np.all((got == want) | (np.abs(d - radius) < 1e-5))
+
+    check()
+
+
+def _gap_maps(trail_cols=()):
+    """One floor of 0.25 m cells: two rooms joined by a passage two cells high (0.5 m: narrower
+    than the body's 0.6 m in the map, as LIDAR returns make a doorway), the robot in the west room;
+    the trail along row 6 through the passage where ``trail_cols`` says."""
+    from sb2g_jax import mapping
+
+    h, w = 13, 24
+    lo = np.full((h, w), mapping.L_MIN, np.float32)
+    lo[[0, -1], :] = lo[:, [0, -1]] = mapping.L_MAX
+    lo[:, 11:13] = mapping.L_MAX  # the wall between the rooms
+    lo[5:7, 11:13] = mapping.L_MIN  # the passage: rows 5 and 6
+    trail = np.zeros((h, w), bool)
+    trail[6, list(trail_cols)] = True
+    m = mapping.init_map(h, w, 0.25).replace(log_odds=jnp.asarray(lo), trail=jnp.asarray(trail))
+    return jax.tree.map(lambda x: x[None], m), lo
+
+
+def _view(maps):
+    from sb2g_jax import episode as ep
+
+    cfg = ep.EpisodeConfig().validate()
+    pose = jnp.array([1.375, 1.625, 0.3, 0.0])  # cell (6, 5), in the west room
+    return agent.view(maps, pose, 0, floor_height=5.0, climbing=False, goal_reachable=jnp.ones((), bool),
+                      flags=ep.method_flags("sb2g"), config=cfg)
+
+
+def test_a_passage_the_map_narrowed_stays_passable_along_the_robots_trail():
+    """The incident of the trail rule: a robot walked east to west through a doorway its map then
+    narrowed to two cells (the body's clearance needs more), and every target beyond it became
+    unreachable; with the cells its body covered kept passable it can go back."""
+    sealed, _ = _gap_maps()
+    v = _view(sealed)
+    assert not np.isfinite(np.asarray(v.from_robot)[6, 18])  # the east room is cut off
+    walked, lo = _gap_maps(trail_cols=range(4, 20))
+    v = _view(walked)
+    field = np.asarray(v.from_robot)
+    assert np.isfinite(field[6, 18]) and np.isfinite(field[3, 20])  # the east room, off the trail too
+    # A trail cell the map now holds occupied stays a wall.
+    maps, _ = _gap_maps(trail_cols=range(4, 20))
+    maps = maps.replace(log_odds=maps.log_odds.at[0, 5:7, 11].set(4.0))
+    assert not np.isfinite(np.asarray(_view(maps).from_robot)[6, 18])
+
+
+def test_update_trail_marks_the_floor_under_the_robot_and_not_mid_climb():
+    from types import SimpleNamespace
+
+    from sb2g_jax import episode as ep, mapping
+
+    cfg = ep.EpisodeConfig().validate()
+    maps = jax.tree.map(lambda *x: jnp.stack(x), mapping.init_map(8, 8, 0.25), mapping.init_map(8, 8, 0.25))
+    sensor = SimpleNamespace(odom_pose=jnp.array([1.0, 1.0, 5.3, 0.0]), climbing=jnp.zeros((), bool))
+    out = agent.update_trail(maps, sensor, floor_height=5.0, config=cfg)
+    assert not np.asarray(out.trail[0]).any()
+    assert set(zip(*np.nonzero(np.asarray(out.trail[1])))) == {(3, 3), (3, 4), (4, 3), (4, 4)}  # a cell corner
+    mid = agent.update_trail(maps, SimpleNamespace(odom_pose=sensor.odom_pose, climbing=jnp.ones((), bool)),
+                             floor_height=5.0, config=cfg)
+    assert not np.asarray(mid.trail).any()
+    off = agent.update_trail(maps, SimpleNamespace(odom_pose=jnp.array([-3.0, 9.0, 0.3, 0.0]), climbing=jnp.zeros((), bool)),
+                             floor_height=5.0, config=cfg)
+    assert not np.asarray(off.trail).any()  # off the grid: nothing marked, nothing wrapped
