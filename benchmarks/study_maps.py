@@ -22,6 +22,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -140,6 +141,8 @@ def main(argv=None):
                          "0.8:inf,1:inf); each method runs once per rule on the same worlds, named method@rule")
     ap.add_argument("--raw-config", action="store_true",
                     help="the default EpisodeConfig as it is, without episode.config_for (the world's resolution)")
+    ap.add_argument("--coverage-passes", type=float, default=None,
+                    help="EpisodeConfig.coverage_passes: passes of the building coverage makes (default the config's)")
     ap.add_argument("--seed", type=int, default=1, help="episode keys: split(PRNGKey(seed), E)")
     ap.add_argument("--out", default=None, help="folder for {method}.npz and meta.json")
     ap.add_argument("--from", dest="saved", default=None, help="print the tables of a folder written by --out")
@@ -170,6 +173,8 @@ def main(argv=None):
     durations = np.asarray([per_map[m] for m in index])
     batch = world.stack_worlds(worlds)
     cfg = ep.EpisodeConfig(duration=float(max(per_map))).validate()
+    if args.coverage_passes is not None:
+        cfg = dataclasses.replace(cfg, coverage_passes=args.coverage_passes).validate()
     if not args.raw_config:
         cfg = ep.config_for(cfg, batch)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), len(worlds))

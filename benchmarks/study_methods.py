@@ -153,6 +153,8 @@ def main(argv=None):
     ap.add_argument("--search-fraction", type=float, default=None,
                     help="EpisodeConfig.search_fraction: the planner's sub-batch as a share of the batch; "
                          "default: EpisodeConfig's own")
+    ap.add_argument("--coverage-passes", type=float, default=None,
+                    help="EpisodeConfig.coverage_passes: passes of the building coverage makes (default the config's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="folder for per-episode arrays ({method}.npz); none by default")
     ap.add_argument("--from", dest="saved", default=None,
@@ -184,6 +186,8 @@ def main(argv=None):
         cfg = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, max_iterations=args.planner_iterations))
     if args.search_fraction is not None:
         cfg = dataclasses.replace(cfg, search_fraction=args.search_fraction)
+    if args.coverage_passes is not None:
+        cfg = dataclasses.replace(cfg, coverage_passes=args.coverage_passes)
     cfg = cfg.validate()
     worlds = world.stack_worlds([world.office(k) for k in jax.random.split(jax.random.PRNGKey(args.seed), args.worlds)])
     keys = jax.random.split(jax.random.PRNGKey(args.seed + 1), args.worlds)

@@ -8,6 +8,16 @@ pose it decided at (``coverage_exclusion``), and dropping a goal it makes no pro
 while that is still a target and was reachable (commitment), instead of switching whenever
 another target becomes marginally nearer.
 
+Passes. When the robot knows of no coverage target anywhere (none on its floor, reachable or not,
+and no other floor open) and the building has had fewer than ``coverage_passes`` passes
+(``EpisodeParams``; default 1: one pass, then the robot stands), coverage starts another pass of
+the whole building: the robot forgets which free cells its cameras covered (``next_pass`` clears
+them on every floor at the end of the decision) and where it has been, and every floor opens again.
+It tours the building once more with the map it has, and objects its belief lost (a slot recycled or
+merged away) or gave up (``REJECTED``; ``agent.reopen_rejected``) are seen again on the way; the
+stair transfer (``sb2g_graph``) takes it to the other floors once its own is done. After a pass
+every floor counts as covered for the stair traversal rule (``CoverageInputs.passes``).
+
 The behaviour owns its state (``CoverageMemory``: the goal it drove to, the progress made to it,
 the visited cells per floor, which floors still had a target when the robot last stood there, and
 the decisions left in a squeeze: planning with less clearance once the robot's map seals it in) and prepares, at every decision whatever node is active, its inputs
@@ -42,6 +52,7 @@ class CoverageMemory(NamedTuple):
     visited: chex.Array  # [F, H, W] bool cells within visit_radius of where the robot decided
     open_floors: chex.Array  # [F] bool the floor had a coverage target at the robot's last decision there (True: not yet stood on)
     squeeze: chex.Array  # [] int32 decisions left that plan with the squeeze clearance (agent.view)
+    passes: chex.Array  # [] int32 passes of the building finished that another pass followed
 
 
 class CoverageInputs(NamedTuple):
@@ -51,6 +62,8 @@ class CoverageInputs(NamedTuple):
     has_target: chex.Array  # [] bool a coverage target is left on the floor
     covered_fraction: chex.Array  # [] camera coverage of the floor's known free space (0..1)
     target_dist: chex.Array  # [] m geodesic distance to the nearest target (inf: none reachable)
+    passes: chex.Array  # [] int32 building passes finished that another followed (>= 1: every floor covered)
+    next_pass: chex.Array  # [] bool nothing is left anywhere and another pass starts (``next_pass``)
 
 
 def coverage_exclusion(visited: chex.Array, cell: chex.Array, resolution, *, min_dist, visit_radius):
@@ -139,7 +152,8 @@ def goal_progress(field: chex.Array, start_cell: chex.Array, end_cell: chex.Arra
 def init_memory(shape: MemoryShape) -> CoverageMemory:
     return CoverageMemory(goal=jnp.full(2, jnp.nan), best=jnp.full((), jnp.inf), stall=jnp.zeros((), jnp.int32),
                           visited=jnp.zeros((shape.num_floors, shape.height, shape.width), bool),
-                          open_floors=jnp.ones(shape.num_floors, bool), squeeze=jnp.zeros((), jnp.int32))
+                          open_floors=jnp.ones(shape.num_floors, bool), squeeze=jnp.zeros((), jnp.int32),
+                          passes=jnp.zeros((), jnp.int32))
 
 
 def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[CoverageMemory, CoverageInputs]:
@@ -181,8 +195,6 @@ def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[Co
     f_goal = jnp.where(keep, kept, f_goal)
     approach = passable & nav.dilate((explore | unseen) & ~excluded, cfg.frontier_reach_cells)
     d_target = jnp.min(jnp.where(approach, from_robot, jnp.inf)) * grid.resolution
-    inputs = CoverageInputs(goal=f_goal, has_target=has_frontier, covered_fraction=mapping.coverage_fraction(v.fmap),
-                            target_dist=d_target)
     # A floor is open until the robot decides there with no target left (mid-climb the floor
     # under the robot is neither: its map is not the one the climb leads to).
     open_floors = memory.open_floors.at[floor].set(jnp.where(v.climbing, memory.open_floors[floor], has_frontier))
@@ -190,10 +202,25 @@ def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[Co
     # The robot's map over-states walls (a LIDAR return marks its whole cell; returns grazing a
     # corner mark the free cell beyond it), which narrows doorways it walked through until no path
     # leads back: plan with the squeeze clearance for the next squeeze_decisions decisions.
-    sealed = ~has_frontier & jnp.any((explore | unseen) & ~excluded) & ~v.climbing
+    left = jnp.any((explore | unseen) & ~excluded)
+    sealed = ~has_frontier & left & ~v.climbing
     squeeze = jnp.where(memory.squeeze > 0, memory.squeeze - 1, jnp.where(sealed, cfg.squeeze_decisions, 0))
-    return memory._replace(visited=memory.visited.at[floor].set(visited), open_floors=open_floors,
-                           squeeze=squeeze.astype(jnp.int32)), inputs
+    # Nothing left anywhere the robot knows of: another pass of the building while passes are left.
+    elsewhere = jnp.any(open_floors & (jnp.arange(open_floors.shape[0]) != floor))
+    again = ~left & ~elsewhere & ~v.climbing & (memory.passes + 1 < cfg.coverage_passes)
+    passes = memory.passes + again.astype(jnp.int32)
+    inputs = CoverageInputs(goal=f_goal, has_target=has_frontier, covered_fraction=mapping.coverage_fraction(v.fmap),
+                            target_dist=d_target, passes=passes, next_pass=again)
+    visited = memory.visited.at[floor].set(visited) & ~again
+    open_floors = open_floors | again
+    return memory._replace(visited=visited, open_floors=open_floors, squeeze=squeeze.astype(jnp.int32),
+                           passes=passes), inputs
+
+
+def next_pass(maps: mapping.MapState, again) -> mapping.MapState:
+    """The robot's maps (leading floor axis) with the camera coverage of every floor forgotten
+    where ``again`` (``[]`` bool: a new coverage pass starts; ``CoverageInputs.next_pass``)."""
+    return maps.replace(coverage=maps.coverage & ~again)
 
 
 def update(memory: CoverageMemory, ctx: Context[AgentView], target, out: Outcome, active, config) -> CoverageMemory:
@@ -210,7 +237,7 @@ def update(memory: CoverageMemory, ctx: Context[AgentView], target, out: Outcome
     visited = drop_blocked_goal(memory.visited[ctx.floor], out.plan.goal, caught | stalled, cfg.frontier_reach_cells)
     return CoverageMemory(goal=jnp.where(active, out.goal_xy, jnp.nan), best=best, stall=stall,
                           visited=memory.visited.at[ctx.floor].set(visited), open_floors=memory.open_floors,
-                          squeeze=memory.squeeze)
+                          squeeze=memory.squeeze, passes=memory.passes)
 
 
 def coverage(config) -> Behavior:
@@ -228,5 +255,5 @@ def coverage(config) -> Behavior:
     return Behavior(name=NAME, policy=policy, done=lambda ctx, target: jnp.zeros((), bool), memory=memory)
 
 
-__all__ = ["NAME", "CoverageMemory", "CoverageInputs", "init_memory", "prepare", "update", "coverage",
+__all__ = ["NAME", "CoverageMemory", "CoverageInputs", "init_memory", "prepare", "next_pass", "update", "coverage",
            "coverage_exclusion", "drop_blocked_goal", "no_motion", "goal_progress"]

@@ -317,7 +317,8 @@ def _decide(world, state: EpisodeState, flags, params, belief_params, thresholds
     with jax.named_scope("prepare"):
         memory, inputs = gr.prepare(graph, state.memory, ctx)
         start: cov.CoverageInputs = inputs[cov.NAME]
-        covered = traversal_allowed(start.covered_fraction, start.has_target, start.target_dist, flags)
+        covered = traversal_allowed(start.covered_fraction, start.has_target, start.target_dist, flags) | (
+            start.passes >= 1)  # after a building pass every floor counts as covered
         ctx = ctx._replace(floor_covered=covered, memory=memory, inputs=inputs)
     with jax.named_scope("transition"):
         done_now = gr.done(graph, state.node, state.target, ctx)
@@ -359,6 +360,7 @@ def _decide(world, state: EpisodeState, flags, params, belief_params, thresholds
         memory = gr.update(graph, memory, node, target, ctx, out)
         progress, stuck = agent.monitor(state.progress, node, out, stuck_progress=cfg.stuck_progress,
                                         stall_decisions=cfg.stuck_target_decisions, resolution=v.grid.resolution)
+    maps = cov.next_pass(maps, start.next_pass)
     new = EpisodeState(sim=s, belief=b, maps=maps, node=node, target=new_target, goal_reachable=goal_reachable & ~stuck,
                        progress=progress, memory=memory, rejections=rejections, metrics=metrics, key=key)
     return new, referee.record(world, metrics, s, node, new_target, plan.mode, goal_xy, b.robot.mean,

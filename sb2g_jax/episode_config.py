@@ -129,6 +129,8 @@ class EpisodeConfig:
     # Under vmap the planner runs on sub-batches of this fraction of the batch, holding the
     # episodes that search at that decision (bnb.search_where); speed only, not results.
     search_fraction: float = 0.25
+    # Passes of the whole building coverage makes before the robot stands (coverage's docstring).
+    coverage_passes: float = 1.0
 
     def __post_init__(self):
         if self.planner is None:
@@ -173,6 +175,9 @@ class EpisodeConfig:
         if not (self.visit_radius >= 0 and self.frontier_min_dist >= 0):
             raise ValueError(f"EpisodeConfig.visit_radius and frontier_min_dist must be >= 0 m, got {self.visit_radius}, "
                              f"{self.frontier_min_dist}")
+        if not (self.coverage_passes >= 1 and math.isfinite(self.coverage_passes)):
+            raise ValueError(f"EpisodeConfig.coverage_passes must be a finite number >= 1 (passes of the building), "
+                             f"got {self.coverage_passes}")
         if not 0 <= self.trail_radius < self.sim.robot_radius:
             raise ValueError(f"EpisodeConfig.trail_radius must be in [0, sim.robot_radius = {self.sim.robot_radius}) m "
                              f"(cells the robot's body covers), got {self.trail_radius}")
@@ -238,7 +243,8 @@ def config_for(config: EpisodeConfig, world) -> EpisodeConfig:
 # Python branch (coverage_range sets the coverage rays' samples, clearance the dilation, recycle_prob
 # may be None, search_fraction the planner's sub-batch).
 EPISODE_PARAMS = ("visit_radius", "frontier_min_dist", "stuck_move", "stuck_turn", "stuck_progress",
-                  "turn_in_place", "inspect_tolerance", "arrival_radius", "merge_radius", "merge_prob", "trail_radius")
+                  "turn_in_place", "inspect_tolerance", "arrival_radius", "merge_radius", "merge_prob", "trail_radius",
+                  "coverage_passes")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -263,6 +269,7 @@ class EpisodeParams:
     merge_radius: Any  # [L] m per class: slots this close are one object
     merge_prob: Any  # []: class probability both slots need to merge
     trail_radius: Any  # [] m: cells this close to the pose estimate join the robot's trail
+    coverage_passes: Any  # []: passes of the whole building coverage makes before the robot stands
 
     def validate(self) -> "EpisodeParams":
         """Raises ``ValueError`` naming the field when a concrete value is out of range (the ranges

@@ -242,3 +242,40 @@ def test_a_robot_sealed_in_by_its_map_squeezes_for_a_bounded_number_of_decisions
                          behavior_done=jnp.asarray(False), thresholds=TH, extra=v)
         mem, inputs = cov.prepare(mem, ctx, cfg)
         assert bool(inputs.has_target) == reachable and int(mem.squeeze) == left
+
+
+def test_a_covered_building_starts_another_pass_only_while_passes_are_left():
+    """Nothing left to cover (every free cell mapped and seen) and no other floor open: with
+    ``coverage_passes`` 2 the first time starts a second pass of the building (visited cells
+    forgotten, every floor open again, the camera coverage of every floor cleared at the decision's
+    end, every floor covered for the stair rule from then on); the second time, with another floor
+    still open, and with the default of one pass, the robot does not start one."""
+    from sb2g_jax import mapping
+    from sb2g_jax.behaviors import MemoryShape
+
+    from agent_views import context, one_slot, view  # tests/ is on sys.path (rootdir conftest)
+
+    n = 16
+    blank = mapping.init_map(n, n, resolution=0.5, origin=(-4.0, -4.0))
+    fmap = blank.replace(log_odds=jnp.full((n, n), -5.0), coverage=jnp.ones((n, n), bool))  # mapped free, seen
+    grid = mapping.occupancy_grid(fmap)
+    ctx = context(one_slot(0.1), data=view(grid=grid, fmap=fmap))
+    memory = coverage.init_memory(MemoryShape(num_floors=2, height=n, width=n))
+    memory = memory._replace(visited=memory.visited.at[0].set(True).at[1, 3, 3].set(True),
+                             open_floors=jnp.array([True, False]))
+    two = ep.EpisodeConfig(coverage_passes=2.0).validate()
+    m1, first = jax.jit(lambda m, c: coverage.prepare(m, c, two))(memory, ctx)
+    assert not bool(first.has_target) and bool(first.next_pass) and int(first.passes) == 1
+    assert int(m1.passes) == 1 and not bool(m1.visited.any()), "the new pass forgets where the robot has been"
+    assert np.asarray(m1.open_floors).tolist() == [True, True]
+    maps = jax.tree.map(lambda x: jnp.stack([x, x]), fmap)
+    assert not bool(coverage.next_pass(maps, first.next_pass).coverage.any())  # every floor
+    assert bool(coverage.next_pass(maps, jnp.zeros((), bool)).coverage.all())
+    m2, second = coverage.prepare(m1._replace(open_floors=jnp.array([True, False])), ctx, two)
+    assert not bool(second.next_pass) and int(m2.passes) == 1  # passes used up
+    _, open_elsewhere = coverage.prepare(memory._replace(open_floors=jnp.array([True, True])), ctx, two)
+    assert not bool(open_elsewhere.next_pass)  # the stair transfer goes there first
+    _, once = coverage.prepare(memory, ctx, ep.EpisodeConfig())
+    assert not bool(once.next_pass) and int(once.passes) == 0
+    with pytest.raises(ValueError, match="coverage_passes"):
+        ep.EpisodeConfig(coverage_passes=0.5).validate()

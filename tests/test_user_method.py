@@ -47,7 +47,8 @@ def _ctx(home, *, has_target, waiting=False, robot=(2.0, 2.0), start=(-3.0, -3.0
                       cov=o.cov.at[0].set(0.04 * jnp.eye(3)),
                       class_probs=o.class_probs.at[0].set(jnp.array([0.8, 0.0, 0.0, 0.2])))
     inputs = {cov.NAME: cov.CoverageInputs(goal=jnp.zeros((H, W), bool), has_target=jnp.asarray(has_target),
-                                           covered_fraction=jnp.float32(1.0), target_dist=jnp.float32(jnp.inf))}
+                                           covered_fraction=jnp.float32(1.0), target_dist=jnp.float32(jnp.inf),
+                                           passes=jnp.zeros((), jnp.int32), next_pass=jnp.zeros((), bool))}
     memory = {**gr.init_memory(home.home_graph(ep.EpisodeConfig()), beh.MemoryShape(1, H, W)),
               home.NAME: home.Home(xy=jnp.array(start), known=jnp.ones((), bool))}
     return gr.Context(objects=o, robot_pose=jnp.array([robot[0], robot[1], 0.0, 0.0]), floor=jnp.int32(0),
