@@ -32,6 +32,7 @@ import time
 import warnings
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -141,6 +142,9 @@ def main(argv=None):
                          "0.8:inf,1:inf); each method runs once per rule on the same worlds, named method@rule")
     ap.add_argument("--raw-config", action="store_true",
                     help="the default EpisodeConfig as it is, without episode.config_for (the world's resolution)")
+    ap.add_argument("--sweep", default=None,
+                    help="FIELD=V1,V2,...: an EpisodeParams field (e.g. coverage_passes=1,2); every value runs on the "
+                         "same worlds and keys in one compiled call per method, reported as METHOD[FIELD=V]")
     ap.add_argument("--coverage-passes", type=float, default=None,
                     help="EpisodeConfig.coverage_passes: passes of the building coverage makes (default the config's)")
     ap.add_argument("--seed", type=int, default=1, help="episode keys: split(PRNGKey(seed), E)")
@@ -159,7 +163,15 @@ def main(argv=None):
     for m in base:
         ep.method_flags(m)
     runs = [(m if r is None else f"{m}@{r[0]:g}:{r[1]:g}", m, r) for m in base for r in rules]
-    methods = [name for name, _, _ in runs]
+    field, values = None, [None]
+    if args.sweep:
+        field, _, vals = args.sweep.partition("=")
+        if field not in ep.EPISODE_PARAMS or field == "merge_radius" or not vals:
+            raise SystemExit(f"--sweep: FIELD=V1,V2,... with FIELD one of the scalar EpisodeParams fields "
+                             f"{[f for f in ep.EPISODE_PARAMS if f != 'merge_radius']}, got {args.sweep!r}")
+        values = [float(v) for v in vals.split(",")]
+    swept = lambda name, v: name if v is None else f"{name}[{field}={v:g}]"  # noqa: E731
+    methods = [swept(name, v) for name, _, _ in runs for v in values]
     root = pathlib.Path(args.maps_dir)
     folders = [root / n for n in args.maps.split(",")] if args.maps else sorted(p for p in root.iterdir() if p.is_dir())
     maps = [map_yaml(f) for f in folders]
@@ -179,6 +191,15 @@ def main(argv=None):
         cfg = ep.config_for(cfg, batch)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), len(worlds))
     run = jax.jit(jax.vmap(lambda w, k, f: ep.run_episode(w, k, f, config=cfg), in_axes=(0, 0, None)))
+    if field is not None:  # the batch repeated once per value, one EpisodeParams leaf per episode
+        e = len(worlds)
+        batch_run = world.stack_worlds(worlds * len(values))
+        keys_run = jnp.concatenate([keys] * len(values))
+        per = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (e * len(values),) + jnp.shape(x)),
+                           cfg.params())
+        per = dataclasses.replace(per, **{field: jnp.repeat(jnp.asarray(values, jnp.float32), e)})
+        sweep_run = jax.jit(jax.vmap(lambda w, k, f, p: ep.run_episode(w, k, f, config=cfg, episode_params=p),
+                                     in_axes=(0, 0, None, 0)))
     print(f"study_maps on {jax.devices()[0].device_kind}, {datetime.date.today()}: {len(maps)} maps x {args.episodes} "
           f"worlds, {args.floors} floor(s), durations {sorted(set(per_map))} s, batch shape {batch.occupancy.shape}, "
           f"clearance_cells {cfg.clearance_cells}, cell_size {cfg.cell_size:g}",
@@ -193,16 +214,31 @@ def main(argv=None):
         flags = (ep.method_flags(method) if r is None else
                  ep.method_flags(method, traverse_coverage=r[0], traverse_frontier=r[1]))
         t0 = time.perf_counter()
-        final, trace = jax.block_until_ready(run(batch, keys, flags))
+        if field is None:
+            outs = [(m, jax.block_until_ready(run(batch, keys, flags)))]
+        else:
+            both = jax.block_until_ready(sweep_run(batch_run, keys_run, flags, per))
+            outs = [(swept(m, v), jax.tree.map(lambda x, j=j: x[j * e:(j + 1) * e], both)) for j, v in enumerate(values)]
         wall = time.perf_counter() - t0
         print(f"  {m}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}", flush=True)
-        if args.out:
-            sm.save_episodes(os.path.join(args.out, f"{m}.npz"), final, trace, batch)
-        path = os.path.join(args.out or "/tmp", f"{m}.npz")
-        if not args.out:
+        for name, (final, trace) in outs:
+            path = os.path.join(args.out or "/tmp", f"{name}.npz")
             sm.save_episodes(path, final, trace, batch)
-        saved[m] = at_duration(dict(np.load(path)), durations)
+            saved[name] = at_duration(dict(np.load(path)), durations)
     print_report(saved, [p.parent.name for p in maps], index)
+    if field is not None:
+        print(f"\n| map | method | {field} | inspected: difference to {values[0]:g} | 95% CI | all inspected |")
+        print("|---|---|---|---|---|---|")
+        names = [p.parent.name for p in maps]
+        for mi, name in [(k, n) for k, n in enumerate(names)] + [(None, "pooled")]:
+            sel = np.ones(len(index), bool) if mi is None else index == mi
+            for m, _, _ in runs:
+                first = dg.interest(saved[swept(m, values[0])])
+                c0 = (saved[swept(m, values[0])]["inspected"] & first).sum(-1)
+                for v in values[1:]:
+                    c = (saved[swept(m, v)]["inspected"] & first).sum(-1)
+                    d, hw = sm.paired_difference(c[sel], c0[sel])
+                    print(f"| {name} | {m} | {v:g} | {d:+.2f} | ±{hw:.2f} | {int((c[sel] == first.sum(-1)[sel]).sum())}/{int(sel.sum())} |")
 
 
 if __name__ == "__main__":

@@ -114,7 +114,8 @@ def test_episode_params_are_the_config_floats_as_leaves_and_checked():
     assert np.shape(swept.visit_radius) == (2,) and np.shape(swept.merge_radius) == (2, 4)
     applied = dataclasses.replace(p, visit_radius=np.float32(3.5)).apply(cfg)
     assert float(applied.visit_radius) == 3.5 and applied.num_slots == cfg.num_slots
-    for field, value in (("merge_prob", 1.5), ("visit_radius", -1.0), ("turn_in_place", 4.0), ("stuck_progress", 0.0)):
+    for field, value in (("merge_prob", 1.5), ("visit_radius", -1.0), ("turn_in_place", 4.0), ("stuck_progress", 0.0),
+                         ("trail_radius", 0.3), ("trail_radius", -0.1), ("coverage_passes", 0.5)):
         with pytest.raises(ValueError, match=f"EpisodeParams.*{field}"):
             dataclasses.replace(p, **{field: np.float32(value)}).validate()
     with pytest.raises(TypeError, match="episode_params must be EpisodeParams"):
