@@ -32,7 +32,6 @@ import time
 import warnings
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -163,14 +162,8 @@ def main(argv=None):
     for m in base:
         ep.method_flags(m)
     runs = [(m if r is None else f"{m}@{r[0]:g}:{r[1]:g}", m, r) for m in base for r in rules]
-    field, values = None, [None]
-    if args.sweep:
-        field, _, vals = args.sweep.partition("=")
-        if field not in ep.EPISODE_PARAMS or field == "merge_radius" or not vals:
-            raise SystemExit(f"--sweep: FIELD=V1,V2,... with FIELD one of the scalar EpisodeParams fields "
-                             f"{[f for f in ep.EPISODE_PARAMS if f != 'merge_radius']}, got {args.sweep!r}")
-        values = [float(v) for v in vals.split(",")]
-    swept = lambda name, v: name if v is None else f"{name}[{field}={v:g}]"  # noqa: E731
+    field, values = sm.parse_sweep(args.sweep)
+    swept = lambda name, v: sm.swept_name(name, field, v)  # noqa: E731
     methods = [swept(name, v) for name, _, _ in runs for v in values]
     root = pathlib.Path(args.maps_dir)
     folders = [root / n for n in args.maps.split(",")] if args.maps else sorted(p for p in root.iterdir() if p.is_dir())
@@ -191,15 +184,6 @@ def main(argv=None):
         cfg = ep.config_for(cfg, batch)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), len(worlds))
     run = jax.jit(jax.vmap(lambda w, k, f: ep.run_episode(w, k, f, config=cfg), in_axes=(0, 0, None)))
-    if field is not None:  # the batch repeated once per value, one EpisodeParams leaf per episode
-        e = len(worlds)
-        batch_run = world.stack_worlds(worlds * len(values))
-        keys_run = jnp.concatenate([keys] * len(values))
-        per = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (e * len(values),) + jnp.shape(x)),
-                           cfg.params())
-        per = dataclasses.replace(per, **{field: jnp.repeat(jnp.asarray(values, jnp.float32), e)})
-        sweep_run = jax.jit(jax.vmap(lambda w, k, f, p: ep.run_episode(w, k, f, config=cfg, episode_params=p),
-                                     in_axes=(0, 0, None, 0)))
     print(f"study_maps on {jax.devices()[0].device_kind}, {datetime.date.today()}: {len(maps)} maps x {args.episodes} "
           f"worlds, {args.floors} floor(s), durations {sorted(set(per_map))} s, batch shape {batch.occupancy.shape}, "
           f"clearance_cells {cfg.clearance_cells}, cell_size {cfg.cell_size:g}",
@@ -217,8 +201,7 @@ def main(argv=None):
         if field is None:
             outs = [(m, jax.block_until_ready(run(batch, keys, flags)))]
         else:
-            both = jax.block_until_ready(sweep_run(batch_run, keys_run, flags, per))
-            outs = [(swept(m, v), jax.tree.map(lambda x, j=j: x[j * e:(j + 1) * e], both)) for j, v in enumerate(values)]
+            outs = [(swept(m, v), out) for v, out in sm.run_swept(cfg, worlds, keys, flags, field, values)]
         wall = time.perf_counter() - t0
         print(f"  {m}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}", flush=True)
         for name, (final, trace) in outs:

@@ -35,6 +35,7 @@ import time
 import types
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from sb2g_jax import episode as ep
@@ -121,6 +122,41 @@ def print_tables(rows) -> None:
               f"(means over the {by['sb2g']['all_done']} and {by['oracle']['all_done']} episodes that did)")
 
 
+def parse_sweep(text):
+    """``--sweep FIELD=V1,V2,...``: ``(field, [values])``, or ``(None, [None])`` for no sweep."""
+    if not text:
+        return None, [None]
+    scalar = [f for f in ep.EPISODE_PARAMS if f != "merge_radius"]
+    field, _, vals = text.partition("=")
+    try:
+        values = [float(v) for v in vals.split(",")] if vals else []
+    except ValueError:
+        values = []
+    if field not in scalar or not values:
+        raise SystemExit(f"--sweep: FIELD=V1,V2,... with FIELD one of the scalar EpisodeParams fields {scalar}, "
+                         f"got {text!r}")
+    return field, values
+
+
+def swept_name(name: str, field, value) -> str:
+    return name if field is None else f"{name}[{field}={value:g}]"
+
+
+def run_swept(cfg, worlds: list, keys, flags, field: str, values: list) -> list:
+    """Every value of EpisodeParams ``field`` on the same ``worlds`` (a list) and ``keys [E]`` in one
+    compiled call (the batch repeated per value, one traced leaf per episode): ``[(value, (final,
+    trace))]`` with the per-value slices of ``E`` episodes."""
+    e = len(worlds)
+    per = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (e * len(values),) + jnp.shape(x)),
+                       cfg.params())
+    per = dataclasses.replace(per, **{field: jnp.repeat(jnp.asarray(values, jnp.float32), e)})
+    run = jax.jit(jax.vmap(lambda w, k, f, p: ep.run_episode(w, k, f, config=cfg, episode_params=p),
+                           in_axes=(0, 0, None, 0)))
+    both = jax.block_until_ready(run(world.stack_worlds(worlds * len(values)), jnp.concatenate([keys] * len(values)),
+                                     flags, per))
+    return [(v, jax.tree.map(lambda x, j=j: x[j * e:(j + 1) * e], both)) for j, v in enumerate(values)]
+
+
 def save_episodes(path: str, final, trace, worlds) -> None:
     """Write one method's episodes (trace, final metrics and beliefs, hidden objects) to ``path``."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
@@ -153,6 +189,9 @@ def main(argv=None):
     ap.add_argument("--search-fraction", type=float, default=None,
                     help="EpisodeConfig.search_fraction: the planner's sub-batch as a share of the batch; "
                          "default: EpisodeConfig's own")
+    ap.add_argument("--sweep", default=None,
+                    help="FIELD=V1,V2,...: an EpisodeParams field (e.g. coverage_passes=1,2); every value runs on the "
+                         "same worlds and keys in one compiled call per method, reported as METHOD[FIELD=V]")
     ap.add_argument("--coverage-passes", type=float, default=None,
                     help="EpisodeConfig.coverage_passes: passes of the building coverage makes (default the config's)")
     ap.add_argument("--seed", type=int, default=0)
@@ -189,7 +228,9 @@ def main(argv=None):
     if args.coverage_passes is not None:
         cfg = dataclasses.replace(cfg, coverage_passes=args.coverage_passes)
     cfg = cfg.validate()
-    worlds = world.stack_worlds([world.office(k) for k in jax.random.split(jax.random.PRNGKey(args.seed), args.worlds)])
+    field, values = parse_sweep(args.sweep)
+    world_list = [world.office(k) for k in jax.random.split(jax.random.PRNGKey(args.seed), args.worlds)]
+    worlds = world.stack_worlds(world_list)
     keys = jax.random.split(jax.random.PRNGKey(args.seed + 1), args.worlds)
     run = jax.jit(jax.vmap(lambda w, k, f: ep.run_episode(w, k, f, config=cfg), in_axes=(0, 0, None)))
     device = jax.devices()[0].device_kind
@@ -203,16 +244,29 @@ def main(argv=None):
     for i, (name, m, r) in enumerate(runs):
         flags = ep.method_flags(m) if r is None else ep.method_flags(m, traverse_coverage=r[0], traverse_frontier=r[1])
         t0 = time.perf_counter()
-        final, trace = jax.block_until_ready(run(worlds, keys, flags))
+        outs = ([(None, jax.block_until_ready(run(worlds, keys, flags)))] if field is None
+                else run_swept(cfg, world_list, keys, flags, field, values))
         wall = time.perf_counter() - t0
-        s = summarize(final, trace, worlds)
-        if args.out:
-            save_episodes(os.path.join(args.out, f"{name}.npz"), final, trace, worlds)
-        rows.append((name, s, wall))
-        print(f"  {name}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}: inspected {s['inspected'][0]:.2f} "
-              f"± {s['inspected'][1]:.2f}, all inspected {s['all_done']}/{s['episodes']}, "
-              f"false {s['false_inspections'][0]:.2f}, failures {s['failures'][0]:.2f}", flush=True)
+        for v, (final, trace) in outs:
+            label = swept_name(name, field, v)
+            s = summarize(final, trace, worlds)
+            if args.out:
+                save_episodes(os.path.join(args.out, f"{label}.npz"), final, trace, worlds)
+            rows.append((label, s, wall))
+            print(f"  {label}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}: inspected {s['inspected'][0]:.2f} "
+                  f"± {s['inspected'][1]:.2f}, all inspected {s['all_done']}/{s['episodes']}, "
+                  f"false {s['false_inspections'][0]:.2f}, failures {s['failures'][0]:.2f}", flush=True)
     print_tables(rows)
+    if field is not None:
+        by = {m: s for m, s, _ in rows}
+        print(f"\n| method | {field} | inspected: difference to {values[0]:g} | 95% CI | all inspected |")
+        print("|---|---|---|---|---|")
+        for name, _, _ in runs:
+            base = by[swept_name(name, field, values[0])]["counts"]
+            for v in values[1:]:
+                s = by[swept_name(name, field, v)]
+                d, hw = paired_difference(s["counts"], base)
+                print(f"| {name} | {v:g} | {d:+.2f} | ±{hw:.2f} | {s['all_done']}/{s['episodes']} |")
 
 
 if __name__ == "__main__":

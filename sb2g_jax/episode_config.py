@@ -175,8 +175,8 @@ class EpisodeConfig:
         if not (self.visit_radius >= 0 and self.frontier_min_dist >= 0):
             raise ValueError(f"EpisodeConfig.visit_radius and frontier_min_dist must be >= 0 m, got {self.visit_radius}, "
                              f"{self.frontier_min_dist}")
-        if not (self.coverage_passes >= 1 and math.isfinite(self.coverage_passes)):
-            raise ValueError(f"EpisodeConfig.coverage_passes must be a finite number >= 1 (passes of the building), "
+        if not self.coverage_passes >= 1:  # inf: tour until the episode ends
+            raise ValueError(f"EpisodeConfig.coverage_passes must be >= 1 (passes of the building; inf: no limit), "
                              f"got {self.coverage_passes}")
         if not 0 <= self.trail_radius < self.sim.robot_radius:
             raise ValueError(f"EpisodeConfig.trail_radius must be in [0, sim.robot_radius = {self.sim.robot_radius}) m "
