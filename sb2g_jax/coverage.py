@@ -10,7 +10,7 @@ another target becomes marginally nearer.
 
 Passes. When the robot knows of no coverage target anywhere (none on its floor, reachable or not,
 and no other floor open) and the building has had fewer than ``coverage_passes`` passes
-(``EpisodeParams``; default 1: one pass, then the robot stands), coverage starts another pass of
+(``EpisodeParams``; default inf: no limit; 1: one pass, then the robot stands), coverage starts another pass of
 the whole building: the robot forgets which free cells its cameras covered (``next_pass`` clears
 them on every floor at the end of the decision) and where it has been, and every floor opens again.
 It tours the building once more with the map it has, and objects its belief lost (a slot recycled or

@@ -129,8 +129,10 @@ class EpisodeConfig:
     # Under vmap the planner runs on sub-batches of this fraction of the batch, holding the
     # episodes that search at that decision (bnb.search_where); speed only, not results.
     search_fraction: float = 0.25
-    # Passes of the whole building coverage makes before the robot stands (coverage's docstring).
-    coverage_passes: float = 1.0
+    # Passes of the whole building coverage makes before the robot stands (coverage's docstring);
+    # inf: it tours until the episode ends. A robot that had covered everything it knew of stood for
+    # the rest of its episode while objects it had lost remained (benchmarks/RESULTS.md, "Session 18").
+    coverage_passes: float = float("inf")
 
     def __post_init__(self):
         if self.planner is None:

@@ -249,7 +249,8 @@ def test_a_covered_building_starts_another_pass_only_while_passes_are_left():
     ``coverage_passes`` 2 the first time starts a second pass of the building (visited cells
     forgotten, every floor open again, the camera coverage of every floor cleared at the decision's
     end, every floor covered for the stair rule from then on); the second time, with another floor
-    still open, and with the default of one pass, the robot does not start one."""
+    still open, and with one pass, the robot does not start one; with the default (no limit) it
+    always does."""
     from sb2g_jax import mapping
     from sb2g_jax.behaviors import MemoryShape
 
@@ -275,7 +276,10 @@ def test_a_covered_building_starts_another_pass_only_while_passes_are_left():
     assert not bool(second.next_pass) and int(m2.passes) == 1  # passes used up
     _, open_elsewhere = coverage.prepare(memory._replace(open_floors=jnp.array([True, True])), ctx, two)
     assert not bool(open_elsewhere.next_pass)  # the stair transfer goes there first
-    _, once = coverage.prepare(memory, ctx, ep.EpisodeConfig())
+    _, once = coverage.prepare(memory, ctx, ep.EpisodeConfig(coverage_passes=1.0))
     assert not bool(once.next_pass) and int(once.passes) == 0
+    many = memory._replace(passes=jnp.int32(1000))
+    _, again = coverage.prepare(many, ctx, ep.EpisodeConfig())
+    assert bool(again.next_pass) and int(again.passes) == 1001
     with pytest.raises(ValueError, match="coverage_passes"):
         ep.EpisodeConfig(coverage_passes=0.5).validate()
