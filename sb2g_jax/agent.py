@@ -362,17 +362,19 @@ def reopen_rejected(objects: bel.ObjectBelief, before: bel.ObjectBelief, rejecti
     return objects.replace(status=jnp.where(again, TO_INSPECT, objects.status)), rejections
 
 
-def traversal_allowed(coverage, has_target, target_dist, flags) -> chex.Array:
+def traversal_allowed(coverage, has_target, target_dist, flags, passes=0) -> chex.Array:
     """``[]`` bool: the stair traversal rule of ``flags`` (``episode.MethodFlags``) holds on this floor.
 
     Args:
       coverage: ``[]`` camera coverage of the floor's known free space (0..1).
       has_target: ``[]`` bool, a coverage target is left on the floor.
       target_dist: ``[]`` m, geodesic distance to the nearest one (inf: none reachable).
+      passes: ``[]`` int, coverage passes of the building finished (``CoverageInputs.passes``): after
+        one every floor counts as covered (its camera coverage was forgotten, not its exploration).
     The oracle knows the building: it may always traverse.
     """
     return ((coverage >= flags.traverse_coverage) | ~has_target | (target_dist > flags.traverse_frontier)
-            | flags.oracle)
+            | (passes >= 1) | flags.oracle)
 
 
 def drift_growth(objects: bel.ObjectBelief, robot_pose: chex.Array, d_odom_cov: chex.Array) -> bel.ObjectBelief:

@@ -149,6 +149,12 @@ def goal_progress(field: chex.Array, start_cell: chex.Array, end_cell: chex.Arra
     return (jnp.where(reset, jnp.inf, best), jnp.where(reset, 0, stall).astype(jnp.int32), blocked)
 
 
+def open_elsewhere(open_floors: chex.Array, floor) -> chex.Array:
+    """``[]`` bool: a floor other than ``floor`` still had a coverage target when the robot last
+    stood there (``open_floors [F]``, ``CoverageMemory.open_floors``)."""
+    return jnp.any(open_floors & (jnp.arange(open_floors.shape[0]) != floor))
+
+
 def init_memory(shape: MemoryShape) -> CoverageMemory:
     return CoverageMemory(goal=jnp.full(2, jnp.nan), best=jnp.full((), jnp.inf), stall=jnp.zeros((), jnp.int32),
                           visited=jnp.zeros((shape.num_floors, shape.height, shape.width), bool),
@@ -206,8 +212,7 @@ def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[Co
     sealed = ~has_frontier & left & ~v.climbing
     squeeze = jnp.where(memory.squeeze > 0, memory.squeeze - 1, jnp.where(sealed, cfg.squeeze_decisions, 0))
     # Nothing left anywhere the robot knows of: another pass of the building while passes are left.
-    elsewhere = jnp.any(open_floors & (jnp.arange(open_floors.shape[0]) != floor))
-    again = ~left & ~elsewhere & ~v.climbing & (memory.passes + 1 < cfg.coverage_passes)
+    again = ~left & ~open_elsewhere(open_floors, floor) & ~v.climbing & (memory.passes + 1 < cfg.coverage_passes)
     passes = memory.passes + again.astype(jnp.int32)
     inputs = CoverageInputs(goal=f_goal, has_target=has_frontier, covered_fraction=mapping.coverage_fraction(v.fmap),
                             target_dist=d_target, passes=passes, next_pass=again)
@@ -255,5 +260,5 @@ def coverage(config) -> Behavior:
     return Behavior(name=NAME, policy=policy, done=lambda ctx, target: jnp.zeros((), bool), memory=memory)
 
 
-__all__ = ["NAME", "CoverageMemory", "CoverageInputs", "init_memory", "prepare", "next_pass", "update", "coverage",
+__all__ = ["NAME", "CoverageMemory", "CoverageInputs", "init_memory", "open_elsewhere", "prepare", "next_pass", "update", "coverage",
            "coverage_exclusion", "drop_blocked_goal", "no_motion", "goal_progress"]

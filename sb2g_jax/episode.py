@@ -317,8 +317,8 @@ def _decide(world, state: EpisodeState, flags, params, belief_params, thresholds
     with jax.named_scope("prepare"):
         memory, inputs = gr.prepare(graph, state.memory, ctx)
         start: cov.CoverageInputs = inputs[cov.NAME]
-        covered = traversal_allowed(start.covered_fraction, start.has_target, start.target_dist, flags) | (
-            start.passes >= 1)  # after a building pass every floor counts as covered
+        covered = traversal_allowed(start.covered_fraction, start.has_target, start.target_dist, flags,
+                                    passes=start.passes)
         ctx = ctx._replace(floor_covered=covered, memory=memory, inputs=inputs)
     with jax.named_scope("transition"):
         done_now = gr.done(graph, state.node, state.target, ctx)

@@ -108,8 +108,7 @@ def _transfer(tol):
         mem, inputs = _owned(ctx.memory, cov.NAME), _owned(ctx.inputs, cov.NAME)
         if mem is None or inputs is None:
             return gr.EdgeResult(fire=jnp.zeros((), bool), target=jnp.int32(gr.NO_TARGET))
-        open_floors = mem.open_floors
-        elsewhere = jnp.any(open_floors & (jnp.arange(open_floors.shape[0]) != ctx.floor))
+        elsewhere = cov.open_elsewhere(mem.open_floors, ctx.floor)
         ok = (o.active & (o.status == INSPECTED) & (o.floor == ctx.floor) & (o.class_probs[:, STAIRS] > th.behavior_prob)
               & _at_floor_level(ctx, tol))
         fire = ~inputs.has_target & elsewhere & jnp.any(ok) & ~ctx.extra.climbing

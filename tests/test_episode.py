@@ -98,6 +98,9 @@ def test_traversal_rule():
     far = ep.method_flags("sb2g", traverse_frontier=10.0)
     assert not allowed(0.5, True, 9.9, far) and allowed(0.5, True, 10.1, far)
     assert allowed(0.0, True, 0.0, ep.method_flags("oracle"))
+    # After a coverage pass of the building every floor counts as covered.
+    assert bool(ep.traversal_allowed(jnp.float32(0.1), jnp.bool_(True), jnp.float32(1.0), default, passes=jnp.int32(1)))
+    assert not bool(ep.traversal_allowed(jnp.float32(0.1), jnp.bool_(True), jnp.float32(1.0), default, passes=jnp.int32(0)))
     for bad in (dict(traverse_coverage=1.5), dict(traverse_coverage=-0.1), dict(traverse_frontier=-1.0),
                 dict(traverse_frontier=float("nan"))):
         with pytest.raises(ValueError, match="traverse_"):
