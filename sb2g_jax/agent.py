@@ -58,6 +58,35 @@ def squeeze_clearance(clearance, resolution):
     return jnp.maximum(clearance - resolution, 0.5 * resolution + 1e-3)
 
 
+def escape_cells(occupied: chex.Array, cell: chex.Array, radius: int, reach: int) -> chex.Array:
+    """``[H, W] bool``: the cells within ``radius`` (Chebyshev, static) of ``cell`` (``[2]`` int,
+    in bounds) that are no nearer a cell of ``occupied`` (``[H, W] bool``) than ``cell`` is.
+
+    Distances run between cell centres and are looked up within ``reach`` cells (static; farther
+    walls count as infinitely far, and cells off the grid as occupied). A robot standing in a
+    wall's margin leaves it through these cells, away from the wall or along it, and never
+    deeper into a gap between two walls.
+    """
+    h, w = occupied.shape
+    pad = radius + reach
+    occ = jnp.pad(occupied, pad, constant_values=True)
+    win = jax.lax.dynamic_slice(occ, (cell[0], cell[1]), (2 * pad + 1, 2 * pad + 1))  # centred on cell
+    side = 2 * radius + 1
+    wall = jnp.full((side, side), jnp.inf)
+    for dr in range(-reach, reach + 1):
+        for dc in range(-reach, reach + 1):
+            d = float(np.hypot(dr, dc))
+            if d > reach:
+                continue
+            hit = win[reach + dr:reach + dr + side, reach + dc:reach + dc + side]
+            wall = jnp.minimum(wall, jnp.where(hit, d, jnp.inf))
+    ok = wall >= wall[radius, radius]
+    rr, cc = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
+    dr_, dc_ = rr - cell[0], cc - cell[1]
+    inside = (jnp.abs(dr_) <= radius) & (jnp.abs(dc_) <= radius)
+    return inside & ok[jnp.clip(dr_ + radius, 0, side - 1), jnp.clip(dc_ + radius, 0, side - 1)]
+
+
 def view(maps: mapping.MapState, pose, floor, *, floor_height, climbing, goal_reachable, flags, config,
          squeeze=False) -> beh.AgentView:
     """The robot's view of its floor at a decision (``plan`` left empty; ``agent.plan`` fills it).
@@ -77,8 +106,10 @@ def view(maps: mapping.MapState, pose, floor, *, floor_height, climbing, goal_re
     h, w = grid.data.shape
     rr, cc = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
     # The robot may stand in the inflated margin of a wall (contacts let it closer than the
-    # planner's clearance): free cells right around it stay passable so that it can leave.
-    escape = (jnp.maximum(jnp.abs(rr - cell[0]), jnp.abs(cc - cell[1])) <= cfg.escape_cells) & (
+    # planner's clearance): free cells right around it stay passable so that it can leave, those
+    # no nearer a mapped wall than its own cell (escape_cells). Nearer ones led paths into gaps the
+    # body does not fit, where it stood wedged between two walls for the rest of the episode.
+    escape = escape_cells(grid.data == OCCUPIED, cell, cfg.escape_cells, cfg.clearance_cells + 1) & (
         grid.data != OCCUPIED)
     escape = escape.at[cell[0], cell[1]].set(True)
     # Doorways whose passable cells meet only diagonally in the robot's map are joined (walls

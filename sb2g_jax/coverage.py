@@ -1,9 +1,10 @@
 """Geometric coverage (paper section IV-B): the start behaviour, its targets, and the state it keeps.
 
 Coverage drives to the nearest coverage target: the informative frontier of the robot's occupancy
-map (``mapping.informative_frontier``) or free space its cameras have not yet covered, leaving out
-targets within ``frontier_min_dist`` of the robot and, for good, those within ``visit_radius`` of a
-pose it decided at (``coverage_exclusion``), and dropping a goal it makes no progress to
+map (``mapping.informative_frontier``) or, once no frontier is left or when it is nearer by more
+than ``unseen_penalty`` (``EpisodeParams``; default inf: frontiers first), free space its cameras
+have not yet covered, leaving out targets within ``frontier_min_dist`` of the robot and, for good,
+those within ``visit_radius`` of a pose it decided at (``coverage_exclusion``), and dropping a goal it makes no progress to
 (``no_motion``, ``goal_progress``, ``drop_blocked_goal``). It keeps driving to its previous goal
 while that is still a target and was reachable (commitment), instead of switching whenever
 another target becomes marginally nearer.
@@ -188,14 +189,20 @@ def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[Co
                                                reach_cells=cfg.frontier_reach_cells, from_robot=from_robot)
     g_unseen, has_unseen = nav.frontier_goal(grid, pose, passable, unseen & ~excluded, max_iters=cfg.nav_iters,
                                              reach_cells=cfg.frontier_reach_cells, from_robot=from_robot)
-    f_goal = jnp.where(has_explore, g_explore, g_unseen)
+    # The nearest frontier first, unless camera-unseen space is nearer by more than unseen_penalty
+    # (inf: every frontier first): a frontier tour leaves the cameras' targets behind it, and
+    # covering them then means walking the floor again.
+    d_explore = jnp.min(jnp.where(g_explore, from_robot, jnp.inf)) * grid.resolution
+    d_unseen = jnp.min(jnp.where(g_unseen, from_robot, jnp.inf)) * grid.resolution
+    use_explore = has_explore & ~(has_unseen & (d_unseen + cfg.unseen_penalty < d_explore))
+    f_goal = jnp.where(use_explore, g_explore, g_unseen)
     has_frontier = has_explore | has_unseen
     # Commitment: keep driving to the previous goal (set only while coverage was active) while it
     # is still a target and was reachable.
     prev = memory.goal
     d_prev = jnp.hypot((cc + 0.5) * grid.resolution + grid.origin[0] - prev[0],
                        (rr + 0.5) * grid.resolution + grid.origin[1] - prev[1])
-    targets = jnp.where(has_explore, explore, unseen) & ~excluded
+    targets = jnp.where(use_explore, explore, unseen) & ~excluded
     kept = passable & nav.dilate(targets, cfg.frontier_reach_cells) & (d_prev <= 1.0)
     keep = v.goal_reachable & jnp.any(kept) & jnp.isfinite(prev[0])
     f_goal = jnp.where(keep, kept, f_goal)

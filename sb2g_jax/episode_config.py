@@ -116,6 +116,10 @@ class EpisodeConfig:
     # robot need not walk to its far end.
     coverage_range: float = 6.0
     coverage_rays: int = 13  # rays per camera for coverage (about 0.7 m apart at 6 m)
+    # m: coverage drives to the nearest camera-unseen target instead of the nearest frontier when
+    # the unseen one is nearer by more than this (coverage.prepare); inf: every frontier first (the
+    # LIDAR maps rooms through their doorways, and the cameras' targets wait for a second tour).
+    unseen_penalty: float = float("inf")
     inspect_tolerance: float = 1.0  # m: a true object this close to the inspected slot is the one read
     arrival_radius: float = 2.0  # m: stair slots this close to where a traversal ends are that staircase
     association: str = "gated"
@@ -177,6 +181,9 @@ class EpisodeConfig:
         if not (self.visit_radius >= 0 and self.frontier_min_dist >= 0):
             raise ValueError(f"EpisodeConfig.visit_radius and frontier_min_dist must be >= 0 m, got {self.visit_radius}, "
                              f"{self.frontier_min_dist}")
+        if not self.unseen_penalty >= 0:  # inf: frontiers first
+            raise ValueError(f"EpisodeConfig.unseen_penalty must be >= 0 m (inf: every frontier first), "
+                             f"got {self.unseen_penalty}")
         if not self.coverage_passes >= 1:  # inf: tour until the episode ends
             raise ValueError(f"EpisodeConfig.coverage_passes must be >= 1 (passes of the building; inf: no limit), "
                              f"got {self.coverage_passes}")
@@ -246,7 +253,7 @@ def config_for(config: EpisodeConfig, world) -> EpisodeConfig:
 # may be None, search_fraction the planner's sub-batch).
 EPISODE_PARAMS = ("visit_radius", "frontier_min_dist", "stuck_move", "stuck_turn", "stuck_progress",
                   "turn_in_place", "inspect_tolerance", "arrival_radius", "merge_radius", "merge_prob", "trail_radius",
-                  "coverage_passes")
+                  "coverage_passes", "unseen_penalty")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -272,6 +279,7 @@ class EpisodeParams:
     merge_prob: Any  # []: class probability both slots need to merge
     trail_radius: Any  # [] m: cells this close to the pose estimate join the robot's trail
     coverage_passes: Any  # []: passes of the whole building coverage makes before the robot stands
+    unseen_penalty: Any  # [] m: a camera-unseen target beats the nearest frontier when nearer by more
 
     def validate(self) -> "EpisodeParams":
         """Raises ``ValueError`` naming the field when a concrete value is out of range (the ranges

@@ -4,6 +4,8 @@ odometry drift grown into the belief, rejected slots reopened."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sb2g_jax import agent
 from sb2g_jax import belief as bel
@@ -175,3 +177,67 @@ def test_update_trail_marks_the_floor_under_the_robot_and_not_mid_climb():
     off = agent.update_trail(maps, SimpleNamespace(odom_pose=jnp.array([-3.0, 9.0, 0.3, 0.0]), climbing=jnp.zeros((), bool)),
                              floor_height=5.0, config=cfg)
     assert not np.asarray(off.trail).any()  # off the grid: nothing marked, nothing wrapped
+
+
+def _escape_brute_force(occ, cell, radius, reach):
+    """``agent.escape_cells`` from its definition, in NumPy float64."""
+    h, w = occ.shape
+
+    def wall_dist(r, c):
+        best = np.inf
+        for dr in range(-reach, reach + 1):
+            for dc in range(-reach, reach + 1):
+                d = np.hypot(dr, dc)
+                if d > reach:
+                    continue
+                rr, cc = r + dr, c + dc
+                wall = occ[rr, cc] if (0 <= rr < h and 0 <= cc < w) else True  # off the grid: occupied
+                if wall:
+                    best = min(best, d)
+        return best
+
+    own = wall_dist(*cell)
+    out = np.zeros((h, w), bool)
+    for r in range(max(cell[0] - radius, 0), min(cell[0] + radius, h - 1) + 1):
+        for c in range(max(cell[1] - radius, 0), min(cell[1] + radius, w - 1) + 1):
+            out[r, c] = wall_dist(r, c) >= own
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(0, 8), st.integers(0, 9), st.integers(1, 3), st.integers(1, 3),
+       st.floats(0.0, 0.5))
+def test_escape_cells_match_brute_force(seed, r, c, radius, reach, density):
+    occ = np.random.default_rng(seed).random((9, 10)) < density
+    got = np.asarray(agent.escape_cells(jnp.asarray(occ), jnp.array([r, c]), radius, reach))
+    np.testing.assert_array_equal(got, _escape_brute_force(occ, (r, c), radius, reach))
+
+
+def test_a_gap_narrower_than_the_body_is_no_escape():
+    # Evidence (benchmarks/RESULTS.md, "Session 19"): the oracle stood 100-290 s wedged between a
+    # wall and a wall corner 0.5 m apart on aces_ut_austin (3 of 5 episodes, at one place) and
+    # mit_building31, driving into the gap the escape cells opened.
+    """The robot's cell touches a wall corner diagonally (up left) and has a wall two cells below:
+    the free cells between them, nearer a wall than the robot, are not passable (the gap is 0.5 m,
+    the body 0.6 m); the cells behind it, no nearer a wall, are."""
+    from sb2g_jax import episode as ep, mapping
+
+    h, w = 15, 15
+    lo = np.full((h, w), mapping.L_MIN, np.float32)
+    lo[8, 5:7] = lo[5, 6:8] = mapping.L_MAX  # walls: up left of the robot, and below it
+    m = mapping.init_map(h, w, 0.25).replace(log_odds=jnp.asarray(lo))
+    maps = jax.tree.map(lambda x: x[None], m)
+    cfg = ep.EpisodeConfig().validate()
+    pose = jnp.array([7.95 * 0.25, 7.2 * 0.25, 0.3, np.pi])  # cell (7, 7), heading west into the gap
+    v = agent.view(maps, pose, 0, floor_height=5.0, climbing=False, goal_reachable=jnp.ones((), bool),
+                   flags=ep.method_flags("oracle"), config=cfg)
+    from sb2g_jax import navigation as nav
+
+    path = np.asarray(v.path_passable)
+    for cell in ((7, 6), (7, 5), (6, 6), (6, 7)):  # into the gap
+        assert not path[cell], cell
+    for cell in ((7, 8), (7, 9), (8, 8), (8, 9)):  # back out, east
+        assert path[cell], cell
+    assert path[7, 7]
+    field = np.asarray(nav.distance_field(v.path_passable, jnp.zeros((h, w), bool).at[7, 7].set(True), max_iters=64))
+    assert 8.0 < field[7, 3] < np.inf  # west of the gap: round the walls (11.4 cells), not 4 cells through it

@@ -283,3 +283,41 @@ def test_a_covered_building_starts_another_pass_only_while_passes_are_left():
     assert bool(again.next_pass) and int(again.passes) == 1001
     with pytest.raises(ValueError, match="coverage_passes"):
         ep.EpisodeConfig(coverage_passes=0.5).validate()
+
+
+@pytest.mark.parametrize("penalty,want", [(float("inf"), "frontier"), (5.0, "frontier"), (0.0, "unseen"), (1.0, "unseen")])
+def test_unseen_space_nearer_by_more_than_the_penalty_comes_before_the_frontier(penalty, want):
+    """A floor mapped free but for an unexplored band 4.5 m east of the robot (a frontier whose
+    approach cells start 2.5 m away) and a corner its cameras have not seen 0.5 m from the
+    approach cells nearest the robot: with ``unseen_penalty`` inf (frontiers first) or 5 m the
+    goal serves the frontier, with 0 or 1 m the unseen corner (nearer by 2 m)."""
+    from sb2g_jax import graph as gr, mapping
+    from sb2g_jax.behaviors import MemoryShape
+
+    from agent_views import TH, view  # tests/ is on sys.path (rootdir conftest)
+
+    n = 16
+    log_odds = np.full((n, n), -5.0, np.float32)
+    log_odds[:, 14:] = 0.0  # unknown: the frontier is column 13
+    seen = np.ones((n, n), bool)
+    seen[0:4, 0:4] = False  # 16 free cells the cameras have not covered (uncovered_min_cells 12)
+    fmap = mapping.init_map(n, n, resolution=0.5, origin=(-4.0, -4.0))
+    fmap = fmap.replace(log_odds=jnp.asarray(log_odds), coverage=jnp.asarray(seen))
+    grid = mapping.occupancy_grid(fmap)
+    cell = jnp.array([8, 4], jnp.int32)  # row 8, column 4
+    pose = jnp.array([-4.0 + 4.5 * 0.5, -4.0 + 8.5 * 0.5, 0.0, 0.0])
+    free = jnp.asarray(log_odds < 0)
+    v = view(grid=grid, fmap=fmap, passable=free, known_passable=free, path_passable=free, cell=cell, cell0=cell)
+    ctx = gr.Context(objects=None, robot_pose=pose, floor=jnp.int32(0), floor_covered=jnp.asarray(False),
+                     behavior_done=jnp.asarray(False), thresholds=TH, extra=v)
+    cfg = ep.EpisodeConfig(unseen_penalty=penalty).validate()
+    mem = coverage.init_memory(MemoryShape(num_floors=1, height=n, width=n))
+    _, inputs = coverage.prepare(mem, ctx, cfg)
+    cols = np.nonzero(np.asarray(inputs.goal).any(0))[0]
+    assert bool(inputs.has_target) and cols.size
+    assert ("unseen" if cols.max() <= 7 else "frontier") == want, cols
+
+
+def test_a_negative_unseen_penalty_is_refused():
+    with pytest.raises(ValueError, match="unseen_penalty"):
+        ep.EpisodeConfig(unseen_penalty=-1.0).validate()
