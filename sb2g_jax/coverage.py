@@ -4,20 +4,21 @@ Coverage drives to the nearest coverage target: the informative frontier of the 
 map (``mapping.informative_frontier``) or, once no frontier is left or when it is nearer by more
 than ``unseen_penalty`` (``EpisodeParams``; default inf: frontiers first), free space its cameras
 have not yet covered, leaving out targets within ``frontier_min_dist`` of the robot and, for good,
-those within ``visit_radius`` of a pose it decided at (``coverage_exclusion``), and dropping a goal it makes no progress to
-(``no_motion``, ``goal_progress``, ``drop_blocked_goal``). It keeps driving to its previous goal
-while that is still a target and was reachable (commitment), instead of switching whenever
-another target becomes marginally nearer.
+those within ``visit_radius`` of a pose it decided at (``coverage_exclusion``), and dropping a goal
+it makes no progress to (``no_motion``, ``goal_progress``, ``drop_blocked_goal``). It keeps driving
+to its previous goal while that is still a target and was reachable (commitment), instead of
+switching whenever another target becomes marginally nearer.
 
-Passes. When the robot knows of no coverage target anywhere (none on its floor, reachable or not,
-and no other floor open) and the building has had fewer than ``coverage_passes`` passes
-(``EpisodeParams``; default inf: no limit; 1: one pass, then the robot stands), coverage starts another pass of
-the whole building: the robot forgets which free cells its cameras covered (``next_pass`` clears
-them on every floor at the end of the decision) and where it has been, and every floor opens again.
-It tours the building once more with the map it has, and objects its belief lost (a slot recycled or
-merged away) or gave up (``REJECTED``; ``agent.reopen_rejected``) are seen again on the way; the
-stair transfer (``sb2g_graph``) takes it to the other floors once its own is done. After a pass
-every floor counts as covered for the stair traversal rule (``CoverageInputs.passes``).
+Passes. When the robot knows of no coverage target anywhere (none on its floor, or none it can reach
+with the squeeze clearance, and no other floor open) and the building has had fewer than
+``coverage_passes`` passes (``EpisodeParams``; default inf: no limit; 1: one pass, then the robot
+stands), coverage starts another pass of the whole building: the robot forgets which free cells its
+cameras covered (``next_pass`` clears them on every floor at the end of the decision) and where it
+has been, and every floor opens again. It tours the building once more with the map it has, and
+objects its belief lost (a slot recycled or merged away) or gave up (``REJECTED``;
+``agent.reopen_rejected``) are seen again on the way; the stair transfer (``sb2g_graph``) takes it
+to the other floors once its own is done. After a pass every floor counts as covered for the stair
+traversal rule (``CoverageInputs.passes``).
 
 The behaviour owns its state (``CoverageMemory``: the goal it drove to, the progress made to it,
 the visited cells per floor, which floors still had a target when the robot last stood there, and
@@ -218,9 +219,14 @@ def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[Co
     left = jnp.any((explore | unseen) & ~excluded)
     sealed = ~has_frontier & left & ~v.climbing
     squeeze = jnp.where(memory.squeeze > 0, memory.squeeze - 1, jnp.where(sealed, cfg.squeeze_decisions, 0))
-    # Nothing left anywhere the robot knows of: another pass of the building while passes are left.
-    again = ~left & ~open_elsewhere(open_floors, floor) & ~v.climbing & (memory.passes + 1 < cfg.coverage_passes)
+    # Nothing left anywhere the robot knows of, or only targets it cannot reach even in a squeeze
+    # (this decision's view had the squeeze clearance): another pass of the building while passes
+    # are left. Free cells a map holds where no robot can go (seen through a window, beyond a
+    # wall, LIDAR streaks outside the building) would otherwise keep it standing for good.
+    unreachable_only = ~has_frontier & (~left | (memory.squeeze > 0))
+    again = unreachable_only & ~open_elsewhere(open_floors, floor) & ~v.climbing & (memory.passes + 1 < cfg.coverage_passes)
     passes = memory.passes + again.astype(jnp.int32)
+    squeeze = jnp.where(again, 0, squeeze)  # the new pass's targets lie where the body went
     inputs = CoverageInputs(goal=f_goal, has_target=has_frontier, covered_fraction=mapping.coverage_fraction(v.fmap),
                             target_dist=d_target, passes=passes, next_pass=again)
     visited = memory.visited.at[floor].set(visited) & ~again

@@ -321,3 +321,47 @@ def test_unseen_space_nearer_by_more_than_the_penalty_comes_before_the_frontier(
 def test_a_negative_unseen_penalty_is_refused():
     with pytest.raises(ValueError, match="unseen_penalty"):
         ep.EpisodeConfig(unseen_penalty=-1.0).validate()
+
+
+def test_targets_out_of_reach_even_in_a_squeeze_do_not_stop_the_passes():
+    # Evidence (benchmarks/RESULTS.md, "Session 19"): on the real maps coverage stood IDLE on
+    # floors it had covered (camera coverage 0.90-0.97) for the rest of the episode, 5 of 5
+    # coverage_inspect episodes on ipa_office_stuttgart, while free cells it could not reach remained.
+    """A floor mapped and seen but for a walled-in pocket of free space the cameras never saw: the
+    first decision finds no reachable target and starts a squeeze (no pass: the squeeze may reach
+    it); the next one, planned with the squeeze clearance, reaches nothing either and starts
+    another pass of the building."""
+    from sb2g_jax import agent, graph as gr, mapping
+    from sb2g_jax.behaviors import MemoryShape
+    from sb2g_jax.grid import FREE, OCCUPIED
+
+    from agent_views import TH  # tests/ is on sys.path (rootdir conftest)
+
+    cfg = ep.EpisodeConfig().validate()
+    h, w = 24, 24
+    g = np.full((h, w), FREE, np.int8)
+    g[[0, -1], :] = g[:, [0, -1]] = OCCUPIED
+    g[8:23, 8:23] = OCCUPIED
+    g[13:18, 13:18] = FREE  # the pocket: 25 free cells 5 cells deep in a block, beyond any approach cell
+    seen = np.ones((h, w), bool)
+    seen[13:18, 13:18] = False
+    log_odds = np.where(g == OCCUPIED, 2.0, -2.0).astype(np.float32)
+    fmap = mapping.init_map(h, w, resolution=0.25).replace(log_odds=jnp.asarray(log_odds), coverage=jnp.asarray(seen))
+    maps = jax.tree.map(lambda a: a[None], fmap)
+    pose = jnp.array([1.125, 1.125, 0.3, 0.0])  # cell (4, 4)
+    mem = coverage.init_memory(MemoryShape(num_floors=1, height=h, width=w))
+    prep = jax.jit(lambda m, c: coverage.prepare(m, c, cfg))
+    started, targets = [], []
+    for _ in range(3):
+        v = agent.view(maps, pose, jnp.int32(0), floor_height=5.0, climbing=jnp.zeros((), bool),
+                       goal_reachable=jnp.ones((), bool), flags=ep.method_flags("coverage_inspect"), config=cfg,
+                       squeeze=mem.squeeze > 0)
+        ctx = gr.Context(objects=None, robot_pose=pose, floor=jnp.int32(0), floor_covered=jnp.asarray(False),
+                         behavior_done=jnp.asarray(False), thresholds=TH, extra=v)
+        mem, inputs = prep(mem, ctx)
+        targets.append(bool(inputs.has_target))
+        started.append(bool(inputs.next_pass))
+        maps = coverage.next_pass(maps, inputs.next_pass)
+    assert started == [False, True, False] and int(mem.passes) == 1, started
+    assert int(mem.squeeze) == 0  # the pass ends the squeeze
+    assert targets == [False, False, True]  # the new pass: the floor's free space to see again
