@@ -88,7 +88,7 @@ def escape_cells(occupied: chex.Array, cell: chex.Array, radius: int, reach: int
 
 
 def view(maps: mapping.MapState, pose, floor, *, floor_height, climbing, goal_reachable, flags, config,
-         squeeze=False) -> beh.AgentView:
+         squeeze=False, wedged=False) -> beh.AgentView:
     """The robot's view of its floor at a decision (``plan`` left empty; ``agent.plan`` fills it).
 
     Args:
@@ -97,6 +97,8 @@ def view(maps: mapping.MapState, pose, floor, *, floor_height, climbing, goal_re
       config: the ``EpisodeConfig`` (clearance, escape cells).
       squeeze: ``[]`` bool, plan with :func:`squeeze_clearance` instead of ``config.clearance``
         (coverage's recovery once the robot's map seals it in; ``coverage.CoverageMemory.squeeze``).
+      wedged: ``[]`` bool, the escape cells around the robot are only those no nearer a mapped wall
+        than its own cell (:func:`escape_cells`; after the body stuck, ``coverage.wedge_count``).
     """
     cfg = config
     fmap = floor_map(maps, floor)
@@ -106,11 +108,13 @@ def view(maps: mapping.MapState, pose, floor, *, floor_height, climbing, goal_re
     h, w = grid.data.shape
     rr, cc = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
     # The robot may stand in the inflated margin of a wall (contacts let it closer than the
-    # planner's clearance): free cells right around it stay passable so that it can leave, those
-    # no nearer a mapped wall than its own cell (escape_cells). Nearer ones led paths into gaps the
-    # body does not fit, where it stood wedged between two walls for the rest of the episode.
-    escape = escape_cells(grid.data == OCCUPIED, cell, cfg.escape_cells, cfg.clearance_cells + 1) & (
-        grid.data != OCCUPIED)
+    # planner's clearance): free cells right around it stay passable so that it can leave (and pass
+    # a doorway its map narrowed). After a wedge only those no nearer a mapped wall than its own
+    # cell (escape_cells): nearer ones had led the path into a gap narrower than the body, where
+    # it stood between two walls for the rest of the episode.
+    near = jnp.maximum(jnp.abs(rr - cell[0]), jnp.abs(cc - cell[1])) <= cfg.escape_cells
+    off_walls = escape_cells(grid.data == OCCUPIED, cell, cfg.escape_cells, cfg.clearance_cells + 1)
+    escape = jnp.where(wedged, off_walls, near) & (grid.data != OCCUPIED)
     escape = escape.at[cell[0], cell[1]].set(True)
     # Doorways whose passable cells meet only diagonally in the robot's map are joined (walls
     # excepted): without it a room the robot had walked into was sealed behind it.

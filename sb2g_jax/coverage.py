@@ -22,9 +22,11 @@ traversal rule (``CoverageInputs.passes``).
 
 The behaviour owns its state (``CoverageMemory``: the goal it drove to, the progress made to it,
 the visited cells per floor, which floors still had a target when the robot last stood there, and
-the decisions left in a squeeze: planning with less clearance once the robot's map seals it in) and prepares, at every decision whatever node is active, its inputs
-(``CoverageInputs``: the goal cells, whether any target is left, the floor's camera coverage and
-the distance to the nearest target), which the episode's stair traversal rule reads too.
+the decisions left in a squeeze: planning with less clearance once the robot's map seals it in, and
+those left after a wedge: escape cells that keep off the walls once the body stuck in a gap) and
+prepares, at every decision whatever node is active, its inputs (``CoverageInputs``: the goal
+cells, whether any target is left, the floor's camera coverage and the distance to the nearest
+target), which the episode's stair traversal rule reads too.
 """
 
 from __future__ import annotations
@@ -55,6 +57,7 @@ class CoverageMemory(NamedTuple):
     open_floors: chex.Array  # [F] bool the floor had a coverage target at the robot's last decision there (True: not yet stood on)
     squeeze: chex.Array  # [] int32 decisions left that plan with the squeeze clearance (agent.view)
     passes: chex.Array  # [] int32 passes of the building finished that another pass followed
+    wedge: chex.Array  # [] int32 decisions left whose escape cells keep off the walls (agent.view's wedged)
 
 
 class CoverageInputs(NamedTuple):
@@ -161,7 +164,7 @@ def init_memory(shape: MemoryShape) -> CoverageMemory:
     return CoverageMemory(goal=jnp.full(2, jnp.nan), best=jnp.full((), jnp.inf), stall=jnp.zeros((), jnp.int32),
                           visited=jnp.zeros((shape.num_floors, shape.height, shape.width), bool),
                           open_floors=jnp.ones(shape.num_floors, bool), squeeze=jnp.zeros((), jnp.int32),
-                          passes=jnp.zeros((), jnp.int32))
+                          passes=jnp.zeros((), jnp.int32), wedge=jnp.zeros((), jnp.int32))
 
 
 def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[CoverageMemory, CoverageInputs]:
@@ -255,7 +258,22 @@ def update(memory: CoverageMemory, ctx: Context[AgentView], target, out: Outcome
     visited = drop_blocked_goal(memory.visited[ctx.floor], out.plan.goal, caught | stalled, cfg.frontier_reach_cells)
     return CoverageMemory(goal=jnp.where(active, out.goal_xy, jnp.nan), best=best, stall=stall,
                           visited=memory.visited.at[ctx.floor].set(visited), open_floors=memory.open_floors,
-                          squeeze=memory.squeeze, passes=memory.passes)
+                          squeeze=memory.squeeze, passes=memory.passes, wedge=wedge_count(memory.wedge, out, cfg))
+
+
+def wedge_count(wedge, out: Outcome, config) -> chex.Array:
+    """``[]`` int32: decisions left whose escape cells keep off the walls (``agent.view``'s ``wedged``).
+
+    Whatever behaviour was active: a decision that navigated on its floor towards a goal it had not
+    reached (more than a cell to go) without moving or turning (``no_motion``) starts
+    ``config.wedge_decisions`` of them; otherwise the count runs down. The robot's body did not fit
+    where the path led: a gap its escape cells opened between two walls, narrower than the body.
+    """
+    cfg = config
+    to_go = out.field[out.cell[0], out.cell[1]]
+    wedged = ((out.plan.mode == NAVIGATE) & out.on_floor & (to_go > 1.0)
+              & no_motion(out.start_pose, out.end_pose, cfg.stuck_move, cfg.stuck_turn))
+    return jnp.where(wedged, cfg.wedge_decisions, jnp.maximum(wedge - 1, 0)).astype(jnp.int32)
 
 
 def coverage(config) -> Behavior:
@@ -274,4 +292,4 @@ def coverage(config) -> Behavior:
 
 
 __all__ = ["NAME", "CoverageMemory", "CoverageInputs", "init_memory", "open_elsewhere", "prepare", "next_pass", "update", "coverage",
-           "coverage_exclusion", "drop_blocked_goal", "no_motion", "goal_progress"]
+           "coverage_exclusion", "drop_blocked_goal", "no_motion", "goal_progress", "wedge_count"]

@@ -311,7 +311,7 @@ def _decide(world, state: EpisodeState, flags, params, belief_params, thresholds
     with jax.named_scope("view"):
         v = st.view(state.maps, pose, floor, floor_height=fh, climbing=state.sim.climbing,
                        goal_reachable=state.goal_reachable, flags=flags, config=cfg,
-                       squeeze=state.memory[cov.NAME].squeeze > 0)
+                       squeeze=state.memory[cov.NAME].squeeze > 0, wedged=state.memory[cov.NAME].wedge > 0)
     ctx = gr.Context(objects=o, robot_pose=pose, floor=floor, floor_covered=jnp.zeros((), bool),
                      behavior_done=jnp.zeros((), bool), thresholds=thresholds, extra=v)
     with jax.named_scope("prepare"):

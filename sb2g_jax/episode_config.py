@@ -103,6 +103,9 @@ class EpisodeConfig:
     # Decisions a squeeze lasts once coverage finds targets left but none reachable (coverage.prepare):
     # paths then keep squeeze_clearance (one cell less than the body's, at least half a cell).
     squeeze_decisions: int = 10
+    # Decisions after a wedge (a navigating decision without motion, coverage.wedge_count) whose
+    # escape cells keep off the walls (agent.escape_cells): long enough to walk round the gap.
+    wedge_decisions: int = 10
     # rad: heading error above which path following stops to turn before it moves on. pi: never;
     # the legged robot walks sideways and backwards while it turns (within the velocity limits),
     # so stopping to turn only costs time.
@@ -198,10 +201,10 @@ class EpisodeConfig:
         if not (isinstance(self.stuck_target_decisions, int) and self.stuck_target_decisions >= 1):
             raise ValueError(f"EpisodeConfig.stuck_target_decisions must be an int >= 1, got "
                              f"{self.stuck_target_decisions!r}")
-        if not (isinstance(self.squeeze_decisions, int) and not isinstance(self.squeeze_decisions, bool)
-                and self.squeeze_decisions >= 0):
-            raise ValueError(f"EpisodeConfig.squeeze_decisions must be an int >= 0 (0: no squeeze), got "
-                             f"{self.squeeze_decisions!r}")
+        for name in ("squeeze_decisions", "wedge_decisions"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
+                raise ValueError(f"EpisodeConfig.{name} must be an int >= 0 (0: none), got {value!r}")
         if not (isinstance(self.stuck_decisions, int) and self.stuck_decisions >= 1):
             raise ValueError(f"EpisodeConfig.stuck_decisions must be an int >= 1, got {self.stuck_decisions!r}")
         if not (isinstance(self.max_rejections, int) and self.max_rejections >= 1):

@@ -217,9 +217,11 @@ def test_a_gap_narrower_than_the_body_is_no_escape():
     # Evidence (benchmarks/RESULTS.md, "Session 19"): the oracle stood 100-290 s wedged between a
     # wall and a wall corner 0.5 m apart on aces_ut_austin (3 of 5 episodes, at one place) and
     # mit_building31, driving into the gap the escape cells opened.
-    """The robot's cell touches a wall corner diagonally (up left) and has a wall two cells below:
-    the free cells between them, nearer a wall than the robot, are not passable (the gap is 0.5 m,
-    the body 0.6 m); the cells behind it, no nearer a wall, are."""
+    """The robot's cell touches a wall corner diagonally (up left) and has a wall two cells below.
+    Before a wedge the free cells around it are escape cells, the gap between the walls included
+    (a doorway the map narrowed may be wider than its map); after one (``wedged``) the cells nearer a
+    wall than the robot are not passable (the gap is 0.5 m, the body 0.6 m), the cells behind it,
+    no nearer a wall, are, and the way west runs round the walls."""
     from sb2g_jax import episode as ep, mapping
 
     h, w = 15, 15
@@ -229,10 +231,15 @@ def test_a_gap_narrower_than_the_body_is_no_escape():
     maps = jax.tree.map(lambda x: x[None], m)
     cfg = ep.EpisodeConfig().validate()
     pose = jnp.array([7.95 * 0.25, 7.2 * 0.25, 0.3, np.pi])  # cell (7, 7), heading west into the gap
-    v = agent.view(maps, pose, 0, floor_height=5.0, climbing=False, goal_reachable=jnp.ones((), bool),
-                   flags=ep.method_flags("oracle"), config=cfg)
     from sb2g_jax import navigation as nav
 
+    def view(wedged):
+        return agent.view(maps, pose, 0, floor_height=5.0, climbing=False, goal_reachable=jnp.ones((), bool),
+                          flags=ep.method_flags("oracle"), config=cfg, wedged=wedged)
+
+    before = np.asarray(view(False).path_passable)
+    assert before[7, 6] and before[7, 5] and before[6, 6]
+    v = view(True)
     path = np.asarray(v.path_passable)
     for cell in ((7, 6), (7, 5), (6, 6), (6, 7)):  # into the gap
         assert not path[cell], cell

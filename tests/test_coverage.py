@@ -365,3 +365,27 @@ def test_targets_out_of_reach_even_in_a_squeeze_do_not_stop_the_passes():
     assert started == [False, True, False] and int(mem.passes) == 1, started
     assert int(mem.squeeze) == 0  # the pass ends the squeeze
     assert targets == [False, False, True]  # the new pass: the floor's free space to see again
+
+
+def test_a_wedge_is_a_navigating_decision_without_motion_short_of_its_goal():
+    """``coverage.wedge_count``: whatever behaviour navigated, no motion (odometry) more than a cell
+    from the goal starts ``wedge_decisions``; motion, arrival (a cell to go or less), another mode
+    or a decision off the floor count down, never below zero."""
+    cfg = ep.EpisodeConfig(wedge_decisions=7).validate()
+    field = jnp.full((8, 8), 5.0).at[3, 3].set(0.5)
+    plan = beh.plan_of((8, 8), beh.NAVIGATE, goal=jnp.zeros((8, 8), bool).at[0, 0].set(True))
+    still = jnp.array([1.0, 1.0, 0.3, 0.2])
+    moved = still.at[0].add(0.3)
+
+    def out(end=still, cell=(1, 1), mode=beh.NAVIGATE, on_floor=True):
+        return beh.Outcome(plan=plan._replace(mode=jnp.int32(mode)), field=field, goal_xy=jnp.zeros(2),
+                           cell=jnp.array(cell), end_cell=jnp.array(cell), start_pose=still, end_pose=end,
+                           on_floor=jnp.asarray(on_floor), dt=1.0)
+
+    assert int(coverage.wedge_count(jnp.int32(0), out(), cfg)) == 7
+    assert int(coverage.wedge_count(jnp.int32(3), out(), cfg)) == 7
+    for o in (out(end=moved), out(cell=(3, 3)), out(mode=beh.IDLE), out(on_floor=False)):
+        assert int(coverage.wedge_count(jnp.int32(3), o, cfg)) == 2
+        assert int(coverage.wedge_count(jnp.int32(0), o, cfg)) == 0
+    with pytest.raises(ValueError, match="wedge_decisions"):
+        ep.EpisodeConfig(wedge_decisions=-1).validate()
