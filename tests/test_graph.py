@@ -194,7 +194,8 @@ def _with_coverage(ctx, *, has_target, open_floors):
     from sb2g_jax import coverage as cov
     mem = cov.CoverageMemory(goal=jnp.full(2, jnp.nan), best=jnp.full((), jnp.inf), stall=jnp.zeros((), jnp.int32),
                              visited=jnp.zeros((2, 16, 16), bool), open_floors=jnp.asarray(open_floors),
-                             squeeze=jnp.zeros((), jnp.int32), passes=jnp.zeros((), jnp.int32))
+                             squeeze=jnp.zeros((), jnp.int32), passes=jnp.zeros((), jnp.int32),
+                             wedge=jnp.zeros((), jnp.int32))
     inputs = cov.CoverageInputs(goal=jnp.zeros((16, 16), bool), has_target=jnp.asarray(has_target),
                                 covered_fraction=jnp.float32(1.0), target_dist=jnp.float32(jnp.inf),
                                 passes=jnp.zeros((), jnp.int32), next_pass=jnp.zeros((), bool))
