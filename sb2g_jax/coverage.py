@@ -194,8 +194,7 @@ def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[Co
     g_unseen, has_unseen = nav.frontier_goal(grid, pose, passable, unseen & ~excluded, max_iters=cfg.nav_iters,
                                              reach_cells=cfg.frontier_reach_cells, from_robot=from_robot)
     # The nearest frontier first, unless camera-unseen space is nearer by more than unseen_penalty
-    # (inf: every frontier first): a frontier tour leaves the cameras' targets behind it, and
-    # covering them then means walking the floor again.
+    # (the default inf: every frontier first, then the unseen space).
     d_explore = jnp.min(jnp.where(g_explore, from_robot, jnp.inf)) * grid.resolution
     d_unseen = jnp.min(jnp.where(g_unseen, from_robot, jnp.inf)) * grid.resolution
     use_explore = has_explore & ~(has_unseen & (d_unseen + cfg.unseen_penalty < d_explore))

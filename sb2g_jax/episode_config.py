@@ -120,8 +120,8 @@ class EpisodeConfig:
     coverage_range: float = 6.0
     coverage_rays: int = 13  # rays per camera for coverage (about 0.7 m apart at 6 m)
     # m: coverage drives to the nearest camera-unseen target instead of the nearest frontier when
-    # the unseen one is nearer by more than this (coverage.prepare); inf: every frontier first (the
-    # LIDAR maps rooms through their doorways, and the cameras' targets wait for a second tour).
+    # the unseen one is nearer by more than this (coverage.prepare); inf: every frontier first, then
+    # the space the cameras have not seen (the LIDAR maps rooms through their doorways from afar).
     unseen_penalty: float = float("inf")
     inspect_tolerance: float = 1.0  # m: a true object this close to the inspected slot is the one read
     arrival_radius: float = 2.0  # m: stair slots this close to where a traversal ends are that staircase
