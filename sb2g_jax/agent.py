@@ -58,9 +58,10 @@ def squeeze_clearance(clearance, resolution):
     return jnp.maximum(clearance - resolution, 0.5 * resolution + 1e-3)
 
 
-def escape_cells(occupied: chex.Array, cell: chex.Array, radius: int, reach: int) -> chex.Array:
+def escape_cells(occupied: chex.Array, cell: chex.Array, radius: int, reach: int, keep_off_walls=True) -> chex.Array:
     """``[H, W] bool``: the cells within ``radius`` (Chebyshev, static) of ``cell`` (``[2]`` int,
-    in bounds) that are no nearer a cell of ``occupied`` (``[H, W] bool``) than ``cell`` is.
+    in bounds); where ``keep_off_walls`` (``[]`` bool), only those no nearer a cell of ``occupied``
+    (``[H, W] bool``) than ``cell`` is.
 
     Distances run between cell centres and are looked up within ``reach`` cells (static; farther
     walls count as infinitely far, and cells off the grid as occupied). A robot standing in a
@@ -84,7 +85,7 @@ def escape_cells(occupied: chex.Array, cell: chex.Array, radius: int, reach: int
     rr, cc = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
     dr_, dc_ = rr - cell[0], cc - cell[1]
     inside = (jnp.abs(dr_) <= radius) & (jnp.abs(dc_) <= radius)
-    return inside & ok[jnp.clip(dr_ + radius, 0, side - 1), jnp.clip(dc_ + radius, 0, side - 1)]
+    return inside & (ok[jnp.clip(dr_ + radius, 0, side - 1), jnp.clip(dc_ + radius, 0, side - 1)] | ~keep_off_walls)
 
 
 def view(maps: mapping.MapState, pose, floor, *, floor_height, climbing, goal_reachable, flags, config,
@@ -112,9 +113,8 @@ def view(maps: mapping.MapState, pose, floor, *, floor_height, climbing, goal_re
     # a doorway its map narrowed). After a wedge only those no nearer a mapped wall than its own
     # cell (escape_cells): nearer ones had led the path into a gap narrower than the body, where
     # it stood between two walls for the rest of the episode.
-    near = jnp.maximum(jnp.abs(rr - cell[0]), jnp.abs(cc - cell[1])) <= cfg.escape_cells
-    off_walls = escape_cells(grid.data == OCCUPIED, cell, cfg.escape_cells, cfg.clearance_cells + 1)
-    escape = jnp.where(wedged, off_walls, near) & (grid.data != OCCUPIED)
+    escape = escape_cells(grid.data == OCCUPIED, cell, cfg.escape_cells, cfg.clearance_cells + 1,
+                          keep_off_walls=wedged) & (grid.data != OCCUPIED)
     escape = escape.at[cell[0], cell[1]].set(True)
     # Doorways whose passable cells meet only diagonally in the robot's map are joined (walls
     # excepted): without it a room the robot had walked into was sealed behind it.

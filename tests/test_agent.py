@@ -211,6 +211,10 @@ def test_escape_cells_match_brute_force(seed, r, c, radius, reach, density):
     occ = np.random.default_rng(seed).random((9, 10)) < density
     got = np.asarray(agent.escape_cells(jnp.asarray(occ), jnp.array([r, c]), radius, reach))
     np.testing.assert_array_equal(got, _escape_brute_force(occ, (r, c), radius, reach))
+    square = np.zeros(occ.shape, bool)
+    square[max(r - radius, 0):r + radius + 1, max(c - radius, 0):c + radius + 1] = True
+    off = np.asarray(agent.escape_cells(jnp.asarray(occ), jnp.array([r, c]), radius, reach, keep_off_walls=False))
+    np.testing.assert_array_equal(off, square)  # before a wedge: every cell of the square
 
 
 def test_a_gap_narrower_than_the_body_is_no_escape():
