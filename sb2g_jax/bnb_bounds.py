@@ -22,13 +22,15 @@ distances (``p0 exp(-dist(m0, [d_lo, d_hi]) / v0)``), sample ``s`` detects at st
 ``u[s, m] >= 1 - p_d[c_s](x_m) >= 1 - p_bar(m)``; otherwise step ``m`` is a miss whatever the pose.
 The inverse-CDF outcome index is non-decreasing in ``p_d`` for a fixed ``u`` (the detection label is
 drawn at ``r = 1 - (1 - u) / p_d``, increasing in ``p_d``), so a detection's label lies between the
-labels drawn at the smallest and the largest ``p_d`` the distances allow (at most ``j_hi``, the one
-drawn at ``p_bar``). A detection also needs ``p_d[c_s](d) >= 1 - u``, i.e.
+labels drawn at the smallest and the largest ``p_d`` the distances allow (``j_lo``, drawn at
+``max(p_low, 1 - u)`` with ``p_low(m) = min p_d[c_s](d)`` over the reachable distances, and ``j_hi``,
+drawn at ``p_bar``). A miss in view needs ``u < 1 - p_d[c_s](d)`` at some reachable ``d``, so only
+``u < 1 - p_low`` can miss in view; a sample above that detects whenever the target is in view. A detection also needs ``p_d[c_s](d) >= 1 - u``, i.e.
 ``|d - m0[c_s]| <= v0[c_s] log(p0[c_s] / (1 - u))``. All of these are widened by small margins
 (``_MARGIN``, ``_LABEL_MARGIN``) against float32 rounding.
 
 *Per-sample pose part ``P_sample``.* A detection with label ``j`` adds precision ``1/sigma^2``,
-``sigma = sigma_pd d + sigma_pb beta + sigma_pl gamma_j >= sigma_pd d_det + sigma_pl min_{j <= j_hi}
+``sigma = sigma_pd d + sigma_pb beta + sigma_pl gamma_j >= sigma_pd d_det + sigma_pl min_{j_lo <= j <= j_hi}
 gamma_j`` (``beta >= 0``, ``d >= d_det = max(d_lo, m0 - window)``). Information only adds, so
 ``A_T <= A_k + sum over the remaining steps where sample s can detect of 1 / that^2``, and ``H_pose``
 (see ``entropy``: ``0.5 sum log(lam / (1 + lam A))``) is decreasing in ``A``; ``H_pose`` at that
@@ -62,14 +64,16 @@ P(o_m | c, x_m)``. For every outcome ``o`` that has positive probability under `
 the ratio ``P(o | c', x_m) / P(o | c, x_m) >= rho_m(c', c)`` with ``rho_m = min(1, rho_det,
 rho_miss)``:
 
-* detection with label ``j`` (only where sample ``s`` can detect, and only ``j <= j_hi``):
+* detection with label ``j`` (only where sample ``s`` can detect, and only ``j_lo <= j <= j_hi``):
   ``(p_d[c'](d) / p_d[c](d)) * (C[c', j] / C[c, j])``; the first factor
   is ``exp(g(d))`` with ``g`` piecewise linear in ``d`` with kinks at ``m0[c], m0[c']``, so its
   minimum over ``[d_lo, min(d_hi, max_range)]`` is attained at an end point or a kink (we take the
   minimum over the end points and every class's ``m0`` clipped into the interval); the second
-  factor is at least ``min_{j <= j_hi, C[c,j] > 0} C[c', j] / C[c, j]``;
-* miss in the FoV: ``(1 - p_d[c'](d)) / (1 - p_d[c](d)) >= 1 - max_d p_d[c'](d)`` (zero, hence a
-  useless but valid bound, when ``p_d[c']`` can reach 1);
+  factor is at least ``min_{j_lo <= j <= j_hi, C[c,j] > 0} C[c', j] / C[c, j]`` (``Problem.log_conf_ratio``
+  holds these minima for every label range);
+* miss in the FoV (only where sample ``s`` can miss in view, ``u < 1 - p_low``):
+  ``(1 - p_d[c'](d)) / (1 - p_d[c](d)) >= (1 - max_d p_d[c'](d)) / (1 - min_d p_d[c](d))`` (numerator and
+  denominator bounded apart; zero, hence a useless but valid bound, when ``p_d[c']`` can reach 1);
 * miss out of the FoV (or occluded): ratio 1.
 
 Hence (per sample) ``L_c' / L_c >= R(c', c) = prod_{m>k} rho_m(c', c)`` whenever ``L_c > 0`` and
@@ -103,7 +107,7 @@ import jax.numpy as jnp
 
 from sb2g_jax import bnb_frame, bnb_shadow, entropy
 from sb2g_jax.bnb_frame import window_max
-from sb2g_jax.bnb_tree import (LABEL_MARGIN, MARGIN, Node, Problem, node_value)
+from sb2g_jax.bnb_tree import MARGIN, Node, Problem, label_range, node_value
 from sb2g_jax.config import PlannerConfig, SensorParams
 
 # Relative slack subtracted from every lower bound: float32 rounding of the objective (a few
@@ -218,28 +222,33 @@ def sample_reach_bounds(prob: Problem, depth, rho_lo, rho_hi, params: SensorPara
     """Per-sample reach bounds of the steps after ``depth`` from planar distances in ``[rho_lo, rho_hi]``:
     the most precision they can add ``[K]`` and ``log R(c', c)`` ``[K, L, L]`` (module docstring)."""
     d_lo, d_hi, visible = reach_intervals(prob, depth, rho_lo, rho_hi, params, config)
-    # Largest detection probability per class over each step's reachable distances. [T, L]
+    # Largest and smallest detection probability per class over each step's reachable distances. [T, L]
     has_p0 = params.p0 > 0
     gap = jnp.maximum(jnp.maximum(d_lo[:, None] - params.m0, params.m0 - d_hi[:, None]), 0.0)
     p_max = jnp.where(has_p0, params.p0 * jnp.exp(-gap / params.v0), 0.0)
     p_max = jnp.minimum(p_max * (1.0 + MARGIN) + MARGIN, 1.0)
+    far = jnp.maximum(jnp.abs(d_lo[:, None] - params.m0), jnp.abs(d_hi[:, None] - params.m0))
+    p_min = jnp.where(has_p0, params.p0 * jnp.exp(-far / params.v0), 0.0)
+    p_min = jnp.maximum(p_min * (1.0 - MARGIN) - MARGIN, 0.0)
 
-    # Which outcomes each sample can still have (CRN): a detection at step m needs u >= 1 - p_d[c_s]
-    # and then its label is at most the one drawn at p_d = p_max; it also needs p_d[c_s](d) >= 1 - u,
-    # i.e. |m0 - d| <= v0 log(p0 / (1 - u)).
+    # Which outcomes each sample can still have (CRN): a detection at step m needs u >= 1 - p_d[c_s],
+    # and then its label lies between the ones drawn at the smallest and the largest p_d of the reach;
+    # it also needs p_d[c_s](d) >= 1 - u, i.e. |m0 - d| <= v0 log(p0 / (1 - u)). A miss in view needs
+    # u < 1 - p_d[c_s](d) at some reachable d.
     cls = prob.classes  # [K]
     u = prob.u[:, 1:]  # [K, T]
-    p_bar = p_max[:, cls].T  # [K, T]
+    p_bar, p_low = p_max[:, cls].T, p_min[:, cls].T  # [K, T]
     can_detect = visible[None, :] & (u >= 1.0 - p_bar)
-    r = (u - (1.0 - p_bar)) / jnp.maximum(p_bar, 1e-30)
-    cum_conf = jnp.cumsum(params.confusion, axis=-1)[cls]  # [K, L]
-    j_hi = jnp.sum(cum_conf[:, None, :-1] <= (r + LABEL_MARGIN)[..., None], axis=-1)  # [K, T]
+    can_miss_in_view = u < 1.0 - p_low
+    j_lo, j_hi = label_range(params, cls[:, None], u, p_low, p_bar)  # [K, T]
     window = params.v0[cls][:, None] * (jnp.log(jnp.where(has_p0[cls], params.p0[cls], 1.0))[:, None]
                                        - jnp.log(jnp.maximum(1.0 - u - MARGIN, 1e-30))) + MARGIN
     d_det = jnp.maximum(d_lo[None, :], params.m0[cls][:, None] - window)  # [K, T]
 
     # Pose part: the most precision the remaining steps can add, per sample.
-    gamma_min = jax.lax.cummin(params.gamma)[j_hi]  # [K, T] smallest gamma among labels 0..j_hi
+    labels = jnp.arange(params.gamma.shape[-1])
+    in_range = (labels >= j_lo[..., None]) & (labels <= j_hi[..., None])
+    gamma_min = jnp.min(jnp.where(in_range, params.gamma, jnp.inf), axis=-1)  # [K, T] smallest gamma of the labels
     s_min = params.sigma_pd * d_det + params.sigma_pl * gamma_min
     extra = jnp.sum(jnp.where(can_detect, 1.0 / (s_min * s_min), 0.0), axis=-1)  # [K]
 
@@ -250,10 +259,12 @@ def sample_reach_bounds(prob: Problem, depth, rho_lo, rho_hi, params: SensorPara
     log_pd = jnp.where(has_p0, log_p0 - jnp.abs(params.m0 - pts[..., None]) / params.v0, -jnp.inf)  # [T, P, L]
     g = jnp.where(has_p0[None, None, None, :], log_pd[..., :, None] - log_pd[..., None, :], jnp.inf)
     log_pd_ratio = jnp.min(g, axis=1)  # [T, c', c]
-    log_rho_det = log_pd_ratio[None] + jnp.moveaxis(prob.log_conf_ratio[:, :, j_hi], (2, 3), (0, 1))  # [K,T,c',c]
-    log_rho_det = jnp.where(can_detect[..., None, None], log_rho_det, jnp.inf)
-    log_rho_miss = jnp.log1p(-p_max)  # [T, c']
-    log_rho = jnp.minimum(jnp.minimum(log_rho_det, log_rho_miss[None, :, :, None]), 0.0)
+    log_conf = jnp.moveaxis(prob.log_conf_ratio[:, :, j_lo, j_hi], (2, 3), (0, 1))  # [K, T, c', c]
+    log_rho_det = jnp.where(can_detect[..., None, None], log_pd_ratio[None] + log_conf, jnp.inf)
+    # A miss in view: (1 - p_d[c'](d)) / (1 - p_d[c](d)) >= (1 - max p_d[c']) / (1 - min p_d[c]).
+    log_rho_miss = jnp.log1p(-p_max)[:, :, None] - jnp.log1p(-p_min)[:, None, :]  # [T, c', c]
+    log_rho_miss = jnp.where(can_miss_in_view[..., None, None], log_rho_miss[None], jnp.inf)
+    log_rho = jnp.minimum(jnp.minimum(log_rho_det, log_rho_miss), 0.0)
     log_rho = jnp.where(visible[None, :, None, None], log_rho, 0.0)
     num_classes = params.p0.shape[-1]
     log_r = jnp.where(jnp.eye(num_classes, dtype=bool), 0.0, jnp.sum(log_rho, axis=1))  # [K, c', c]

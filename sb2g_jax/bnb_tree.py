@@ -82,8 +82,8 @@ class Problem(NamedTuple):
     u: chex.Array  # [K, T+1] CRN uniforms
     primitives: chex.Array  # [n, 3]
     step_max: chex.Array  # [] largest planar displacement of one step (m)
-    # [c', c, j]: min over labels j' <= j with C[c, j'] > 0 of log C[c', j'] / C[c, j']
-    log_conf_ratio: chex.Array  # [L, L, L]
+    # [c', c, a, b]: min over labels a <= j <= b with C[c, j] > 0 of log C[c', j] / C[c, j] (inf if none)
+    log_conf_ratio: chex.Array  # [L, L, L, L]
     info_ub: chex.Array  # [K, T, B] most precision sample s can gain at step m from a distance in bin b
     bin_width: chex.Array  # [] width of the distance bins (m): bin b is [b w, (b + 1) w], B w = max_range
     ends1: chex.Array  # [n, 2] planar end point of each primitive in the frame of the pose it starts from
@@ -169,7 +169,9 @@ def make_problem(mean, cov, class_probs, robot_pose, params: SensorParams, confi
     log_c = jnp.log(params.confusion)  # [c, j]
     ratio = log_c[:, None, :] - log_c[None, :, :]  # [c', c, j]
     ratio = jnp.where(params.confusion[None, :, :] > 0, ratio, jnp.inf)
-    ratio = jax.lax.cummin(ratio, axis=2)  # [c', c, j]: min over labels 0..j
+    labels = jnp.arange(ratio.shape[-1])
+    span = (labels[:, None, None] <= labels[None, None, :]) & (labels[None, None, :] <= labels[None, :, None])  # [a, b, j]
+    ratio = jnp.min(jnp.where(span, ratio[:, :, None, None, :], jnp.inf), axis=-1)  # [c', c, a, b]
     classes = entropy.sample_classes(u[:, 0], class_probs)
     info_ub, width = info_table(params, classes, u[:, 1:], config.bound_bins)
     ends2 = jax.vmap(lambda d: jax.vmap(lambda c: step_pose(d, c, config.dt))(prims))(disp)  # [n, n, 4]

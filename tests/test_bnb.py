@@ -611,3 +611,42 @@ def test_the_study_memory_estimate_of_a_search_covers_xla_memory_analysis(which)
     temp = jax.jit(search).lower(*args).compile().memory_analysis().temp_size_in_bytes / b
     estimate = study_memory.planner_bytes(planner)
     assert temp <= estimate <= 2.5 * temp, (temp / 2**20, estimate / 2**20)
+
+
+def test_per_sample_class_bound_is_close_to_each_samples_own_best():
+    """The per-sample class bound against each sample's smallest class entropy over the node's completions
+    (brute force, open space, 1-2 steps left): never above it, and at least 0.45 of it summed over nodes.
+    The label range ``[j_lo, j_hi]`` and the in-view miss rule (``bnb_bounds`` docstring, *class part*) raised
+    this from 0.33 (labels ``0..j_hi``, every sample able to miss in view) to 0.50 on these 96 nodes."""
+    cfg = PlannerConfig(horizon=3, num_primitives=8, num_samples=32, frame_cells=0, shadow_bins=0).validate()
+    rng = np.random.RandomState(0)
+    seqs = jnp.asarray(list(itertools.product(range(8), repeat=3)), jnp.int32)
+
+    @jax.jit
+    def one(mean, cov, probs, robot, key, prefixes, depth):
+        prob = bnb_tree.make_problem(mean, cov, probs, robot, _PARAMS, cfg, key)
+        tables = bnb_bounds.sample_tables(prob, _PARAMS, cfg)
+        leaves = jax.vmap(lambda pa: bnb_tree.prefix_node(prob, robot, probs, pa, 3, None, _PARAMS, cfg))(seqs)
+        hc = jax.vmap(entropy.log_categorical_entropy)(leaves.log_w)  # [S, K]
+        nodes = jax.vmap(lambda pa: bnb_tree.prefix_node(prob, robot, probs, pa, depth, None, _PARAMS, cfg))(prefixes)
+        lbc = jax.vmap(lambda nd: bnb_bounds.per_sample_bounds(prob, tables, nd)[1])(nodes)  # [P, K]
+        # [P, S]: the completions of each prefix (its first ``depth`` steps)
+        below = jnp.all((seqs[None, :, :] == prefixes[:, None, :]) | (jnp.arange(3) >= depth), axis=-1)
+        best = jnp.min(jnp.where(below[..., None], hc[None], jnp.inf), axis=1)  # [P, K]
+        return lbc, best
+
+    lbs, bests = [], []
+    for i in range(12):
+        robot = jnp.asarray([0.0, 0.0, 0.5, rng.uniform(-np.pi, np.pi)], jnp.float32)
+        mean = jnp.asarray([*rng.uniform(-3, 3, 2), rng.uniform(0.2, 1.0)], jnp.float32)
+        a = rng.normal(size=(3, 3)) * 0.5
+        cov = jnp.asarray(a @ a.T + 0.1 * np.eye(3), jnp.float32)
+        probs = jnp.asarray(rng.dirichlet(np.ones(4)), jnp.float32)
+        for depth in (1, 2):
+            prefixes = jnp.asarray(rng.randint(0, 8, (4, 3)), jnp.int32)
+            lbc, best = one(mean, cov, probs, robot, jax.random.PRNGKey(i), prefixes, jnp.int32(depth))
+            lbs.append(np.asarray(lbc))
+            bests.append(np.asarray(best))
+    lbs, bests = np.concatenate(lbs), np.concatenate(bests)
+    assert np.all(lbs <= bests + 1e-5)
+    assert lbs.sum() / bests.sum() >= 0.45, lbs.sum() / bests.sum()
