@@ -71,8 +71,8 @@ import jax.numpy as jnp
 
 from sb2g_jax import checks, entropy
 from sb2g_jax.batching import where_needed
-from sb2g_jax.bnb_bounds import (LB_SLACK, SampleTables, lower_bound, make_bounds, sample_tables, sees_nothing,
-                                 sight_map)
+from sb2g_jax.bnb_bounds import (LB_SLACK, SampleTables, lower_bound, make_bounds, reachable_added, sample_tables,
+                                 sees_nothing, sight_map)
 from sb2g_jax.bnb_tree import (NO_PRIMITIVE, Node, all_sequences, children, make_problem, motion_primitives,
                                node_values, prefix_node, rollout, root_node, step_pose, step_valid)
 from sb2g_jax.config import PlannerConfig, SensorParams
@@ -119,7 +119,8 @@ def node_lower_bound(mean, cov, class_probs, robot_pose, grid, params: SensorPar
         ref_added = prefix_node(prob, robot_pose, class_probs, reference, config.horizon, grid, params,
                                  config).added
     node = prefix_node(prob, robot_pose, class_probs, prefix, depth, grid, params, config)
-    return lower_bound(prob, make_bounds(prob, sample, ref_added, shadow, params, config), node, config)
+    root_added = reachable_added(prob, sample, root_node(robot_pose, class_probs, config))
+    return lower_bound(prob, make_bounds(prob, sample, ref_added, shadow, params, config, root_added), node, config)
 
 
 # ----------------------------------------------------------------------------- exhaustive
@@ -246,7 +247,7 @@ def _first_incumbent(prob, root, grid, params, config, sample: SampleTables,
     computes anyway."""
     width = config.beam_width
     first, c1, _ = _beam(prob, root, grid, params, config, width, lambda kids: node_values(prob, kids, config))
-    bounds = make_bounds(prob, sample, first.added, shadow, params, config)
+    bounds = make_bounds(prob, sample, first.added, shadow, params, config, reachable_added(prob, sample, root))
     bound = jax.vmap(jax.vmap(lambda nd: lower_bound(prob, bounds, nd, config)))
     second, c2, root_lb = _beam(prob, root, grid, params, config, width, bound)
     # Ties go to the bound-ranked beam: among equal values (nothing seen either way, say) it heads to where the
@@ -352,7 +353,7 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
     shadow = sight_map(prob, grid, params, config)
     inc, start_count, root_lb = _first_incumbent(prob, root, grid, params, config, sample, shadow,
                                                       _shooting_key(key))
-    bounds = make_bounds(prob, sample, inc.added, shadow, params, config)
+    bounds = make_bounds(prob, sample, inc.added, shadow, params, config, reachable_added(prob, sample, root))
     bound = jax.vmap(jax.vmap(lambda nd: lower_bound(prob, bounds, nd, config)))
 
     empty = jax.tree_util.tree_map(lambda x: jnp.zeros((cap,) + x.shape, x.dtype), root)

@@ -56,8 +56,9 @@ pass over steps of windowed maxima, computed once per call), read at the node's 
 ``P_coupled >= const - Q_k(bin(x_k))``. The first ``bound_lookahead`` (1 or 2) steps after the node
 go through the exact end points of the primitives (and pairs of primitives) instead of the window,
 each read with one bin of slack either side (``P_coupled`` takes the smaller of the two gains). The
-references are ``A0 = scale * A(incumbent)`` for each of ``config.tangent_scales``; every one gives
-a valid bound and the largest is kept. Any reference is valid; only the tightness depends on it.
+references are ``A0 = scale * A(incumbent)`` for each of ``config.tangent_scales``, and one more where the
+samples the incumbent never detected are anchored at ``config.fill_scale`` times the most precision they
+can gain from the root (``supporting_lines``); every one gives a valid bound and the largest is kept. Any reference is valid; only the tightness depends on it.
 
 *Class part ``C_sample``.* ``q_T(c) = q_k(c) L_c / sum_c' q_k(c') L_c'`` with ``L_c = prod_{m>k}
 P(o_m | c, x_m)``. For every outcome ``o`` that has positive probability under ``c`` at step ``m``,
@@ -151,11 +152,20 @@ def step_bins(prob: Problem) -> chex.Array:
     return jnp.floor(step / prob.bin_width).astype(jnp.int32) + 2
 
 def supporting_lines(prob: Problem, reference_added: chex.Array, params: SensorParams,
-                     config: PlannerConfig) -> Tangents:
+                     config: PlannerConfig, root_added: Optional[chex.Array] = None) -> Tangents:
     """Supporting lines of each sample's ``H_pose`` at ``A0 = scale * reference_added [K]`` for every scale of
-    ``config.tangent_scales``, and the cost-to-go tables of the coupled pose bound (module docstring)."""
-    scales = jnp.asarray(config.tangent_scales, jnp.float32)[:, None]
-    a0 = scales * jnp.maximum(reference_added, 0.0)[None, :]  # [G, K]
+    ``config.tangent_scales``, and the cost-to-go tables of the coupled pose bound (module docstring).
+
+    With ``root_added [K]`` (the most precision each sample can gain from the root, ``reachable_added``) and
+    ``config.fill_scale > 0``, one more line anchors the samples with ``reference_added = 0`` at
+    ``fill_scale * root_added`` (and the others at ``reference_added``): at ``A0 = 0`` a sample's line is as
+    steep as ``H_pose`` gets, and a sample the incumbent never detected but the chain lets detect drags the
+    whole bound down (a dark incumbent's coupled bound fell to -46 nats where the per-sample one gave -4)."""
+    ref = jnp.maximum(reference_added, 0.0)
+    a0 = jnp.asarray(config.tangent_scales, jnp.float32)[:, None] * ref[None, :]  # [G, K]
+    if root_added is not None and config.fill_scale > 0:
+        fill = jnp.where(ref > 0, ref, config.fill_scale * jnp.maximum(root_added, 0.0))
+        a0 = jnp.concatenate([a0, fill[None, :]])
     h0 = entropy.pose_entropy_from_information(prob.eig, a0)
     slope = -0.5 * jnp.sum(prob.eig / (1.0 + prob.eig * a0[..., None]), axis=-1)  # [G, K]
     gains = jnp.einsum("gk,ktb->gtb", -slope, prob.info_ub) / prob.u.shape[0]  # [G, T, B]
@@ -282,10 +292,17 @@ def sample_tables(prob: Problem, params: SensorParams, config: PlannerConfig) ->
     extra, log_r = jax.vmap(lambda k: jax.vmap(lambda a, b: fn(k, a, b))(lo, hi))(depths)
     return SampleTables(extra=extra, ratio=jnp.exp(log_r), width=width)
 
+def _reach_bin(prob: Problem, tables: SampleTables, node: Node) -> chex.Array:
+    rho = jnp.linalg.norm(node.pose[:2] - prob.mean[:2])
+    return jnp.minimum(jnp.floor(rho / tables.width).astype(jnp.int32), tables.extra.shape[1] - 1)
+
+def reachable_added(prob: Problem, tables: SampleTables, node: Node) -> chex.Array:
+    """The most precision each sample can gain after ``node`` ``[K]`` (the per-sample pose bound's table)."""
+    return tables.extra[node.depth, _reach_bin(prob, tables, node)]
+
 def per_sample_bounds(prob: Problem, tables: SampleTables, node: Node) -> tuple[chex.Array, chex.Array]:
     """Per-sample lower bounds ``(H_pose [K], H_class [K])`` of every completion of ``node`` (module docstring)."""
-    rho = jnp.linalg.norm(node.pose[:2] - prob.mean[:2])
-    b = jnp.minimum(jnp.floor(rho / tables.width).astype(jnp.int32), tables.extra.shape[1] - 1)
+    b = _reach_bin(prob, tables, node)
     extra, ratio = tables.extra[node.depth, b], tables.ratio[node.depth, b]
     lb_pose = entropy.pose_entropy_from_information(prob.eig, node.added + extra)  # [K]
     # q_T(c) <= q_k(c) / sum_c' q_k(c') R(c', c); weights max-shifted to 1, R(c, c) = 1 so the cap is <= 1.
@@ -375,7 +392,9 @@ def sight_map(prob: Problem, grid, params: SensorParams, config: PlannerConfig) 
 
 
 def make_bounds(prob: Problem, sample: SampleTables, reference_added: chex.Array, shadow, params: SensorParams,
-                config: PlannerConfig) -> Bounds:
-    """The bound tables of one call, the supporting lines anchored at ``reference_added [K]``; ``shadow`` is
-    ``sight_map``'s (computed once per call)."""
-    return Bounds(sample=sample, tangent=supporting_lines(prob, reference_added, params, config), shadow=shadow)
+                config: PlannerConfig, root_added: Optional[chex.Array] = None) -> Bounds:
+    """The bound tables of one call, the supporting lines anchored at ``reference_added [K]`` (and, with
+    ``root_added``, the filled line of ``supporting_lines``); ``shadow`` is ``sight_map``'s (computed once per
+    call)."""
+    tangent = supporting_lines(prob, reference_added, params, config, root_added)
+    return Bounds(sample=sample, tangent=tangent, shadow=shadow)

@@ -250,6 +250,9 @@ class PlannerConfig:
     distance_bins: int = 96  # planar-distance bins of the per-sample bound tables (bnb module docstring)
     bound_bins: int = 1024  # distance bins over [0, max_range] of the coupled pose bound (bnb module docstring)
     tangent_scales: tuple = (1.0, 0.7, 1.4)  # supporting lines of H_pose at these multiples of the incumbent's
+    # One more supporting line where the samples the incumbent never detected are anchored at this multiple of
+    # the most precision they can gain from the root (0: no such line).
+    fill_scale: float = 0.25
     frame_cells: int = 128  # C: side of the robot-frame bound's grid in cells (0: no robot-frame bound)
     frame_cell: float = 0.125  # side of one robot-frame cell (m)
     frame_angles: int = 16  # off-axis angles of the robot-frame step-gain table
@@ -302,6 +305,7 @@ class PlannerConfig:
             need(name, lambda v: is_num(v) and math.isfinite(v) and v >= 0,
                  "a finite number >= 0 (the branch-and-bound lower bounds need non-negative weights)")
         need("include_stop", lambda v: isinstance(v, bool), "a bool")
+        need("fill_scale", lambda v: is_num(v) and math.isfinite(v) and v >= 0, "a finite number >= 0")
         need("tangent_scales", lambda v: isinstance(v, tuple) and len(v) >= 1
              and all(is_num(x) and math.isfinite(x) and x >= 0 for x in v), "a non-empty tuple of finite numbers >= 0")
         if self.frontier_capacity < self.expansion_batch:

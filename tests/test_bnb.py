@@ -307,7 +307,8 @@ def test_bound_tables_hold_at_sampled_poses():
             return added, jnp.where(b < num_bins, prob.info_ub[:, m - 1, jnp.minimum(b, num_bins - 1)], 0.0)
 
         added, ub = jax.vmap(gained)(poses, steps)
-        tangents = bnb_bounds.supporting_lines(prob, ref_added, params, config)
+        ref_added = jnp.where(jnp.arange(ref_added.shape[0]) % 3 == 0, 0.0, ref_added)  # some samples never detected
+        tangents = bnb_bounds.supporting_lines(prob, ref_added, params, config, root_added=3.0 * ref_added[::-1])
         h = jax.vmap(lambda x: entropy.pose_entropy_from_information(prob.eig, x))(grid_a)  # [A]
         line = tangents.const[..., None] + tangents.slope[..., None] * grid_a  # [G, K, A]
         return added, ub, line, h
@@ -503,7 +504,8 @@ def test_config_validation():
     assert (small.horizon, small.num_primitives, small.num_samples, small.node_budget) == (4, 12, 16, 64)
     for field, bad in (("horizon", 0), ("num_primitives", 2.5), ("dt", -1.0), ("w_pose", -0.1),
                        ("max_lateral_speed", float("nan")), ("include_stop", 1), ("expansion_batch", 0),
-                       ("dive_batch", -1), ("shooting_samples", 1.5), ("max_iterations", -1), ("max_iterations", 2.0)):
+                       ("dive_batch", -1), ("shooting_samples", 1.5), ("max_iterations", -1), ("max_iterations", 2.0),
+                       ("fill_scale", -0.5), ("fill_scale", float("inf"))):
         with pytest.raises(ValueError, match=f"PlannerConfig.{field}"):
             PlannerConfig(**{field: bad}).validate()
     with pytest.raises(ValueError, match="frontier_capacity"):
@@ -571,9 +573,12 @@ def test_select_dives_then_best_first():
 def test_random_sequences_give_the_start_incumbent():
     """With the loop off (``node_budget`` 1) and one-wide beams without local search, the plan is never worse
     than the best of the ``shooting_samples`` random sequences (scored by brute force from the exhaustive
-    table), and on some instance strictly better than the beams alone: the random sequences are used."""
-    n, horizon, num = _GROUPS[0]
-    out = _run_group(n, horizon, num)
+    table), and on some instance strictly better than the beams alone: the random sequences are used. The (5, 3)
+    group with its special instances (a wall between robot and object: where the bound-ranked beam stands in the
+    dark); on the (3, 4) group the beams find as much since the tighter class bound and the filled supporting line."""
+    n, horizon, _ = _GROUPS[1]
+    out = _run_group(n, horizon, _GROUPS[1][2])
+    num = out["means"].shape[0]
     sub = lambda x: jax.tree_util.tree_map(lambda a: a[:num], x)  # noqa: E731
     args = (out["means"][:num], out["covs"][:num], out["probs"][:num], out["poses"][:num], sub(out["grid"]),
             out["keys"][:num])
@@ -650,3 +655,22 @@ def test_per_sample_class_bound_is_close_to_each_samples_own_best():
     lbs, bests = np.concatenate(lbs), np.concatenate(bests)
     assert np.all(lbs <= bests + 1e-5)
     assert lbs.sum() / bests.sum() >= 0.45, lbs.sum() / bests.sum()
+
+
+def test_filled_supporting_line_lifts_the_bound_of_a_dark_reference():
+    """Anchored at a reference that sees nothing (standing still, the target behind the robot), every sample's
+    supporting line is the steepest one (``A0 = 0``); the filled line (``PlannerConfig.fill_scale``) anchors those
+    samples at a share of what they can gain from the root. The root's bound rises from -3.22 to -2.56 nats and
+    stays below the exhaustive optimum (-1.10)."""
+    grid = OccupancyGrid.create(np.zeros((_H, _W), np.int8), _RES, (0.0, 0.0))
+    mean, cov = jnp.asarray([5.0, 3.0, 0.5]), jnp.diag(jnp.asarray([0.5, 0.4, 0.1]))
+    probs, robot = jnp.asarray([0.4, 0.3, 0.2, 0.1]), jnp.asarray([2.0, 3.0, 0.5, np.pi])
+    key, stop = jax.random.PRNGKey(3), jnp.zeros(4, jnp.int32)
+    got = {}
+    for fill in (0.0, 0.25):
+        config = _config(12, 4, fill_scale=fill, frame_cells=0)
+        got[fill] = float(_jit(lambda: bnb.node_lower_bound(mean, cov, probs, robot, grid, _PARAMS, config, key, stop, 0,
+                                                            reference=stop))())
+    _, _, values = _jit(lambda: bnb.exhaustive_values(mean, cov, probs, robot, grid, _PARAMS, config, key))()
+    assert got[0.0] <= got[0.25] <= float(jnp.min(values))
+    assert got[0.25] >= got[0.0] + 0.5, got
