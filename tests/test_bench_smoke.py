@@ -3,7 +3,7 @@
 The runner's parts that ``test_cli.test_bench_tiny`` does not run (peak, entropy, sim), with
 ``--json``, ``--record`` (into a copy of RESULTS.md) and ``--curves``; then each benchmarks/ script
 that has a tiny mode (bench_belief, bench_planner, bench_sim, bench_planner_peers,
-bench_kernel_variants) in this process. Speeds are not
+bench_kernel_variants, bench_certificate) in this process. Speeds are not
 asserted (benchmarks measure them); the tests check that every part runs, that its rows are
 complete and finite where they must be, and that the files appear.
 
@@ -146,3 +146,21 @@ def test_kernel_variants_tiny(capsys):
         (row,) = [r for r in text.splitlines() if r.startswith(f"| {name} |")]
         rate = float(row.split("|")[2])
         assert rate > 0 and math.isfinite(rate), row
+
+
+def test_certificate_tiny(capsys):
+    """bench_certificate at n=3, T=2, one variant (the baseline, ratio 1.00x) with its certified count; the
+    variant parser splits at commas outside brackets and refuses a field PlannerConfig lacks."""
+    mod = _script("bench_certificate")
+    assert mod.parse_variant("fill_scale=0,tangent_scales=(1.0, 0.7)") == {"fill_scale": 0, "tangent_scales": (1.0, 0.7)}
+    assert mod.parse_variant("default") == {}
+    tiny = ["--config", "3:2:4:8", "--instances", "2", "--repeats", "1",
+            "--set", "expansion_batch=4,frontier_capacity=64,beam_width=2,dive_batch=2,shooting_samples=8"]
+    with pytest.raises(SystemExit):
+        mod.main(tiny + ["--variants", "no_such_field=1"])
+    capsys.readouterr()
+    rows = mod.main(tiny + ["--variants", "fill_scale=0,tangent_scales=(1.0,)"])
+    text = capsys.readouterr().out
+    assert "### bnb certificate: n=3, T=2, K=4, node budget 8, 2 instances" in text, text
+    assert "| fill_scale=0,tangent_scales=(1.0,) |" in text and "| 1.00x |" in text, text
+    assert len(rows) == 1 and np.all(np.isfinite(rows[0]["gaps"])) and np.all(rows[0]["gaps"] >= -1e-4)
