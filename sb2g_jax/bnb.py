@@ -111,15 +111,15 @@ def node_lower_bound(mean, cov, class_probs, robot_pose, grid, params: SensorPar
     prob = make_problem(mean, cov, class_probs, robot_pose, params, config, key)
     sample = sample_tables(prob, params, config)
     shadow = sight_map(prob, grid, params, config)
+    root = root_node(robot_pose, class_probs, config)
+    root_added = reachable_added(prob, sample, root)
     if reference is None:
-        inc, _, _ = _first_incumbent(prob, root_node(robot_pose, class_probs, config), grid, params, config, sample,
-                                     shadow, _shooting_key(key))
+        inc, _, _ = _first_incumbent(prob, root, grid, params, config, sample, shadow, root_added, _shooting_key(key))
         ref_added = inc.added
     else:
         ref_added = prefix_node(prob, robot_pose, class_probs, reference, config.horizon, grid, params,
                                  config).added
     node = prefix_node(prob, robot_pose, class_probs, prefix, depth, grid, params, config)
-    root_added = reachable_added(prob, sample, root_node(robot_pose, class_probs, config))
     return lower_bound(prob, make_bounds(prob, sample, ref_added, shadow, params, config, root_added), node, config)
 
 
@@ -235,8 +235,8 @@ def _shoot(prob, root, key, grid, params, config) -> _Incumbent:
     j = jnp.argmin(values)
     return _Incumbent(value=values[j], path=leaves.path[j], added=leaves.added[j])
 
-def _first_incumbent(prob, root, grid, params, config, sample: SampleTables,
-                     shadow, key) -> tuple[_Incumbent, chex.Array, chex.Array]:
+def _first_incumbent(prob, root, grid, params, config, sample: SampleTables, shadow, root_added,
+                     key) -> tuple[_Incumbent, chex.Array, chex.Array]:
     """The incumbent the loop starts from, the expansions it took and a lower bound of the root.
 
     A beam ranked by the prefix's own ``J_K`` gives a first sequence; its per-sample informations anchor
@@ -247,7 +247,7 @@ def _first_incumbent(prob, root, grid, params, config, sample: SampleTables,
     computes anyway."""
     width = config.beam_width
     first, c1, _ = _beam(prob, root, grid, params, config, width, lambda kids: node_values(prob, kids, config))
-    bounds = make_bounds(prob, sample, first.added, shadow, params, config, reachable_added(prob, sample, root))
+    bounds = make_bounds(prob, sample, first.added, shadow, params, config, root_added)
     bound = jax.vmap(jax.vmap(lambda nd: lower_bound(prob, bounds, nd, config)))
     second, c2, root_lb = _beam(prob, root, grid, params, config, width, bound)
     # Ties go to the bound-ranked beam: among equal values (nothing seen either way, say) it heads to where the
@@ -351,9 +351,10 @@ def search(mean, cov, class_probs, robot_pose, grid, params: SensorParams, confi
     root = root_node(robot_pose, class_probs, config)
     sample = sample_tables(prob, params, config)
     shadow = sight_map(prob, grid, params, config)
-    inc, start_count, root_lb = _first_incumbent(prob, root, grid, params, config, sample, shadow,
+    root_added = reachable_added(prob, sample, root)  # [K] anchors the filled supporting line
+    inc, start_count, root_lb = _first_incumbent(prob, root, grid, params, config, sample, shadow, root_added,
                                                       _shooting_key(key))
-    bounds = make_bounds(prob, sample, inc.added, shadow, params, config, reachable_added(prob, sample, root))
+    bounds = make_bounds(prob, sample, inc.added, shadow, params, config, root_added)
     bound = jax.vmap(jax.vmap(lambda nd: lower_bound(prob, bounds, nd, config)))
 
     empty = jax.tree_util.tree_map(lambda x: jnp.zeros((cap,) + x.shape, x.dtype), root)

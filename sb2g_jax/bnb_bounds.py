@@ -108,7 +108,7 @@ import jax.numpy as jnp
 
 from sb2g_jax import bnb_frame, bnb_shadow, entropy
 from sb2g_jax.bnb_frame import window_max
-from sb2g_jax.bnb_tree import MARGIN, Node, Problem, label_range, node_value
+from sb2g_jax.bnb_tree import MARGIN, Node, Problem, detection_range, label_range, node_value
 from sb2g_jax.config import PlannerConfig, SensorParams
 
 # Relative slack subtracted from every lower bound: float32 rounding of the objective (a few
@@ -152,18 +152,18 @@ def step_bins(prob: Problem) -> chex.Array:
     return jnp.floor(step / prob.bin_width).astype(jnp.int32) + 2
 
 def supporting_lines(prob: Problem, reference_added: chex.Array, params: SensorParams,
-                     config: PlannerConfig, root_added: Optional[chex.Array] = None) -> Tangents:
+                     config: PlannerConfig, root_added: chex.Array) -> Tangents:
     """Supporting lines of each sample's ``H_pose`` at ``A0 = scale * reference_added [K]`` for every scale of
     ``config.tangent_scales``, and the cost-to-go tables of the coupled pose bound (module docstring).
 
-    With ``root_added [K]`` (the most precision each sample can gain from the root, ``reachable_added``) and
-    ``config.fill_scale > 0``, one more line anchors the samples with ``reference_added = 0`` at
-    ``fill_scale * root_added`` (and the others at ``reference_added``): at ``A0 = 0`` a sample's line is as
+    With ``config.fill_scale > 0``, one more line anchors the samples with ``reference_added = 0`` at
+    ``fill_scale * root_added`` (``root_added [K]``: the most precision each sample can gain from the root,
+    ``reachable_added``; the others at ``reference_added``): at ``A0 = 0`` a sample's line is as
     steep as ``H_pose`` gets, and a sample the incumbent never detected but the chain lets detect drags the
     whole bound down (a dark incumbent's coupled bound fell to -46 nats where the per-sample one gave -4)."""
     ref = jnp.maximum(reference_added, 0.0)
     a0 = jnp.asarray(config.tangent_scales, jnp.float32)[:, None] * ref[None, :]  # [G, K]
-    if root_added is not None and config.fill_scale > 0:
+    if config.fill_scale > 0:
         fill = jnp.where(ref > 0, ref, config.fill_scale * jnp.maximum(root_added, 0.0))
         a0 = jnp.concatenate([a0, fill[None, :]])
     h0 = entropy.pose_entropy_from_information(prob.eig, a0)
@@ -234,12 +234,7 @@ def sample_reach_bounds(prob: Problem, depth, rho_lo, rho_hi, params: SensorPara
     d_lo, d_hi, visible = reach_intervals(prob, depth, rho_lo, rho_hi, params, config)
     # Largest and smallest detection probability per class over each step's reachable distances. [T, L]
     has_p0 = params.p0 > 0
-    gap = jnp.maximum(jnp.maximum(d_lo[:, None] - params.m0, params.m0 - d_hi[:, None]), 0.0)
-    p_max = jnp.where(has_p0, params.p0 * jnp.exp(-gap / params.v0), 0.0)
-    p_max = jnp.minimum(p_max * (1.0 + MARGIN) + MARGIN, 1.0)
-    far = jnp.maximum(jnp.abs(d_lo[:, None] - params.m0), jnp.abs(d_hi[:, None] - params.m0))
-    p_min = jnp.where(has_p0, params.p0 * jnp.exp(-far / params.v0), 0.0)
-    p_min = jnp.maximum(p_min * (1.0 - MARGIN) - MARGIN, 0.0)
+    p_min, p_max = detection_range(params.p0, params.m0, params.v0, d_lo[:, None], d_hi[:, None])
 
     # Which outcomes each sample can still have (CRN): a detection at step m needs u >= 1 - p_d[c_s],
     # and then its label lies between the ones drawn at the smallest and the largest p_d of the reach;
@@ -392,9 +387,8 @@ def sight_map(prob: Problem, grid, params: SensorParams, config: PlannerConfig) 
 
 
 def make_bounds(prob: Problem, sample: SampleTables, reference_added: chex.Array, shadow, params: SensorParams,
-                config: PlannerConfig, root_added: Optional[chex.Array] = None) -> Bounds:
-    """The bound tables of one call, the supporting lines anchored at ``reference_added [K]`` (and, with
-    ``root_added``, the filled line of ``supporting_lines``); ``shadow`` is ``sight_map``'s (computed once per
-    call)."""
+                config: PlannerConfig, root_added: chex.Array) -> Bounds:
+    """The bound tables of one call, the supporting lines anchored at ``reference_added [K]`` (and the filled
+    line at ``root_added [K]``, ``supporting_lines``); ``shadow`` is ``sight_map``'s (computed once per call)."""
     tangent = supporting_lines(prob, reference_added, params, config, root_added)
     return Bounds(sample=sample, tangent=tangent, shadow=shadow)

@@ -110,6 +110,15 @@ def detection_window(params: SensorParams, cls: chex.Array, u: chex.Array) -> ch
     p0 = jnp.where(params.p0[cls] > 0, params.p0[cls], 1.0)
     return params.v0[cls] * (jnp.log(p0) - jnp.log(jnp.maximum(1.0 - u - MARGIN, 1e-30))) + MARGIN
 
+def detection_range(p0, m0, v0, lo, hi):
+    """Smallest and largest ``p_d = p0 exp(-|d - m0| / v0)`` over ``d`` in ``[lo, hi]`` (shapes broadcast), each
+    widened by ``MARGIN`` against float32 rounding: ``(p_lo, p_hi)``."""
+    gap = jnp.maximum(jnp.maximum(lo - m0, m0 - hi), 0.0)
+    far = jnp.maximum(jnp.abs(lo - m0), jnp.abs(hi - m0))
+    p_hi = jnp.minimum(p0 * jnp.exp(-gap / v0) * (1.0 + MARGIN) + MARGIN, 1.0)
+    p_lo = jnp.maximum(p0 * jnp.exp(-far / v0) * (1.0 - MARGIN) - MARGIN, 0.0)
+    return p_lo, p_hi
+
 def label_range(params: SensorParams, cls: chex.Array, u: chex.Array, p_lo: chex.Array, p_hi: chex.Array):
     """Smallest and largest detection label a sample can draw when its ``p_d`` lies in ``[p_lo, p_hi]``.
 
@@ -146,10 +155,7 @@ def detect_table(params: SensorParams, classes: chex.Array, u: chex.Array, num_b
     lo = width * jnp.arange(num_bins, dtype=jnp.float32) - MARGIN  # [B]
     hi = width * jnp.arange(1, num_bins + 1, dtype=jnp.float32) + MARGIN
     p0, m0, v0 = params.p0[classes][:, None], params.m0[classes][:, None], params.v0[classes][:, None]  # [K, 1]
-    gap = jnp.maximum(jnp.maximum(lo - m0, m0 - hi), 0.0)  # [K, B]
-    p_hi = jnp.minimum(p0 * jnp.exp(-gap / v0) * (1.0 + MARGIN) + MARGIN, 1.0)
-    p_lo = jnp.minimum(p0 * jnp.exp(-jnp.abs(m0 - lo) / v0), p0 * jnp.exp(-jnp.abs(m0 - hi) / v0))
-    p_lo = jnp.maximum(p_lo * (1.0 - MARGIN) - MARGIN, 0.0)
+    p_lo, p_hi = detection_range(p0, m0, v0, lo, hi)  # [K, B]
     p_hi, p_lo = p_hi[:, None, :], p_lo[:, None, :]  # [K, 1, B]
     uu = u[:, :, None]  # [K, T, 1]
     can = (params.p0[classes] > 0)[:, None, None] & (uu >= 1.0 - p_hi)  # [K, T, B]
