@@ -175,32 +175,28 @@ def transition(graph: Graph, node: chex.Array, target: chex.Array, ctx: Context)
       node: ``[]`` int32 active node index.
       target: ``[]`` int32 slot the active node works on (``NO_TARGET`` for none).
       ctx: the decision context.
+
+    One pass over all edges in order, each masked by ``node == source``: the first firing out-edge
+    of the active node wins. Not a ``lax.switch`` over per-node branches: under ``vmap`` on an
+    H100 (jax 0.11.2, XLA GPU) that form returned the old target for every edge out of the last
+    node (``climb_stairs`` kept its staircase as the target of ``search_fe``), a miscompile that
+    a debug callback in the function made disappear; the pass computes the same result on every
+    backend (under ``vmap`` the switch evaluated every branch too).
     """
-
-    def branch_for(name):
-        out = graph.out_edges(name)
-
-        def branch(operand):
-            node_, target_, objects = operand
-            new_node, new_target, new_objects = node_, target_, objects
-            fired = jnp.zeros((), bool)
-            # First edge (in order) that fires wins.
-            for e in out:
-                res = e.condition(ctx._replace(objects=objects), target_)
-                take = res.fire & ~fired
-                dest = jnp.int32(graph.index(e.dest))
-                new_node = jnp.where(take, dest, new_node)
-                new_target = jnp.where(take, res.target.astype(jnp.int32), new_target)
-                if e.effect is not None:
-                    changed = e.effect(objects, target_, res.target.astype(jnp.int32))
-                    new_objects = jax.tree.map(lambda a, b: jnp.where(take, a, b), changed, new_objects)
-                fired = fired | res.fire
-            return new_node, new_target, new_objects
-
-        return branch
-
-    branches = [branch_for(b.name) for b in graph.behaviors]
-    return jax.lax.switch(node, branches, (node.astype(jnp.int32), target.astype(jnp.int32), ctx.objects))
+    node, target = node.astype(jnp.int32), target.astype(jnp.int32)
+    new_node, new_target, objects = node, target, ctx.objects
+    fired = jnp.zeros((), bool)
+    for e in graph.edges:
+        active = node == graph.index(e.source)
+        res = e.condition(ctx, target)
+        take = res.fire & active & ~fired
+        new_node = jnp.where(take, jnp.int32(graph.index(e.dest)), new_node)
+        new_target = jnp.where(take, res.target.astype(jnp.int32), new_target)
+        if e.effect is not None:
+            changed = e.effect(ctx.objects, target, res.target.astype(jnp.int32))
+            objects = jax.tree.map(lambda a, b: jnp.where(take, a, b), changed, objects)
+        fired = fired | (res.fire & active)
+    return new_node, new_target, objects
 
 
 def policy(graph: Graph, node: chex.Array, target: chex.Array, ctx: Context, key: chex.PRNGKey):

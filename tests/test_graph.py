@@ -247,3 +247,58 @@ def test_a_climb_that_waits_at_its_viewpoint_too_long_gives_the_staircase_up():
 
     assert after(int(limit) - 1) == (IDX["climb_stairs"], 0)
     assert after(int(limit)) == (IDX["coverage"], REJECTED)
+
+
+def _random_contexts(rng, batch):
+    """``batch`` contexts of four slots with classes, positions and precisions drawn from the cases the
+    edges separate (confident of each class, ambiguous, vague, far), random flags of the view."""
+    choices = np.array([[0.95, 0.0, 0.0, 0.05], [0.75, 0.0, 0.0, 0.25], [0.1, 0.0, 0.0, 0.9], [0.0, 0.95, 0.0, 0.05],
+                        [0.0, 0.75, 0.0, 0.25], [0.0, 0.0, 0.97, 0.03], [0.0, 0.0, 0.75, 0.25], [0.25, 0.25, 0.25, 0.25]])
+    o = bel.init_objects(4)
+    n = 4
+    probs = choices[rng.integers(0, len(choices), (batch, n))]
+    mean = np.concatenate([rng.uniform(-4, 4, (batch, n, 2)), rng.choice([0.0, 0.5, 1.5], (batch, n, 1))], -1)
+    std = rng.choice([0.1, 0.5, 2.0, 6.0], (batch, n))
+    batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), o)
+    objs = batched.replace(active=jnp.asarray(rng.random((batch, n)) < 0.8), mean=jnp.asarray(mean, jnp.float32),
+                           cov=jnp.asarray(std[..., None, None] ** 2 * np.eye(3), jnp.float32),
+                           class_probs=jnp.asarray(probs, jnp.float32),
+                           status=jnp.asarray(rng.choice([0, 0, 0, INSPECTED, REJECTED], (batch, n)), jnp.int32))
+    base = context(one_slot(0.5))
+    v = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), base.extra)
+    v = v._replace(climbing=jnp.asarray(rng.random(batch) < 0.2), goal_reachable=jnp.asarray(rng.random(batch) < 0.8))
+    ctx = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), base._replace(objects=None, extra=None))
+    return ctx._replace(objects=objs, extra=v, floor_covered=jnp.asarray(rng.random(batch) < 0.5),
+                        behavior_done=jnp.asarray(rng.random(batch) < 0.2))
+
+
+def test_batched_transition_is_the_first_firing_out_edge_of_each_robots_node():
+    """Under ``vmap`` every robot takes the first firing out-edge of its own node, with that edge's target
+    and effect (a reference that evaluates one node's out-edges in order for one robot): the form that
+    an H100 miscompiled (jax 0.11.2: every edge out of the last node kept the old target) would fail here
+    when the suite runs on a GPU."""
+    rng = np.random.default_rng(5)
+    batch = 96
+    ctx = _random_contexts(rng, batch)
+    node = jnp.asarray(rng.integers(0, len(GRAPH.behaviors), batch), jnp.int32)
+    target = jnp.asarray(rng.integers(-1, 4, batch), jnp.int32)
+    got = jax.jit(jax.vmap(lambda n, t, c: gr.transition(GRAPH, n, t, c)))(node, target, ctx)
+
+    def reference(name, target, c):
+        for e in GRAPH.out_edges(name):
+            res = e.condition(c, target)
+            if bool(res.fire):
+                objs = c.objects if e.effect is None else e.effect(c.objects, target, res.target)
+                return GRAPH.index(e.dest), int(res.target), np.asarray(objs.status)
+        return GRAPH.index(name), int(target), np.asarray(c.objects.status)
+
+    fired = 0
+    for i in range(batch):
+        c = jax.tree.map(lambda x: x[i], ctx)
+        want = reference(GRAPH.names[int(node[i])], target[i], c)
+        assert (int(got[0][i]), int(got[1][i])) == want[:2], (i, GRAPH.names[int(node[i])])
+        np.testing.assert_array_equal(np.asarray(got[2].status[i]), want[2])
+        fired += want[:2] != (int(node[i]), int(target[i]))
+    # Not vacuous: most robots change node or target, from every node.
+    assert fired > batch // 2
+    assert set(np.asarray(node).tolist()) == set(range(len(GRAPH.behaviors)))
