@@ -178,10 +178,10 @@ def transition(graph: Graph, node: chex.Array, target: chex.Array, ctx: Context)
 
     One pass over all edges in order, each masked by ``node == source``: the first firing out-edge
     of the active node wins. Not a ``lax.switch`` over per-node branches: under ``vmap`` on an
-    H100 (jax 0.11.2, XLA GPU) that form returned the old target for every edge out of the last
-    node (``climb_stairs`` kept its staircase as the target of ``search_fe``), a miscompile that
-    a debug callback in the function made disappear; the pass computes the same result on every
-    backend (under ``vmap`` the switch evaluated every branch too).
+    H100 (jax 0.11.2, XLA GPU) that form took the right edge out of the last node
+    (``climb_stairs``) but kept the old target for its later edges (``search_fe`` searched the
+    staircase), a miscompile that a debug callback in the function made disappear; this pass
+    gives the same result on every backend (under ``vmap`` the switch evaluated every branch too).
     """
     node, target = node.astype(jnp.int32), target.astype(jnp.int32)
     new_node, new_target, objects = node, target, ctx.objects

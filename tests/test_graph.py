@@ -274,9 +274,9 @@ def _random_contexts(rng, batch):
 
 def test_batched_transition_is_the_first_firing_out_edge_of_each_robots_node():
     """Under ``vmap`` every robot takes the first firing out-edge of its own node, with that edge's target
-    and effect (a reference that evaluates one node's out-edges in order for one robot): the form that
-    an H100 miscompiled (jax 0.11.2: every edge out of the last node kept the old target) would fail here
-    when the suite runs on a GPU."""
+    and effect (a reference that evaluates one node's out-edges in order for one robot). The rule a
+    vmapped ``lax.switch`` broke on an H100 inside the whole decision program (jax 0.11.2: edges out
+    of the last node after its first kept the old target; benchmarks/RESULTS.md, session 21)."""
     rng = np.random.default_rng(5)
     batch = 96
     ctx = _random_contexts(rng, batch)
