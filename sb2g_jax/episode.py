@@ -84,6 +84,7 @@ class MethodFlags:
     unconfirmed: chex.Array  # [] bool inspect on entering B^search-l (no search; the oracle, whose belief is certain)
     on_the_way: chex.Array  # [] bool count B^l passes as inspections (coverage baseline)
     oracle: chex.Array  # [] bool start from the true objects and map, ignore clutter
+    traverse: chex.Array  # [] bool stair edges out of coverage (every built-in method: the other floor is space to cover)
     traverse_coverage: chex.Array  # [] float32 camera coverage of the floor before a stair traversal
     traverse_frontier: chex.Array  # [] float32 m: or the nearest coverage target this far away
 

@@ -27,9 +27,10 @@ from typing import Callable
 from sb2g_jax import sb2g_graph
 
 BUILTIN = ("sb2g", "coverage", "coverage_inspect", "oracle")
-# The built-in methods' switches: search, inspect, unconfirmed, on_the_way, oracle (episode.MethodFlags).
-_SWITCHES = {"sb2g": (1, 1, 0, 0, 0), "coverage": (0, 0, 0, 1, 0), "coverage_inspect": (0, 1, 0, 0, 0),
-             "oracle": (0, 1, 1, 0, 1)}
+# The built-in methods' switches: search, inspect, unconfirmed, on_the_way, oracle, traverse (episode.MethodFlags).
+# Every method takes the stairs: the other floor is space to cover too.
+_SWITCHES = {"sb2g": (1, 1, 0, 0, 0, 1), "coverage": (0, 0, 0, 1, 0, 1), "coverage_inspect": (0, 1, 0, 0, 0, 1),
+             "oracle": (0, 1, 1, 0, 1, 1)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,7 +99,7 @@ def _builtins() -> None:
     import jax.numpy as jnp
     from sb2g_jax.episode import TRAVERSE_COVERAGE, TRAVERSE_FRONTIER, MethodFlags
     for name in BUILTIN:
-        switches = dict(zip(("search", "inspect", "unconfirmed", "on_the_way", "oracle"),
+        switches = dict(zip(("search", "inspect", "unconfirmed", "on_the_way", "oracle", "traverse"),
                             (jnp.asarray(bool(v)) for v in _SWITCHES[name])))
         _REGISTRY[name] = Method(name=name, flags=MethodFlags(**switches, traverse_coverage=jnp.float32(TRAVERSE_COVERAGE),
                                                               traverse_frontier=jnp.float32(TRAVERSE_FRONTIER)))

@@ -6,7 +6,9 @@ One graph holds every edge, and the traced ``episode.MethodFlags`` switch edges 
 * ``sb2g``: coverage -> active search when a slot enters ``B^search-l``; search -> semantic
   behaviour in ``B^l``, -> coverage (``REJECTED``) in ``B^a``; coverage -> semantic behaviour
   directly when a slot is already in ``B^l``.
-* ``coverage``: coverage only (the episode scores ``B^l`` passes as inspections).
+* ``coverage``: coverage only (the episode scores ``B^l`` passes as inspections), and like every
+  method it takes a certain staircase once its floor is covered (``MethodFlags.traverse``): the
+  other floor is space to cover too.
 * ``coverage_inspect``: coverage + semantic behaviours without active search: coverage switches
   to the class's semantic behaviour when a slot is in ``B^l``, and climbs a staircase once it is
   certain and the floor is covered.
@@ -163,19 +165,19 @@ def build_graph(config=None) -> gr.Graph:
     # Stairs last: climb once the floor is covered and the staircase is certain (the behaviour walks
     # there); the edges above come first, so every object of this floor is dealt with before leaving it.
     tol = params.stair_height_tol
-    edges.append(gr.Edge("coverage", "climb_stairs", _gated(gr.when_floor_covered(_level_only(_stairs_confirmed, tol)), "inspect")))
-    edges.append(gr.Edge("coverage", "climb_stairs",
-                         _gated(gr.enters_search_set_for_inspection(STAIRS, require_floor_covered=True), "unconfirmed")))
+    edges.append(gr.Edge("coverage", "climb_stairs", _gated(gr.when_floor_covered(_level_only(_stairs_confirmed, tol)), "traverse")))
+    edges.append(gr.Edge("coverage", "climb_stairs", _gated(_gated(
+        gr.enters_search_set_for_inspection(STAIRS, require_floor_covered=True), "unconfirmed"), "traverse")))
     for label in (FIRE_EXTINGUISHER, DOOR):
         # A slot in B^search-l (confirmed or not): the search behaviour refines it or, once its class
         # and position are certain, walks to the stand-off until B^l holds.
         edges.append(gr.Edge("coverage", _SEARCH_NODE[label], _gated(gr.enters_search_set(label), "search")))
-    edges.append(gr.Edge("coverage", "search_stairs", _gated(gr.when_floor_covered(
-        _level_only(_confirmed_excluded(gr.enters_search_set(STAIRS), STAIRS), tol)), "search")))
+    edges.append(gr.Edge("coverage", "search_stairs", _gated(_gated(gr.when_floor_covered(
+        _level_only(_confirmed_excluded(gr.enters_search_set(STAIRS), STAIRS), tol)), "search"), "traverse")))
     # Last: nothing left here, another floor left early: back by a staircase taken before.
     # The end becomes a traversal to do again (TO_INSPECT), so the climb's rules apply to it as to
     # any staircase: done -> INSPECTED, a goal it cannot reach or a wait too long -> REJECTED.
-    edges.append(gr.Edge("coverage", "climb_stairs", _gated(_transfer(tol), "inspect"),
+    edges.append(gr.Edge("coverage", "climb_stairs", _gated(_transfer(tol), "traverse"),
                          effect=gr.set_status(TO_INSPECT, which="new")))
     for label in (FIRE_EXTINGUISHER, DOOR, STAIRS):
         node = _SEARCH_NODE[label]

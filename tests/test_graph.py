@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sb2g_jax import belief as bel
+from sb2g_jax import episode as ep
 from sb2g_jax import graph as gr
 from sb2g_jax.config import INSPECTED, OTHER, REJECTED, SensorParams
 
@@ -207,13 +208,15 @@ def test_a_covered_floor_takes_a_traversed_staircase_back_to_a_floor_left_early(
     # world sb2g stood on a covered floor for most of the episode after taking both staircases.
     """The transfer edge: no coverage target left here, another floor still had one when the robot
     left it, and a staircase end of this floor was traversed (INSPECTED): climb it again (the end is
-TO_INSPECT again, so the climb's own rules apply to it). Not when
-    this floor has targets, every other floor was closed, the end was given up, or the method does
-    not inspect (coverage only)."""
+TO_INSPECT again, so the climb's own rules apply to it), for every method (the coverage baseline
+    too: ``MethodFlags.traverse``). Not when this floor has targets, every other floor was closed,
+    the end was given up, or the method's traverse switch is off."""
     cov_node = jnp.int32(IDX["coverage"])
 
-    def node_after(status=INSPECTED, has_target=False, open_floors=(False, True), flags="sb2g", climbing=False):
+    def node_after(status=INSPECTED, has_target=False, open_floors=(False, True), flags="sb2g", climbing=False,
+                   traverse=True):
         ctx = context(_stair_slot(status), flags=flags, data=view(climbing=jnp.asarray(climbing)))
+        ctx = ctx._replace(extra=ctx.extra._replace(flags=ctx.extra.flags.replace(traverse=jnp.asarray(traverse))))
         node, target, _ = TRANSITION(cov_node, jnp.int32(-1), _with_coverage(ctx, has_target=has_target,
                                                                              open_floors=open_floors))
         return int(node), int(target)
@@ -226,8 +229,31 @@ TO_INSPECT again, so the climb's own rules apply to it). Not when
     assert node_after(open_floors=(False, False))[0] == IDX["coverage"]
     assert node_after(open_floors=(True, False))[0] == IDX["coverage"]  # only this floor is open
     assert node_after(status=REJECTED)[0] == IDX["coverage"]
-    assert node_after(flags="coverage")[0] == IDX["coverage"]
+    assert node_after(flags="coverage") == (IDX["climb_stairs"], 0)
+    assert node_after(traverse=False)[0] == IDX["coverage"]
+    assert node_after(flags="coverage", traverse=False)[0] == IDX["coverage"]
     assert node_after(climbing=True)[0] == IDX["coverage"]
+
+
+def test_every_method_takes_a_certain_staircase_once_its_floor_is_covered():
+    """The coverage baseline too (its other floor is space to cover): coverage -> climb_stairs when the
+    floor is covered and a staircase at floor level is certain; not before the floor is covered, and
+    not with ``MethodFlags.traverse`` off."""
+    # Evidence (benchmarks/RESULTS.md, "Session 21"): without it the coverage baseline spent half of
+    # its map episodes' time on a covered first floor, its second floor never reached.
+    cov_node = jnp.int32(IDX["coverage"])
+
+    def node_after(flags, covered=True, traverse=True):
+        ctx = context(_stair_slot(0), flags=flags, covered=covered)
+        ctx = ctx._replace(extra=ctx.extra._replace(flags=ctx.extra.flags.replace(traverse=jnp.asarray(traverse))))
+        node, target, _ = TRANSITION(cov_node, jnp.int32(-1), ctx)
+        return int(node), int(target)
+
+    for method in ("sb2g", "coverage", "coverage_inspect", "oracle"):
+        assert bool(ep.method_flags(method).traverse), method
+        assert node_after(method) == (IDX["climb_stairs"], 0), method
+        assert node_after(method, covered=False)[0] == IDX["coverage"], method
+        assert node_after(method, traverse=False)[0] == IDX["coverage"], method
 
 
 def test_a_climb_that_waits_at_its_viewpoint_too_long_gives_the_staircase_up():
