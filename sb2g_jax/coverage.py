@@ -10,7 +10,8 @@ to its previous goal while that is still a target and was reachable (commitment)
 switching whenever another target becomes marginally nearer.
 
 Passes. When the robot knows of no coverage target anywhere (none on its floor, or none it can reach
-with the squeeze clearance, and no other floor open) and the building has had fewer than
+with the squeeze clearance, and no other floor open that a staircase of its floor it is certain of
+could lead to) and the building has had fewer than
 ``coverage_passes`` passes (``EpisodeParams``; default inf: no limit; 1: one pass, then the robot
 stands), coverage starts another pass of the whole building: the robot forgets which free cells its
 cameras covered (``next_pass`` clears them on every floor at the end of the decision) and where it
@@ -38,6 +39,8 @@ import jax
 import jax.numpy as jnp
 
 from sb2g_jax import mapping
+from sb2g_jax.belief_sets import max_std
+from sb2g_jax.config import REJECTED, STAIRS
 from sb2g_jax import navigation as nav
 from sb2g_jax.behaviors import IDLE, NAVIGATE, AgentView, MemoryShape, Outcome, plan_of
 from sb2g_jax.graph import Behavior, Context, Memory
@@ -226,7 +229,15 @@ def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[Co
     # are left. Free cells a map holds where no robot can go (seen through a window, beyond a
     # wall, LIDAR streaks outside the building) would otherwise keep it standing for good.
     unreachable_only = ~has_frontier & (~left | (memory.squeeze > 0))
-    again = unreachable_only & ~open_elsewhere(open_floors, floor) & ~v.climbing & (memory.passes + 1 < cfg.coverage_passes)
+    # Another floor open waits for the stairs only where this floor has a staircase the robot is
+    # certain of (B^STAIRS less the distance; not given up): with none it cannot leave, and standing
+    # on its covered floor finds nothing, where another pass may find the staircase.
+    o, th = ctx.objects, ctx.thresholds
+    way_out = (jnp.zeros((), bool) if o is None else  # a hand-built context without objects
+               jnp.any(o.active & (o.floor == floor) & (o.status != REJECTED) & (o.class_probs[:, STAIRS] > th.behavior_prob)
+                       & (jax.vmap(max_std)(o.cov) < th.behavior_std)))
+    again = (unreachable_only & ~(open_elsewhere(open_floors, floor) & way_out) & ~v.climbing
+             & (memory.passes + 1 < cfg.coverage_passes))
     passes = memory.passes + again.astype(jnp.int32)
     squeeze = jnp.where(again, 0, squeeze)  # the new pass's targets lie where the body went
     inputs = CoverageInputs(goal=f_goal, has_target=has_frontier, covered_fraction=mapping.coverage_fraction(v.fmap),

@@ -249,8 +249,8 @@ def test_a_covered_building_starts_another_pass_only_while_passes_are_left():
     ``coverage_passes`` 2 the first time starts a second pass of the building (visited cells
     forgotten, every floor open again, the camera coverage of every floor cleared at the decision's
     end, every floor covered for the stair rule from then on); the second time, with another floor
-    still open, and with one pass, the robot does not start one; with the default (no limit) it
-    always does."""
+    still open and a certain staircase to it, and with one pass, the robot does not start one; with
+    the default (no limit) it always does."""
     from sb2g_jax import mapping
     from sb2g_jax.behaviors import MemoryShape
 
@@ -274,8 +274,22 @@ def test_a_covered_building_starts_another_pass_only_while_passes_are_left():
     assert bool(coverage.next_pass(maps, jnp.zeros((), bool)).coverage.all())
     m2, second = coverage.prepare(m1._replace(open_floors=jnp.array([True, False])), ctx, two)
     assert not bool(second.next_pass) and int(m2.passes) == 1  # passes used up
-    _, open_elsewhere = coverage.prepare(memory._replace(open_floors=jnp.array([True, True])), ctx, two)
-    assert not bool(open_elsewhere.next_pass)  # the stair transfer goes there first
+    # Another floor open and a staircase of this floor certain: the stairs go there first. With no
+    # certain staircase (never seen, or given up) the robot cannot leave: the new pass starts.
+    both_open = memory._replace(open_floors=jnp.array([True, True]))
+    stairs = one_slot(0.1)
+    stairs = stairs.replace(active=stairs.active.at[1].set(True), mean=stairs.mean.at[1].set(jnp.array([2.0, 0.0, 0.05])),
+                            cov=stairs.cov.at[1].set(0.01 * jnp.eye(3)),
+                            class_probs=stairs.class_probs.at[1].set(jnp.array([0.0, 0.0, 0.99, 0.01])))
+    _, open_elsewhere = coverage.prepare(both_open, ctx._replace(objects=stairs), two)
+    assert not bool(open_elsewhere.next_pass)
+    _, no_way = coverage.prepare(both_open, ctx, two)
+    assert bool(no_way.next_pass) and int(no_way.passes) == 1
+    _, given_up = coverage.prepare(both_open, ctx._replace(objects=stairs.replace(status=stairs.status.at[1].set(2))), two)
+    assert bool(given_up.next_pass)
+    vague = stairs.replace(class_probs=stairs.class_probs.at[1].set(jnp.array([0.0, 0.0, 0.6, 0.4])))
+    _, unsure = coverage.prepare(both_open, ctx._replace(objects=vague), two)
+    assert bool(unsure.next_pass)
     _, once = coverage.prepare(memory, ctx, ep.EpisodeConfig(coverage_passes=1.0))
     assert not bool(once.next_pass) and int(once.passes) == 0
     many = memory._replace(passes=jnp.int32(1000))
