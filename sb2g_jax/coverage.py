@@ -10,8 +10,8 @@ to its previous goal while that is still a target and was reachable (commitment)
 switching whenever another target becomes marginally nearer.
 
 Passes. When the robot knows of no coverage target anywhere (none on its floor, or none it can reach
-with the squeeze clearance, and no other floor open that a staircase of its floor it is certain of
-could lead to) and the building has had fewer than
+with the squeeze clearance, and no other floor open, or its floor covered and no staircase of it
+certain) and the building has had fewer than
 ``coverage_passes`` passes (``EpisodeParams``; default inf: no limit; 1: one pass, then the robot
 stands), coverage starts another pass of the whole building: the robot forgets which free cells its
 cameras covered (``next_pass`` clears them on every floor at the end of the decision) and where it
@@ -229,18 +229,21 @@ def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[Co
     # are left. Free cells a map holds where no robot can go (seen through a window, beyond a
     # wall, LIDAR streaks outside the building) would otherwise keep it standing for good.
     unreachable_only = ~has_frontier & (~left | (memory.squeeze > 0))
-    # Another floor open waits for the stairs only where this floor has a staircase the robot is
-    # certain of (B^STAIRS less the distance; not given up): with none it cannot leave, and standing
-    # on its covered floor finds nothing, where another pass may find the staircase.
+    # Another floor open waits for the stairs, unless this floor is covered (the stair traversal
+    # rule's share) and has no staircase the robot is certain of (B^STAIRS less the distance; not
+    # given up): then it cannot leave, and standing there finds nothing where another pass may find
+    # the staircase. (Before the floor is covered a robot sealed in waits for the squeeze instead.)
     o, th = ctx.objects, ctx.thresholds
     way_out = (jnp.zeros((), bool) if o is None else  # a hand-built context without objects
                jnp.any(o.active & (o.floor == floor) & (o.status != REJECTED) & (o.class_probs[:, STAIRS] > th.behavior_prob)
                        & (jax.vmap(max_std)(o.cov) < th.behavior_std)))
-    again = (unreachable_only & ~(open_elsewhere(open_floors, floor) & way_out) & ~v.climbing
+    covered = mapping.coverage_fraction(v.fmap)
+    stranded = ~way_out & (covered >= v.flags.traverse_coverage)
+    again = (unreachable_only & (~open_elsewhere(open_floors, floor) | stranded) & ~v.climbing
              & (memory.passes + 1 < cfg.coverage_passes))
     passes = memory.passes + again.astype(jnp.int32)
     squeeze = jnp.where(again, 0, squeeze)  # the new pass's targets lie where the body went
-    inputs = CoverageInputs(goal=f_goal, has_target=has_frontier, covered_fraction=mapping.coverage_fraction(v.fmap),
+    inputs = CoverageInputs(goal=f_goal, has_target=has_frontier, covered_fraction=covered,
                             target_dist=d_target, passes=passes, next_pass=again)
     visited = memory.visited.at[floor].set(visited) & ~again
     open_floors = open_floors | again

@@ -249,8 +249,8 @@ def test_a_covered_building_starts_another_pass_only_while_passes_are_left():
     ``coverage_passes`` 2 the first time starts a second pass of the building (visited cells
     forgotten, every floor open again, the camera coverage of every floor cleared at the decision's
     end, every floor covered for the stair rule from then on); the second time, with another floor
-    still open and a certain staircase to it, and with one pass, the robot does not start one; with
-    the default (no limit) it always does."""
+    still open and a certain staircase to it (or its floor not yet covered), and with one pass, the
+    robot does not start one; with the default (no limit) it always does."""
     from sb2g_jax import mapping
     from sb2g_jax.behaviors import MemoryShape
 
@@ -290,6 +290,11 @@ def test_a_covered_building_starts_another_pass_only_while_passes_are_left():
     vague = stairs.replace(class_probs=stairs.class_probs.at[1].set(jnp.array([0.0, 0.0, 0.6, 0.4])))
     _, unsure = coverage.prepare(both_open, ctx._replace(objects=vague), two)
     assert bool(unsure.next_pass)
+    # ... but only once the floor is covered (the traversal rule's 0.8): half seen, the rest visited
+    # (no target either), the robot waits.
+    half = fmap.replace(coverage=fmap.coverage.at[: n // 2].set(False))
+    _, early = coverage.prepare(both_open, context(one_slot(0.1), data=view(grid=grid, fmap=half)), two)
+    assert not bool(early.has_target) and float(early.covered_fraction) < 0.8 and not bool(early.next_pass)
     _, once = coverage.prepare(memory, ctx, ep.EpisodeConfig(coverage_passes=1.0))
     assert not bool(once.next_pass) and int(once.passes) == 0
     many = memory._replace(passes=jnp.int32(1000))
