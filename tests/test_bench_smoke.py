@@ -8,7 +8,7 @@ asserted (benchmarks measure them); the tests check that every part runs, that i
 complete and finite where they must be, and that the files appear.
 
 Not covered here (no tiny mode; each runs whole closed-loop episodes): profile_parts, profile_ops, bench_search_fraction,
-profile_decide, memory_estimate, bench_search_where and the study_* scripts; the episode part
+profile_decide, memory_estimate, bench_search_where, check_batched_loop and the study_* scripts; the episode part
 runs in test_cli.
 
 Tolerances: none; the parts check their own results (JAX against NumPy) and raise when they differ.
