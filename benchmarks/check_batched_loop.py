@@ -35,29 +35,10 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import study_maps as smp  # noqa: E402
 
-from sb2g_jax import agent, world  # noqa: E402
-from sb2g_jax import coverage as cov  # noqa: E402
+from sb2g_jax import world  # noqa: E402
 from sb2g_jax import episode as ep  # noqa: E402
 from sb2g_jax import graph as gr  # noqa: E402
 from sb2g_jax.config import TransitionThresholds  # noqa: E402
-
-
-def _context(w, state, graph, flags, cfg, th):
-    """The decision's context as ``episode.decide`` builds it before the transition."""
-    fh, nf = w.floor_height, w.occupancy.shape[0]
-    pose, o = state.belief.robot.mean, state.belief.objects
-    floor = agent.floor_of(pose[2], fh, nf)
-    v = ep.STAGES.view(state.maps, pose, floor, floor_height=fh, climbing=state.sim.climbing,
-                       goal_reachable=state.goal_reachable, flags=flags, config=cfg,
-                       squeeze=state.memory[cov.NAME].squeeze > 0, wedged=state.memory[cov.NAME].wedge > 0)
-    ctx = gr.Context(objects=o, robot_pose=pose, floor=floor, floor_covered=jnp.zeros((), bool),
-                     behavior_done=jnp.zeros((), bool), thresholds=th, extra=v)
-    memory, inputs = gr.prepare(graph, state.memory, ctx)
-    start = inputs[cov.NAME]
-    covered = ep.traversal_allowed(start.covered_fraction, start.has_target, start.target_dist, flags,
-                                   passes=start.passes)
-    ctx = ctx._replace(floor_covered=covered, memory=memory, inputs=inputs)
-    return ctx._replace(behavior_done=gr.done(graph, state.node, state.target, ctx))
 
 
 def main(argv=None) -> int:
@@ -89,13 +70,13 @@ def main(argv=None) -> int:
 
     def report(w, state):
         with jax.default_matmul_precision("highest"):
-            ctx = _context(w, state, graph, flags, cfg, th)
+            ctx = ep.decision_context(w, state, flags, th, cfg, ep.STAGES, graph)
             res = [e.condition(ctx, state.target) for e in edges]
             return jnp.stack([r.fire for r in res]), jnp.stack([r.target for r in res])
 
     def policy(w, state):
         with jax.default_matmul_precision("highest"):
-            ctx = _context(w, state, graph, flags, cfg, th)
+            ctx = ep.decision_context(w, state, flags, th, cfg, ep.STAGES, graph)
             plan = gr.policy(graph, state.node, state.target, ctx, jax.random.PRNGKey(0))
             return plan.mode, plan.goal
 

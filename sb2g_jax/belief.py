@@ -527,7 +527,7 @@ def merge_duplicates(objects: ObjectBelief, fresh: chex.Array, radius: chex.Arra
 # Belief sets (DESIGN section 7).
 
 # The belief-set predicates (DESIGN section 7) live in belief_sets; they are this module's names too.
-from sb2g_jax.belief_sets import (BeliefSets, belief_sets, expected_distance, in_behavior_set,  # noqa: E402
+from sb2g_jax.belief_sets import (BeliefSets, belief_sets, certain, expected_distance, in_behavior_set,  # noqa: E402
                                  in_reject_set, in_search_set, max_std)
 
 
@@ -535,5 +535,5 @@ __all__ = [
     "RobotBelief", "ObjectBelief", "chol3", "spd_solve3", "mahalanobis_sq", "Belief", "Detections", "BeliefSets", "NO_SOURCE", "CHI2_3DOF_99",
     "init_objects", "init_belief", "empty_detections", "detection_update", "miss_update", "yaw_update",
     "detection_log_likelihood", "pose_jacobian", "detection_noise", "predict_robot", "floor_index", "update",
-    "merge_duplicates", "max_std", "expected_distance", "in_search_set", "in_behavior_set", "in_reject_set", "belief_sets",
+    "merge_duplicates", "max_std", "certain", "expected_distance", "in_search_set", "in_behavior_set", "in_reject_set", "belief_sets",
 ]

@@ -54,6 +54,13 @@ def in_behavior_set(mean, cov, class_probs, robot_pose, label, thresholds: Trans
             & (expected_distance(mean, cov, robot_pose) < thresholds.behavior_dist))
 
 
+def certain(objects, label, thresholds: TransitionThresholds):
+    """``[N]`` bool: slots whose class ``label`` and position are certain, ``B^l`` less the distance
+    condition (``p(l) > behavior_prob`` and ``s < behavior_std``); activity and status not checked."""
+    return ((objects.class_probs[:, label] > thresholds.behavior_prob)
+            & (jax.vmap(max_std)(objects.cov) < thresholds.behavior_std))
+
+
 def in_reject_set(class_probs, label, thresholds: TransitionThresholds):
     """``B^a``: ``p(l) < reject_prob`` (the object is confidently not of class ``l``)."""
     return class_probs[label] < thresholds.reject_prob

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 
 from sb2g_jax import mapping
-from sb2g_jax.belief_sets import max_std
+from sb2g_jax.belief_sets import certain
 from sb2g_jax.config import REJECTED, STAIRS
 from sb2g_jax import navigation as nav
 from sb2g_jax.behaviors import IDLE, NAVIGATE, AgentView, MemoryShape, Outcome, plan_of
@@ -235,8 +235,7 @@ def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[Co
     # the staircase. (Before the floor is covered a robot sealed in waits for the squeeze instead.)
     o, th = ctx.objects, ctx.thresholds
     way_out = (jnp.zeros((), bool) if o is None else  # a hand-built context without objects
-               jnp.any(o.active & (o.floor == floor) & (o.status != REJECTED) & (o.class_probs[:, STAIRS] > th.behavior_prob)
-                       & (jax.vmap(max_std)(o.cov) < th.behavior_std)))
+               jnp.any(o.active & (o.floor == floor) & (o.status != REJECTED) & certain(o, STAIRS, th)))
     covered = mapping.coverage_fraction(v.fmap)
     stranded = ~way_out & (covered >= v.flags.traverse_coverage)
     again = (unreachable_only & (~open_elsewhere(open_floors, floor) | stranded) & ~v.climbing

@@ -303,10 +303,14 @@ def decide(world, state: EpisodeState, *, flags: MethodFlags, params: SensorPara
         return _decide(world, state, flags, params, belief_params, thresholds, config, stages, graph(config))
 
 
-def _decide(world, state: EpisodeState, flags, params, belief_params, thresholds, cfg: EpisodeConfig, st: Stages,
-            graph: gr.Graph):
+def decision_context(world, state: EpisodeState, flags, thresholds, cfg: EpisodeConfig, st: Stages,
+                     graph: gr.Graph) -> gr.Context:
+    """The context the transition reads at the start of a decision: the view, every behaviour's prepared
+    inputs, the stair traversal rule (``floor_covered``) and the active behaviour's completion
+    (``behavior_done``). ``decide``'s first stages, for tools that evaluate the edges from a state
+    (``benchmarks/check_batched_loop.py``); call it under ``jax.default_matmul_precision("highest")``
+    as ``decide`` does."""
     fh, num_floors = world.floor_height, world.occupancy.shape[0]
-    key, k_plan, k_pol = jax.random.split(state.key, 3)
     pose, o = state.belief.robot.mean, state.belief.objects
     floor = agent.floor_of(pose[2], fh, num_floors)
     with jax.named_scope("view"):
@@ -322,8 +326,18 @@ def _decide(world, state: EpisodeState, flags, params, belief_params, thresholds
                                     passes=start.passes)
         ctx = ctx._replace(floor_covered=covered, memory=memory, inputs=inputs)
     with jax.named_scope("transition"):
-        done_now = gr.done(graph, state.node, state.target, ctx)
-        ctx = ctx._replace(behavior_done=done_now)
+        return ctx._replace(behavior_done=gr.done(graph, state.node, state.target, ctx))
+
+
+def _decide(world, state: EpisodeState, flags, params, belief_params, thresholds, cfg: EpisodeConfig, st: Stages,
+            graph: gr.Graph):
+    fh, num_floors = world.floor_height, world.occupancy.shape[0]
+    key, k_plan, k_pol = jax.random.split(state.key, 3)
+    ctx = decision_context(world, state, flags, thresholds, cfg, st, graph)
+    pose, o, floor, v, memory = ctx.robot_pose, ctx.objects, ctx.floor, ctx.extra, ctx.memory
+    start: cov.CoverageInputs = ctx.inputs[cov.NAME]
+    done_now = ctx.behavior_done
+    with jax.named_scope("transition"):
         node, target, objects = gr.transition(graph, state.node, state.target, ctx)
         # REJECTED is a verdict on one class at one time (reopen_rejected).
         objects, rejections = reopen_rejected(objects, o, state.rejections, jnp.asarray(graph.labels)[state.node],
@@ -402,6 +416,6 @@ def _simulate(world, state: EpisodeState, belief, metrics, plan, field, v: beh.A
 
 
 __all__ = ["METHODS", "MethodFlags", "method_flags", "TRAVERSE_COVERAGE", "TRAVERSE_FRONTIER", "traversal_allowed",
-           "EpisodeConfig", "EpisodeParams", "EPISODE_PARAMS", "config_for", "ACCELERATOR_LOOP_PLANNER", "CPU_LOOP_PLANNER", "loop_planner", "Stages", "STAGES", "NODES", "build_graph", "Metrics", "EpisodeState", "Trace", "interest_mask",
+           "EpisodeConfig", "EpisodeParams", "decision_context", "EPISODE_PARAMS", "config_for", "ACCELERATOR_LOOP_PLANNER", "CPU_LOOP_PLANNER", "loop_planner", "Stages", "STAGES", "NODES", "build_graph", "Metrics", "EpisodeState", "Trace", "interest_mask",
            "init_episode", "run_episode", "decide", "mark_arrival", "drift_growth", "reopen_rejected",
            "coverage_exclusion", "drop_blocked_goal", "no_motion", "goal_progress", "CLOSEST_CAP"]

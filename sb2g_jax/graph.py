@@ -195,7 +195,7 @@ def transition(graph: Graph, node: chex.Array, target: chex.Array, ctx: Context)
         if e.effect is not None:
             changed = e.effect(ctx.objects, target, res.target.astype(jnp.int32))
             objects = jax.tree.map(lambda a, b: jnp.where(take, a, b), changed, objects)
-        fired = fired | (res.fire & active)
+        fired = fired | take
     return new_node, new_target, objects
 
 

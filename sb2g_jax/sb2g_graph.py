@@ -43,9 +43,11 @@ _SEARCH_NODE = {FIRE_EXTINGUISHER: "search_fe", DOOR: "search_door", STAIRS: "se
 _SEMANTIC_NODE = {FIRE_EXTINGUISHER: "inspect_fe", DOOR: "inspect_door", STAIRS: "climb_stairs"}
 
 
-def _gated(cond, flag):
-    """``cond`` switched by the method flag ``flag`` (a field of ``MethodFlags``)."""
-    return gr.also(cond, lambda ctx: getattr(ctx.extra.flags, flag))
+def _gated(cond, *flags):
+    """``cond`` switched by the method flags ``flags`` (fields of ``MethodFlags``), all of them on."""
+    for flag in flags:
+        cond = gr.also(cond, lambda ctx, flag=flag: getattr(ctx.extra.flags, flag))
+    return cond
 
 
 def _not_climbing(cond):
@@ -55,8 +57,7 @@ def _not_climbing(cond):
 def _confirmed_excluded(cond, label):
     """``enters_search_set`` restricted to slots whose class is not yet confirmed (p, s of B^l)."""
     def keep(ctx):
-        o, th = ctx.objects, ctx.thresholds
-        return ~((o.class_probs[:, label] > th.behavior_prob) & (jax.vmap(bel.max_std)(o.cov) < th.behavior_std))
+        return ~bel.certain(ctx.objects, label, ctx.thresholds)
     return gr.restrict_slots(cond, keep)
 
 
@@ -88,8 +89,7 @@ def _stairs_confirmed(ctx, target):
     del target
     o = ctx.objects
     th = ctx.thresholds
-    ok = (o.active & (o.status == 0) & (o.floor == ctx.floor) & (o.class_probs[:, STAIRS] > th.behavior_prob)
-          & (jax.vmap(bel.max_std)(o.cov) < th.behavior_std))
+    ok = o.active & (o.status == 0) & (o.floor == ctx.floor) & bel.certain(o, STAIRS, th)
     dist = jax.vmap(lambda m, c: bel.expected_distance(m, c, ctx.robot_pose))(o.mean, o.cov)
     best = jnp.argmin(jnp.where(ok, dist, jnp.inf)).astype(jnp.int32)
     return gr.EdgeResult(fire=jnp.any(ok), target=jnp.where(jnp.any(ok), best, gr.NO_TARGET))
@@ -166,14 +166,14 @@ def build_graph(config=None) -> gr.Graph:
     # there); the edges above come first, so every object of this floor is dealt with before leaving it.
     tol = params.stair_height_tol
     edges.append(gr.Edge("coverage", "climb_stairs", _gated(gr.when_floor_covered(_level_only(_stairs_confirmed, tol)), "traverse")))
-    edges.append(gr.Edge("coverage", "climb_stairs", _gated(_gated(
-        gr.enters_search_set_for_inspection(STAIRS, require_floor_covered=True), "unconfirmed"), "traverse")))
+    edges.append(gr.Edge("coverage", "climb_stairs", _gated(
+        gr.enters_search_set_for_inspection(STAIRS, require_floor_covered=True), "unconfirmed", "traverse")))
     for label in (FIRE_EXTINGUISHER, DOOR):
         # A slot in B^search-l (confirmed or not): the search behaviour refines it or, once its class
         # and position are certain, walks to the stand-off until B^l holds.
         edges.append(gr.Edge("coverage", _SEARCH_NODE[label], _gated(gr.enters_search_set(label), "search")))
-    edges.append(gr.Edge("coverage", "search_stairs", _gated(_gated(gr.when_floor_covered(
-        _level_only(_confirmed_excluded(gr.enters_search_set(STAIRS), STAIRS), tol)), "search"), "traverse")))
+    edges.append(gr.Edge("coverage", "search_stairs", _gated(gr.when_floor_covered(
+        _level_only(_confirmed_excluded(gr.enters_search_set(STAIRS), STAIRS), tol)), "search", "traverse")))
     # Last: nothing left here, another floor left early: back by a staircase taken before.
     # The end becomes a traversal to do again (TO_INSPECT), so the climb's rules apply to it as to
     # any staircase: done -> INSPECTED, a goal it cannot reach or a wait too long -> REJECTED.
