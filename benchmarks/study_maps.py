@@ -137,8 +137,11 @@ def main(argv=None):
     ap.add_argument("--duration", default="700", help="seconds, or 'auto' for world.study_duration per map")
     ap.add_argument("--methods", default=",".join(ep.METHODS))
     ap.add_argument("--rules", default=None,
-                    help="stair traversal rules to compare, comma separated COVERAGE:FRONTIER_M (e.g. "
-                         "0.8:inf,1:inf); each method runs once per rule on the same worlds, named method@rule")
+                    help="stair traversal rules to compare, comma separated COVERAGE:FRONTIER_M[:HOLD_M] (e.g. "
+                         "0.8:inf,0.8:inf:inf); each method runs once per rule on the same worlds, named method@rule")
+    ap.add_argument("--together", action="store_true",
+                    help="every method and rule in one compiled call (the batch repeated per run: that many times "
+                         "the memory; on an accelerator faster than one call per run)")
     ap.add_argument("--raw-config", action="store_true",
                     help="the default EpisodeConfig as it is, without episode.config_for (the world's resolution)")
     ap.add_argument("--sweep", default=None,
@@ -157,11 +160,11 @@ def main(argv=None):
         saved = {m: at_duration(s, np.asarray(meta["durations"])) for m, s in saved.items()}
         print_report(saved, meta["names"], np.asarray(meta["index"]))
         return
-    rules = [None] if not args.rules else [tuple(float(v) for v in r.split(":")) for r in args.rules.split(",")]
+    rules = sm.parse_rules(args.rules)
     base = args.methods.split(",")
     for m in base:
         ep.method_flags(m)
-    runs = [(m if r is None else f"{m}@{r[0]:g}:{r[1]:g}", m, r) for m in base for r in rules]
+    runs = [(sm.rule_name(m, r), m, r) for m in base for r in rules]
     field, values = sm.parse_sweep(args.sweep)
     swept = lambda name, v: sm.swept_name(name, field, v)  # noqa: E731
     methods = [swept(name, v) for name, _, _ in runs for v in values]
@@ -194,16 +197,23 @@ def main(argv=None):
             {"methods": methods, "names": [p.parent.name for p in maps], "index": index.tolist(),
              "durations": durations.tolist(), "floors": args.floors, "episodes": args.episodes, "notes": notes}))
     saved = {}
-    for i, (m, method, r) in enumerate(runs):
-        flags = (ep.method_flags(method) if r is None else
-                 ep.method_flags(method, traverse_coverage=r[0], traverse_frontier=r[1]))
+    together = args.together and field is None and len(runs) > 1
+    if together:
         t0 = time.perf_counter()
-        if field is None:
-            outs = [(m, jax.block_until_ready(run(batch, keys, flags)))]
+        outs_all = sm.run_together(cfg, batch, keys, [sm.rule_flags(method, r) for _, method, r in runs])
+        print(f"  {len(runs)} runs in one call: {time.perf_counter() - t0:.1f} s (includes compile)", flush=True)
+    for i, (m, method, r) in enumerate(runs):
+        if together:
+            outs = [(m, outs_all[i])]
         else:
-            outs = [(swept(m, v), out) for v, out in sm.run_swept(cfg, worlds, keys, flags, field, values)]
-        wall = time.perf_counter() - t0
-        print(f"  {m}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}", flush=True)
+            flags = sm.rule_flags(method, r)
+            t0 = time.perf_counter()
+            if field is None:
+                outs = [(m, jax.block_until_ready(run(batch, keys, flags)))]
+            else:
+                outs = [(swept(m, v), out) for v, out in sm.run_swept(cfg, worlds, keys, flags, field, values)]
+            wall = time.perf_counter() - t0
+            print(f"  {m}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}", flush=True)
         for name, (final, trace) in outs:
             path = os.path.join(args.out or "/tmp", f"{name}.npz")
             sm.save_episodes(path, final, trace, batch)

@@ -138,6 +138,53 @@ def parse_sweep(text):
     return field, values
 
 
+RULE_FIELDS = ("traverse_coverage", "traverse_frontier", "traverse_hold")
+
+
+def parse_rules(text):
+    """``--rules C:F[:H],...``: a list of stair traversal rules (tuples of ``RULE_FIELDS`` values,
+    ``traverse_hold`` 0 where left out), or ``[None]`` for the methods' own rules."""
+    if not text:
+        return [None]
+    rules = []
+    for r in text.split(","):
+        try:
+            vals = tuple(float(v) for v in r.split(":"))
+        except ValueError:
+            vals = ()
+        if len(vals) not in (2, 3):
+            raise SystemExit(f"--rules: COVERAGE:FRONTIER_M[:HOLD_M],... (e.g. 0.8:inf,0.8:inf:inf), got {r!r}")
+        rules.append(vals + (ep.TRAVERSE_HOLD,) * (3 - len(vals)))
+    return rules
+
+
+def rule_name(method: str, rule) -> str:
+    """``method@C:F`` (``method@C:F:H`` with a hold), or ``method`` for its own rule."""
+    if rule is None:
+        return method
+    shown = rule if rule[2] != ep.TRAVERSE_HOLD else rule[:2]
+    return f"{method}@" + ":".join(f"{v:g}" for v in shown)
+
+
+def rule_flags(method: str, rule):
+    """The method's ``MethodFlags`` with the rule (``None``: its own)."""
+    return ep.method_flags(method) if rule is None else ep.method_flags(method, **dict(zip(RULE_FIELDS, rule)))
+
+
+def run_together(cfg, batch, keys, flags_list: list) -> list:
+    """Every ``MethodFlags`` of ``flags_list`` on the same stacked worlds ``batch`` and ``keys [E]``
+    in one ``jit(vmap(run_episode))`` call (the batch repeated per flags, the flags one leaf per
+    episode; ``len(flags_list)`` times the memory of one run): ``[(final, trace)]``, one ``E``-episode
+    slice per flags."""
+    e, r = int(keys.shape[0]), len(flags_list)
+    tiled = jax.tree.map(lambda x: jnp.concatenate([jnp.asarray(x)] * r), batch)
+    per = jax.tree.map(lambda *xs: jnp.concatenate([jnp.broadcast_to(jnp.asarray(x), (e,) + jnp.shape(x)) for x in xs]),
+                       *flags_list)
+    run = jax.jit(jax.vmap(lambda w, k, f: ep.run_episode(w, k, f, config=cfg)))
+    out = jax.block_until_ready(run(tiled, jnp.concatenate([keys] * r), per))
+    return [jax.tree.map(lambda x, i=i: x[i * e:(i + 1) * e], out) for i in range(r)]
+
+
 def swept_name(name: str, field, value) -> str:
     return name if field is None else f"{name}[{field}={value:g}]"
 
@@ -176,9 +223,13 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=700.0)
     ap.add_argument("--methods", default=",".join(ep.METHODS))
     ap.add_argument("--rules", default=None,
-                    help="stair traversal rules to compare, comma separated COVERAGE:FRONTIER_M (e.g. "
-                         "'0.8:inf,0:inf,0.8:10'; MethodFlags.traverse_coverage / traverse_frontier); each method "
+                    help="stair traversal rules to compare, comma separated COVERAGE:FRONTIER_M[:HOLD_M] (e.g. "
+                         "'0.8:inf,0:inf,0.8:10,0.8:inf:inf'; MethodFlags.traverse_coverage / traverse_frontier / "
+                         "traverse_hold); each method "
                          "runs once per rule on the same worlds, in the same compiled program, named method@rule")
+    ap.add_argument("--together", action="store_true",
+                    help="every method and rule in one compiled call (the batch repeated per run: that many times "
+                         "the memory; on an accelerator faster than one call per run)")
     ap.add_argument("--planner", choices=("loop", "paper", "cpu"), default="loop",
                     help="loop: EpisodeConfig's default, the backend's (episode_config.loop_planner: Table I's on a "
                          "GPU, the CPU setting on a CPU); paper: PlannerConfig() (Table I's T = 8, n = 20, K = 32); "
@@ -238,15 +289,23 @@ def main(argv=None):
           f"methods {methods}, planner T = {cfg.planner.horizon}, n = {cfg.planner.num_primitives}, "
           f"K = {cfg.planner.num_samples}, budget {cfg.planner.node_budget} nodes / {cfg.planner.max_iterations or 'no'} "
           "iteration cap", flush=True)
-    rules = [None] if not args.rules else [tuple(float(v) for v in r.split(":")) for r in args.rules.split(",")]
-    runs = [(m if r is None else f"{m}@{r[0]:g}:{r[1]:g}", m, r) for m in methods for r in rules]
+    rules = parse_rules(args.rules)
+    runs = [(rule_name(m, r), m, r) for m in methods for r in rules]
     rows = []
-    for i, (name, m, r) in enumerate(runs):
-        flags = ep.method_flags(m) if r is None else ep.method_flags(m, traverse_coverage=r[0], traverse_frontier=r[1])
+    if args.together and field is None and len(runs) > 1:
         t0 = time.perf_counter()
-        outs = ([(None, jax.block_until_ready(run(worlds, keys, flags)))] if field is None
-                else run_swept(cfg, world_list, keys, flags, field, values))
+        together = run_together(cfg, worlds, keys, [rule_flags(m, r) for _, m, r in runs])
         wall = time.perf_counter() - t0
+        print(f"  {len(runs)} runs in one call: {wall:.1f} s (includes compile)", flush=True)
+    for i, (name, m, r) in enumerate(runs):
+        if args.together and field is None and len(runs) > 1:
+            outs = [(None, together[i])]
+        else:
+            flags = rule_flags(m, r)
+            t0 = time.perf_counter()
+            outs = ([(None, jax.block_until_ready(run(worlds, keys, flags)))] if field is None
+                    else run_swept(cfg, world_list, keys, flags, field, values))
+            wall = time.perf_counter() - t0
         for v, (final, trace) in outs:
             label = swept_name(name, field, v)
             s = summarize(final, trace, worlds)

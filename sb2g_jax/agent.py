@@ -397,7 +397,7 @@ def reopen_rejected(objects: bel.ObjectBelief, before: bel.ObjectBelief, rejecti
     return objects.replace(status=jnp.where(again, TO_INSPECT, objects.status)), rejections
 
 
-def traversal_allowed(coverage, has_target, target_dist, flags, passes=0) -> chex.Array:
+def traversal_allowed(coverage, has_target, target_dist, flags, passes=0, explore_dist=float("inf")) -> chex.Array:
     """``[]`` bool: the stair traversal rule of ``flags`` (``episode.MethodFlags``) holds on this floor.
 
     Args:
@@ -406,10 +406,14 @@ def traversal_allowed(coverage, has_target, target_dist, flags, passes=0) -> che
       target_dist: ``[]`` m, geodesic distance to the nearest one (inf: none reachable).
       passes: ``[]`` int, coverage passes of the building finished (``CoverageInputs.passes``): after
         one every floor counts as covered (its camera coverage was forgotten, not its exploration).
+      explore_dist: ``[]`` m, geodesic distance to the exploration frontier's goal
+        (``CoverageInputs.explore_dist``; inf: none reachable). The coverage share counts only while
+        it is at least ``flags.traverse_hold``.
     The oracle knows the building: it may always traverse.
     """
-    return ((coverage >= flags.traverse_coverage) | ~has_target | (target_dist > flags.traverse_frontier)
-            | (passes >= 1) | flags.oracle)
+    held = explore_dist < flags.traverse_hold  # 0: never held; inf (none reachable) is never held
+    share = (coverage >= flags.traverse_coverage) & ~held
+    return share | ~has_target | (target_dist > flags.traverse_frontier) | (passes >= 1) | flags.oracle
 
 
 def drift_growth(objects: bel.ObjectBelief, robot_pose: chex.Array, d_odom_cov: chex.Array) -> bel.ObjectBelief:

@@ -72,6 +72,7 @@ class CoverageInputs(NamedTuple):
     target_dist: chex.Array  # [] m geodesic distance to the nearest target (inf: none reachable)
     passes: chex.Array  # [] int32 building passes finished that another followed (>= 1: every floor covered)
     next_pass: chex.Array  # [] bool nothing is left anywhere and another pass starts (``next_pass``)
+    explore_dist: chex.Array = float("inf")  # [] m geodesic distance to the exploration frontier's goal (inf: none reachable)
 
 
 def coverage_exclusion(visited: chex.Array, cell: chex.Array, resolution, *, min_dist, visit_radius):
@@ -243,7 +244,8 @@ def prepare(memory: CoverageMemory, ctx: Context[AgentView], config) -> tuple[Co
     passes = memory.passes + again.astype(jnp.int32)
     squeeze = jnp.where(again, 0, squeeze)  # the new pass's targets lie where the body went
     inputs = CoverageInputs(goal=f_goal, has_target=has_frontier, covered_fraction=covered,
-                            target_dist=d_target, passes=passes, next_pass=again)
+                            target_dist=d_target, passes=passes, next_pass=again,
+                            explore_dist=jnp.where(has_explore, d_explore, jnp.inf))
     visited = memory.visited.at[floor].set(visited) & ~again
     open_floors = open_floors | again
     return memory._replace(visited=visited, open_floors=open_floors, squeeze=squeeze.astype(jnp.int32),

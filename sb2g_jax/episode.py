@@ -66,6 +66,9 @@ METHODS = ("sb2g", "coverage", "coverage_inspect", "oracle")  # the built-in met
 TRAVERSE_COVERAGE = 0.8
 # ... or once the nearest coverage target is farther than this (m, geodesic; inf: never by distance).
 TRAVERSE_FRONTIER = float("inf")
+# The coverage share does not count while a reachable exploration frontier (known free space next to
+# unknown space) is nearer than this (m, geodesic; 0: never held, inf: held until the floor is explored).
+TRAVERSE_HOLD = 0.0
 
 
 @chex.dataclass(frozen=True)
@@ -76,7 +79,10 @@ class MethodFlags:
     the floor counts as covered, so a confirmed staircase may be taken, when its camera coverage
     reaches ``traverse_coverage`` (0: as soon as the staircase is confirmed), when no coverage
     target is left, or when the nearest one is farther than ``traverse_frontier`` metres along the
-    robot's passable cells. Traced, so rules are compared on the same worlds in one compilation.
+    robot's passable cells. ``traverse_hold`` qualifies the first: the coverage share counts only
+    while no reachable exploration frontier is nearer than ``traverse_hold`` metres (on a floor just
+    reached, the known free space is what the robot has seen, so its share is high long before the
+    floor is explored). Traced, so rules are compared on the same worlds in one compilation.
     """
 
     search: chex.Array  # [] bool active semantic search edges
@@ -87,15 +93,16 @@ class MethodFlags:
     traverse: chex.Array  # [] bool stair edges out of coverage (every built-in method: the other floor is space to cover)
     traverse_coverage: chex.Array  # [] float32 camera coverage of the floor before a stair traversal
     traverse_frontier: chex.Array  # [] float32 m: or the nearest coverage target this far away
+    traverse_hold: chex.Array  # [] float32 m: the coverage share counts with no exploration frontier this near
 
 
 def method_flags(method: str, *, traverse_coverage: float = TRAVERSE_COVERAGE,
-                 traverse_frontier: float = TRAVERSE_FRONTIER) -> MethodFlags:
+                 traverse_frontier: float = TRAVERSE_FRONTIER, traverse_hold: float = TRAVERSE_HOLD) -> MethodFlags:
     """The flags of a registered method (``methods.names()``: the built-in ``METHODS`` and users'
     own), with a stair traversal rule (``MethodFlags``).
 
     Raises ``ValueError`` for an unknown method, ``traverse_coverage`` outside [0, 1] or a negative
-    or NaN ``traverse_frontier``.
+    or NaN ``traverse_frontier`` or ``traverse_hold``.
     """
     from sb2g_jax import methods  # the registry imports this module
     flags = methods.get(method).flags
@@ -103,7 +110,10 @@ def method_flags(method: str, *, traverse_coverage: float = TRAVERSE_COVERAGE,
         raise ValueError(f"traverse_coverage must be in [0, 1], got {traverse_coverage}")
     if not float(traverse_frontier) >= 0.0:
         raise ValueError(f"traverse_frontier must be >= 0 m (inf: off), got {traverse_frontier}")
-    return flags.replace(traverse_coverage=jnp.float32(traverse_coverage), traverse_frontier=jnp.float32(traverse_frontier))
+    if not float(traverse_hold) >= 0.0:
+        raise ValueError(f"traverse_hold must be >= 0 m (0: off, inf: until the floor is explored), got {traverse_hold}")
+    return flags.replace(traverse_coverage=jnp.float32(traverse_coverage), traverse_frontier=jnp.float32(traverse_frontier),
+                         traverse_hold=jnp.float32(traverse_hold))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -323,7 +333,7 @@ def decision_context(world, state: EpisodeState, flags, thresholds, cfg: Episode
         memory, inputs = gr.prepare(graph, state.memory, ctx)
         start: cov.CoverageInputs = inputs[cov.NAME]
         covered = traversal_allowed(start.covered_fraction, start.has_target, start.target_dist, flags,
-                                    passes=start.passes)
+                                    passes=start.passes, explore_dist=start.explore_dist)
         ctx = ctx._replace(floor_covered=covered, memory=memory, inputs=inputs)
     with jax.named_scope("transition"):
         return ctx._replace(behavior_done=gr.done(graph, state.node, state.target, ctx))
@@ -415,7 +425,7 @@ def _simulate(world, state: EpisodeState, belief, metrics, plan, field, v: beh.A
     return carry
 
 
-__all__ = ["METHODS", "MethodFlags", "method_flags", "TRAVERSE_COVERAGE", "TRAVERSE_FRONTIER", "traversal_allowed",
+__all__ = ["METHODS", "MethodFlags", "method_flags", "TRAVERSE_COVERAGE", "TRAVERSE_FRONTIER", "TRAVERSE_HOLD", "traversal_allowed",
            "EpisodeConfig", "EpisodeParams", "decision_context", "EPISODE_PARAMS", "config_for", "ACCELERATOR_LOOP_PLANNER", "CPU_LOOP_PLANNER", "loop_planner", "Stages", "STAGES", "NODES", "build_graph", "Metrics", "EpisodeState", "Trace", "interest_mask",
            "init_episode", "run_episode", "decide", "mark_arrival", "drift_growth", "reopen_rejected",
            "coverage_exclusion", "drop_blocked_goal", "no_motion", "goal_progress", "CLOSEST_CAP"]

@@ -97,12 +97,13 @@ def _builtins() -> None:
     if BUILTIN[0] in _REGISTRY:
         return
     import jax.numpy as jnp
-    from sb2g_jax.episode import TRAVERSE_COVERAGE, TRAVERSE_FRONTIER, MethodFlags
+    from sb2g_jax.episode import TRAVERSE_COVERAGE, TRAVERSE_FRONTIER, TRAVERSE_HOLD, MethodFlags
     for name in BUILTIN:
         switches = dict(zip(("search", "inspect", "unconfirmed", "on_the_way", "oracle", "traverse"),
                             (jnp.asarray(bool(v)) for v in _SWITCHES[name])))
         _REGISTRY[name] = Method(name=name, flags=MethodFlags(**switches, traverse_coverage=jnp.float32(TRAVERSE_COVERAGE),
-                                                              traverse_frontier=jnp.float32(TRAVERSE_FRONTIER)))
+                                                              traverse_frontier=jnp.float32(TRAVERSE_FRONTIER),
+                                                              traverse_hold=jnp.float32(TRAVERSE_HOLD)))
 
 
 __all__ = ["BUILTIN", "Method", "register", "get", "names"]

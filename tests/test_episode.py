@@ -101,8 +101,19 @@ def test_traversal_rule():
     # After a coverage pass of the building every floor counts as covered.
     assert bool(ep.traversal_allowed(jnp.float32(0.1), jnp.bool_(True), jnp.float32(1.0), default, passes=jnp.int32(1)))
     assert not bool(ep.traversal_allowed(jnp.float32(0.1), jnp.bool_(True), jnp.float32(1.0), default, passes=jnp.int32(0)))
+    # A hold: the coverage share counts only with no exploration frontier within traverse_hold.
+    held = lambda cov, explore, flags: bool(ep.traversal_allowed(  # noqa: E731
+        jnp.float32(cov), jnp.bool_(True), jnp.float32(explore), flags, explore_dist=jnp.float32(explore)))
+    assert float(default.traverse_hold) == ep.TRAVERSE_HOLD == 0.0 and held(0.9, 0.5, default)
+    hold8 = ep.method_flags("sb2g", traverse_hold=8.0)
+    assert not held(0.9, 7.9, hold8) and held(0.9, 8.0, hold8) and not held(0.7, 8.1, hold8)
+    assert held(0.9, 0.0, default)  # a robot on the frontier goal itself: off means off
+    explored = ep.method_flags("sb2g", traverse_hold=float("inf"))
+    assert not held(0.99, 1e6, explored) and held(0.81, np.inf, explored)
+    assert bool(ep.traversal_allowed(jnp.float32(0.9), jnp.bool_(False), jnp.float32(np.inf), explored,
+                                     explore_dist=jnp.float32(3.0)))  # nothing left to cover: the hold is moot
     for bad in (dict(traverse_coverage=1.5), dict(traverse_coverage=-0.1), dict(traverse_frontier=-1.0),
-                dict(traverse_frontier=float("nan"))):
+                dict(traverse_frontier=float("nan")), dict(traverse_hold=-0.5), dict(traverse_hold=float("nan"))):
         with pytest.raises(ValueError, match="traverse_"):
             ep.method_flags("sb2g", **bad)
 
