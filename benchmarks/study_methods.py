@@ -209,7 +209,7 @@ def save_episodes(path: str, final, trace, worlds) -> None:
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     arrays = {f"trace_{k}": np.asarray(v) for k, v in trace._asdict().items()}
     arrays.update(inspected=np.asarray(final.metrics.inspected), inspect_time=np.asarray(final.metrics.inspect_time),
-                  closest=np.asarray(final.metrics.closest))
+                  closest=np.asarray(final.metrics.closest), detections=np.asarray(final.metrics.detections))
     for k in ("mean", "cov", "class_probs", "status", "active", "floor"):
         arrays[f"belief_{k}"] = np.asarray(getattr(final.belief.objects, k))
     for k in ("obj_pos", "obj_class", "obj_floor", "obj_mask", "stair_top"):

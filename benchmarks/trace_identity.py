@@ -73,6 +73,8 @@ def compare(args) -> int:
         return max(codes)
     a, b = np.load(args.first), np.load(args.second)
     bad = sorted(set(a.files) ^ set(b.files))
+    for k in bad:
+        print(f"{k}: only in {args.first if k in a.files else args.second}")
     for k in sorted(set(a.files) & set(b.files)):
         x, y = a[k], b[k]
         if x.shape != y.shape:

@@ -19,10 +19,17 @@ stall), so it is a lower bound of the time lost.
 first cause that applies, judged from the final belief and the trace:
 
 * ``floor_not_reached``: the robot never stood on the object's floor;
-* ``never_seen``: no active belief slot on its floor within ``match_m`` of it, and the robot never
-  came within ``seen_m`` of it (its cameras' useful range);
-* ``lost``: no slot near it although the robot came within ``seen_m`` (never detected, or its slot
-  was merged away or recycled);
+* ``never_seen``: no active belief slot on its floor within ``match_m`` of it, and its cameras
+  never detected it (the ``detections`` metric, where saved; in saves without it: the robot never
+  came within ``seen_m`` of it, its cameras' useful range);
+* ``lost``: no slot near it although it was detected (its slot merged away or recycled; without
+  ``detections``: although the robot came within ``seen_m``, which also counts an object behind
+  the wall of a corridor the robot walked);
+
+A slot is near when within ``match_m`` of the object in the world frame or in the odometry frame
+of the decision at which the robot came closest to it (slots are believed in the drifting
+odometry frame: an object seen there is placed by that decision's drift, which may exceed
+``match_m`` on a long episode; with ``trace_odom_pose`` saved).
 * ``rejected``: the nearest slot was given up (``REJECTED``);
 * ``unconfirmed``: the nearest slot is of another class or below ``search_prob`` of its class;
 * ``uncertain``: the class is likely (above ``search_prob``) but not confirmed (``behavior_prob``,
@@ -118,6 +125,13 @@ def interest(saved: Mapping[str, np.ndarray]) -> np.ndarray:
     return np.asarray(saved["world_obj_mask"], bool) & np.isin(np.asarray(saved["world_obj_class"]), INTEREST)
 
 
+def _to_odom(xy, true_pose, odom_pose):
+    """``[2]``: the world point ``xy`` where the odometry of that moment places it (``sim_sensing.to_odom_frame``)."""
+    c, s_ = np.cos(odom_pose[3] - true_pose[3]), np.sin(odom_pose[3] - true_pose[3])
+    rel = xy - true_pose[:2]
+    return odom_pose[:2] + np.array([c * rel[0] - s_ * rel[1], s_ * rel[0] + c * rel[1]])
+
+
 def miss_causes(saved: Mapping[str, np.ndarray], *, thresholds: TransitionThresholds | None = None,
                 floor_height: float = 5.0, match_m: float = 1.0, seen_m: float = 6.0) -> list[list[tuple[int, str]]]:
     """Per episode, ``(object index, cause)`` of every object of interest not inspected (module docstring).
@@ -126,7 +140,8 @@ def miss_causes(saved: Mapping[str, np.ndarray], *, thresholds: TransitionThresh
     ``belief_class_probs [E, N, L]``, ``belief_status``, ``belief_active``, ``belief_floor``,
     ``world_obj_pos [E, O, 3]``, ``world_obj_class``, ``world_obj_floor``, ``world_obj_mask``;
     ``closest [E, O]`` (the closest planar distance reached, per control step) refines the distance
-    computed from the trace poses where it is below its cap ``referee.CLOSEST_CAP``.
+    computed from the trace poses where it is below its cap ``referee.CLOSEST_CAP``;
+    ``detections [E, O]`` (camera detections per object) and ``trace_odom_pose`` are used where saved.
     """
     th = TransitionThresholds.default() if thresholds is None else thresholds
     search_p, behavior_p = float(th.search_prob), float(th.behavior_prob)
@@ -144,17 +159,25 @@ def miss_causes(saved: Mapping[str, np.ndarray], *, thresholds: TransitionThresh
             on_floor = floor_index(pose[e, :, 2], floor_height) == fl
             # From the trace poses: the episode's ``closest`` metric starts at its cap (5 m, below
             # ``seen_m``), so on its own it would call every object far from the robot's path seen.
-            closest = float(np.min(np.linalg.norm(pose[e, on_floor, :2] - pos[:2], axis=-1), initial=np.inf))
+            d_path = np.linalg.norm(pose[e, :, :2] - pos[:2], axis=-1)
+            closest = float(np.min(d_path[on_floor], initial=np.inf))
             if "closest" in saved and float(saved["closest"][e, o]) < CLOSEST_CAP:
                 closest = min(closest, float(saved["closest"][e, o]))  # per control step, finer than the trace
             active = np.asarray(saved["belief_active"][e], bool) & (np.asarray(saved["belief_floor"][e]) == fl)
-            dist = np.linalg.norm(np.asarray(saved["belief_mean"][e, :, :2], np.float64) - pos[:2], axis=-1)
+            means = np.asarray(saved["belief_mean"][e, :, :2], np.float64)
+            dist = np.linalg.norm(means - pos[:2], axis=-1)
+            if "trace_odom_pose" in saved and np.any(on_floor):
+                j = int(np.argmin(np.where(on_floor, d_path, np.inf)))
+                dist = np.minimum(dist, np.linalg.norm(means - _to_odom(pos[:2], pose[e, j],
+                                                                        np.asarray(saved["trace_odom_pose"][e, j], np.float64)),
+                                                       axis=-1))
             dist = np.where(active, dist, np.inf)
             near = np.nonzero(dist <= match_m)[0]
             if fl not in floors_visited:
                 cause = "floor_not_reached"
             elif near.size == 0:
-                cause = "never_seen" if closest > seen_m else "lost"
+                seen = int(saved["detections"][e, o]) > 0 if "detections" in saved else closest <= seen_m
+                cause = "lost" if seen else "never_seen"
             else:
                 # The slot most likely to be this object: most probable of its class, then nearest.
                 p = np.asarray(saved["belief_class_probs"][e, near, cls], np.float64)

@@ -37,6 +37,7 @@ class Metrics(NamedTuple):
     closest: chex.Array  # [O] closest planar distance reached so far on the object's floor (m)
     path_length: chex.Array  # [] m travelled
     failed: chex.Array  # [] bool
+    detections: chex.Array  # [O] int32 camera detections of the object so far (a staircase: of either end)
 
 
 class Trace(NamedTuple):
@@ -99,7 +100,7 @@ def init_metrics(world) -> Metrics:
     o = world.obj_pos.shape[0]
     return Metrics(inspected=jnp.zeros(o, bool), inspect_time=jnp.full(o, jnp.inf), inspect_path=jnp.full(o, jnp.inf),
                    false_inspections=jnp.zeros((), jnp.int32), closest=jnp.full(o, CLOSEST_CAP),
-                   path_length=jnp.zeros(()), failed=jnp.zeros((), bool))
+                   path_length=jnp.zeros(()), failed=jnp.zeros((), bool), detections=jnp.zeros(o, jnp.int32))
 
 
 def inspection(world, metrics: Metrics, objects: bel.ObjectBelief, slot, label, floor, finished, time, sim_state,
@@ -129,15 +130,21 @@ def passes(world, metrics: Metrics, objects: bel.ObjectBelief, passing, floor, t
 
 
 def step(world, metrics: Metrics, true_before, sensor) -> Metrics:
-    """Path length, closest distances (objects of interest on the robot's true floor) and failure
-    after one simulator step (``sensor``: its ``sim.SensorData``)."""
+    """Path length, closest distances (objects of interest on the robot's true floor), detections
+    and failure after one simulator step (``sensor``: its ``sim.SensorData``)."""
     true_after = sensor.true_pose
     step_len = jnp.where(sensor.climbing, 0.0, jnp.linalg.norm(true_after[:2] - true_before[:2]))
     f_true = floor_index(true_after[2], world.floor_height)
     dist = jnp.linalg.norm(world.obj_pos[:, :2] - true_after[:2], axis=-1)
     dist = jnp.where((world.obj_floor == f_true) & interest_mask(world), dist, jnp.inf)
+    # Detections name their source (objects 0..O-1, staircase top ends O..2O-1, clutter NO_SOURCE):
+    # what the cameras reported of each object, for the miss diagnostics (seen, or never in view).
+    o = world.obj_pos.shape[0]
+    det = sensor.detections
+    real = det.mask & (det.object_id >= 0) & (det.object_id < 2 * o)
+    seen = jnp.zeros(o, jnp.int32).at[jnp.where(real, det.object_id % o, 0)].add(real.astype(jnp.int32))
     return metrics._replace(path_length=metrics.path_length + step_len, closest=jnp.minimum(metrics.closest, dist),
-                            failed=metrics.failed | sensor.failed)
+                            failed=metrics.failed | sensor.failed, detections=metrics.detections + seen)
 
 
 def climbs(metrics: Metrics, sim_state) -> Metrics:

@@ -119,6 +119,31 @@ def test_miss_causes_each_stage():
     assert sum(sum(t.values()) for t in table.values()) == 5
 
 
+def test_detections_tell_lost_from_never_in_view_and_drifted_slots_still_match():
+    saved = _saved_for_causes()
+    saved["trace_pose"][0, 0, 1] = 3.0  # passed 3 m from object 0 (behind a wall, say)
+    saved["detections"] = np.zeros((1, 6), np.int32)
+    assert dict(dg.miss_causes(saved)[0])[0] == "never_seen"  # near, but the cameras never reported it
+    saved["detections"][0, 0] = 3
+    assert dict(dg.miss_causes(saved)[0])[0] == "lost"  # reported, and no slot left near it
+    # A slot placed through drifted odometry: 1.5 m off in the world frame, where the odometry of the
+    # closest decision puts the object (shifted 1.5 m, turned 0.1 rad about the robot).
+    true, odom = saved["trace_pose"][0, 0].copy(), saved["trace_pose"][0, 0].copy()
+    odom[0] += 1.5
+    odom[3] += 0.1
+    saved["trace_odom_pose"] = np.repeat(odom[None, None], 5, axis=1)
+    rel = saved["world_obj_pos"][0, 0, :2] - true[:2]
+    c, s = np.cos(0.1), np.sin(0.1)
+    slot = odom[:2] + np.array([c * rel[0] - s * rel[1], s * rel[0] + c * rel[1]])
+    assert np.linalg.norm(slot - saved["world_obj_pos"][0, 0, :2]) > 1.0
+    saved["belief_mean"][0, 3, :2] = slot  # slot 3 (object 4's confirmed staircase) moves to it, as an FE
+    saved["belief_class_probs"][0, 3] = [0.97, 0.0, 0.0, 0.03]
+    got = dict(dg.miss_causes(saved)[0])
+    assert got[0] == "not_reached" and got[4] in ("never_seen", "lost")
+    del saved["trace_odom_pose"]
+    assert dict(dg.miss_causes(saved)[0])[0] == "lost"  # matched in the world frame only: missed
+
+
 def test_the_capped_closest_metric_does_not_make_a_far_object_seen():
     """``closest`` starts at its cap (5 m, below ``seen_m``): an object the robot never came near is
     ``never_seen`` from the trace poses, and an uncapped ``closest`` refines them (``lost``)."""

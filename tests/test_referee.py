@@ -21,7 +21,7 @@ def test_a_staircase_read_at_its_top_end_is_that_staircase():
     m0 = referee.Metrics(inspected=jnp.zeros(w.obj_pos.shape[0], bool), inspect_time=jnp.full(w.obj_pos.shape[0], jnp.inf),
                     inspect_path=jnp.full(w.obj_pos.shape[0], jnp.inf), false_inspections=jnp.int32(0),
                     closest=jnp.full(w.obj_pos.shape[0], 5.0), path_length=jnp.float32(0.0),
-                    failed=jnp.zeros((), bool))
+                    failed=jnp.zeros((), bool), detections=jnp.zeros(w.obj_pos.shape[0], jnp.int32))
     m = referee.truth_check(w, m0, o, jnp.int32(0), STAIRS, jnp.int32(1), jnp.bool_(True), 12.0, 1.0)
     assert bool(m.inspected[i]) and int(m.inspected.sum()) == 1 and int(m.false_inspections) == 0
     m = referee.truth_check(w, m0, o, jnp.int32(0), STAIRS, jnp.int32(0), jnp.bool_(True), 12.0, 1.0)
@@ -44,9 +44,29 @@ def test_inspection_reads_what_stands_in_front_of_the_robot_despite_odometry_dri
     n = w.obj_pos.shape[0]
     m0 = referee.Metrics(inspected=jnp.zeros(n, bool), inspect_time=jnp.full(n, jnp.inf), inspect_path=jnp.full(n, jnp.inf),
                     false_inspections=jnp.int32(0), closest=jnp.full(n, 5.0), path_length=jnp.float32(0.0),
-                    failed=jnp.zeros((), bool))
+                    failed=jnp.zeros((), bool), detections=jnp.zeros(n, jnp.int32))
     args = (w, m0, o, jnp.int32(0), 0, jnp.int32(int(w.obj_floor[i])), jnp.bool_(True), 30.0, 1.0)
     m = referee.truth_check(*args, frame=(odom, true))
     assert bool(m.inspected[i]) and int(m.false_inspections) == 0
     m = referee.truth_check(*args)  # the drifted odometry-frame mean is 3.6 m off the truth
     assert not bool(m.inspected[i]) and int(m.false_inspections) == 1
+
+
+def test_step_counts_each_objects_detections_staircase_tops_included():
+    """``referee.step``'s ``detections`` metric: the real detections per source object (a top end
+    counts for its staircase; clutter and padding for none), what tells "lost" from "never in view"."""
+    from sb2g_jax import observation as obs
+    from sb2g_jax.sim_config import SensorData
+    w = world.office(jax.random.PRNGKey(0))
+    n = w.obj_pos.shape[0]
+    det = obs.empty_detections(6).replace(object_id=jnp.array([0, 1, n + 0, 3, obs.NO_SOURCE, 2 * n - 1], jnp.int32),
+                                          mask=jnp.array([True, False, True, True, True, True]))
+    pose = jnp.array([1.0, 1.0, 0.4, 0.0])
+    sensor = SensorData(true_pose=pose, odom_pose=pose, odom_cov=jnp.eye(4), lidar_angles=jnp.zeros(4),
+                        lidar_ranges=jnp.zeros(4), lidar_hit=jnp.zeros(4, bool), detections=det,
+                        sensed=jnp.bool_(True), failed=jnp.bool_(False), climbing=jnp.bool_(False))
+    m = referee.step(w, referee.init_metrics(w), pose, sensor)
+    m = referee.step(w, m, pose, sensor)
+    want = np.zeros(n, int)
+    want[0], want[3], want[n - 1] = 4, 2, 2
+    np.testing.assert_array_equal(np.asarray(m.detections), want)
