@@ -194,7 +194,7 @@ def update_belief(b: bel.Belief, sensor, maps: mapping.MapState, *, flags, belie
     dets = dets.replace(mask=dets.mask & ~(flags.oracle & (dets.object_id < 0)))
     fm = floor_map(maps, floor_of(sensor.odom_pose[2], floor_height, maps.log_odds.shape[0]))
     b_new = bel.update(b, dets, belief_params, mapping.occupancy_grid(fm), association=cfg.association,
-                       floor_height=floor_height, recycle_prob=cfg.recycle_prob)
+                       floor_height=floor_height, recycle_prob=cfg.recycle_prob, gate_m=cfg.gate_radius)
     take = sensor.sensed & ~sensor.climbing & ~sensor.failed & ~flags.oracle
     return jax.tree.map(lambda old, new: jnp.where(take, new, old), b, b_new)
 

@@ -284,7 +284,7 @@ class _ScanCarry(NamedTuple):
     joined: chex.Array  # [N] bool: slot already took a detection this frame
 
 
-def _check_update_inputs(belief: Belief, detections: Detections, params, association, gate, floor_height,
+def _check_update_inputs(belief: Belief, detections: Detections, params, association, gate, gate_m, floor_height,
                          class_prior) -> chex.Array:
     """``update``'s argument checks (ValueError / TypeError naming the argument); the new slots' class prior ``[L]``."""
     checks.sensor_params("belief.update", params)
@@ -295,6 +295,8 @@ def _check_update_inputs(belief: Belief, detections: Detections, params, associa
     checks.label_ok("belief.update", "Detections.label", detections.label, num_classes, detections.mask)
     if isinstance(gate, (int, float)) and not gate > 0:
         raise ValueError(f"gate must be > 0, got {gate}")
+    if isinstance(gate_m, (int, float)) and not gate_m > 0:
+        raise ValueError(f"gate_m must be > 0 m (inf: no distance gate), got {gate_m}")
     if isinstance(floor_height, (int, float)) and not floor_height > 0:
         raise ValueError(f"floor_height must be > 0 (metres), got {floor_height}")
     prior = jnp.full((num_classes,), 1.0 / num_classes) if class_prior is None else jnp.asarray(class_prior)
@@ -303,15 +305,15 @@ def _check_update_inputs(belief: Belief, detections: Detections, params, associa
     return prior
 
 
-def _associate(objs: ObjectBelief, joined, robot_floor, z, noise, oid, gate, known: bool):
+def _associate(objs: ObjectBelief, joined, robot_floor, z, noise, oid, gate, known: bool, gate_m=jnp.inf):
     """``(slot, found)``: the open slot on the robot's floor a detection at ``z`` joins (``[N, 3, 3]``
-    ``noise`` at each slot): the nearest by Mahalanobis distance within ``gate``, or (``known``) the
-    slot its simulator id ``oid`` opened."""
+    ``noise`` at each slot): the nearest by Mahalanobis distance within ``gate`` and less than
+    ``gate_m`` metres away in the plane, or (``known``) the slot its simulator id ``oid`` opened."""
     open_slot = objs.active & (objs.floor == robot_floor) & ~joined
     innov = z - objs.mean
     s = objs.cov + noise
     d2 = mahalanobis_sq(s, innov)
-    gated_ok = open_slot & (d2 < gate)
+    gated_ok = open_slot & (d2 < gate) & (jnp.linalg.norm(innov[:, :2], axis=-1) < gate_m)
     d2_masked = jnp.where(gated_ok, d2, jnp.inf)
     best_gated = jnp.argmin(d2_masked)
     found_gated = gated_ok[best_gated]
@@ -385,7 +387,7 @@ def _opened_slot(params: SensorParams, robot, det, prior, label_ok):
 
 def update(belief: Belief, detections: Detections, params: SensorParams, grid: Optional[OccupancyGrid] = None,
            *, association: str = "gated", floor_height=DEFAULT_FLOOR_HEIGHT, gate=CHI2_3DOF_99,
-           class_prior: Optional[chex.Array] = None, recycle_prob=None) -> Belief:
+           class_prior: Optional[chex.Array] = None, recycle_prob=None, gate_m=jnp.inf) -> Belief:
     """The belief update ``tau`` for one frame of padded detections.
 
     For each real detection (in order): the noise ``R(label)`` at each candidate slot's mean plus
@@ -405,6 +407,10 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
       association: ``"gated"`` (Mahalanobis gating) or ``"known"`` (simulator ids).
       floor_height: metres floor to floor, for the same-floor rule.
       gate: chi-square gate on the squared Mahalanobis distance (default 99%, 3 dof).
+      gate_m: and a planar distance gate (m, default inf: none): a slot whose covariance grew (the
+        odometry's drift since it was seen) would otherwise take the detections of another object
+        metres away and blur the two into one slot between them; a detection outside it opens a
+        slot, and ``merge_duplicates`` joins it to its twin if it is the same object.
       class_prior: ``[L]`` class prior of a new slot (default uniform).
       recycle_prob: when every slot is in use, a new detection may take over the active slot most
         certainly ``OTHER`` (``class_probs[OTHER] > recycle_prob``, not inspected, not joined this
@@ -420,7 +426,7 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
       out-of-range label is not clamped to a class: the slot it joins or opens gets NaN class
       probabilities (``sb2g_jax.checks``).
     """
-    prior = _check_update_inputs(belief, detections, params, association, gate, floor_height, class_prior)
+    prior = _check_update_inputs(belief, detections, params, association, gate, gate_m, floor_height, class_prior)
     objects = belief.objects
     robot = belief.robot
     robot_floor = floor_index(jnp.asarray(robot.mean[2]), floor_height)
@@ -430,7 +436,7 @@ def update(belief: Belief, detections: Detections, params: SensorParams, grid: O
         z, z_yaw, z_label, z_score, real, oid = det
         objs = carry.objects
         noise, noise_yaw = jax.vmap(lambda m: detection_noise(params, robot, m, z, z_label))(objs.mean)
-        best, found = _associate(objs, carry.joined, robot_floor, z, noise, oid, gate, known)
+        best, found = _associate(objs, carry.joined, robot_floor, z, noise, oid, gate, known, gate_m)
         new_slot, can_open = _slot_to_open(objs, carry.joined, recycle_prob)
         do_join = real & found
         do_open = real & ~found & can_open

@@ -132,6 +132,9 @@ class EpisodeConfig:
     # staircase's twin slot had sent the climb 0.5 m off.
     merge_radius: tuple = (1.0, 1.0, 1.5, 0.0)
     merge_prob: float = 0.7  # both slots this certain of the class
+    # m: a detection joins a slot only this near it in the plane (belief.update's gate_m; inf: the
+    # chi-square gate alone, through which a slot grown by the drift takes a neighbour's detections).
+    gate_radius: float = float("inf")
     max_rejections: int = 2  # a slot is given up as one class at most this often (reopen_rejected)
     # Under vmap the planner runs on sub-batches of this fraction of the batch, holding the
     # episodes that search at that decision (bnb.search_where); speed only, not results.
@@ -179,6 +182,8 @@ class EpisodeConfig:
         if len(self.merge_radius) != NUM_CLASSES or any(not r >= 0 for r in self.merge_radius):
             raise ValueError(f"EpisodeConfig.merge_radius must be {NUM_CLASSES} radii >= 0 m (one per class), "
                              f"got {self.merge_radius}")
+        if not self.gate_radius > 0:
+            raise ValueError(f"EpisodeConfig.gate_radius must be > 0 m (inf: no distance gate), got {self.gate_radius}")
         if not 0.5 <= self.merge_prob < 1:
             raise ValueError(f"EpisodeConfig.merge_prob must be in [0.5, 1), got {self.merge_prob}")
         if not (self.visit_radius >= 0 and self.frontier_min_dist >= 0):
@@ -255,7 +260,7 @@ def config_for(config: EpisodeConfig, world) -> EpisodeConfig:
 # Python branch (coverage_range sets the coverage rays' samples, clearance the dilation, recycle_prob
 # may be None, search_fraction the planner's sub-batch).
 EPISODE_PARAMS = ("visit_radius", "frontier_min_dist", "stuck_move", "stuck_turn", "stuck_progress",
-                  "turn_in_place", "inspect_tolerance", "arrival_radius", "merge_radius", "merge_prob", "trail_radius",
+                  "turn_in_place", "inspect_tolerance", "arrival_radius", "merge_radius", "merge_prob", "gate_radius", "trail_radius",
                   "coverage_passes", "unseen_penalty")
 
 
@@ -280,6 +285,7 @@ class EpisodeParams:
     arrival_radius: Any  # [] m: stair slots this close to where a traversal ends are that staircase
     merge_radius: Any  # [L] m per class: slots this close are one object
     merge_prob: Any  # []: class probability both slots need to merge
+    gate_radius: Any  # [] m: a detection joins a slot only this near it in the plane (inf: no limit)
     trail_radius: Any  # [] m: cells this close to the pose estimate join the robot's trail
     coverage_passes: Any  # []: passes of the whole building coverage makes before the robot stands
     unseen_penalty: Any  # [] m: a camera-unseen target beats the nearest frontier when nearer by more

@@ -310,3 +310,28 @@ def test_tau_keeps_beliefs_valid(seed, pose_scale, clutter_rate, robot_var):
     np.testing.assert_allclose(np.asarray(b.objects.class_probs).sum(-1), 1.0, atol=1e-5)
     assert np.all(np.asarray(b.objects.yaw_var) > 0)
     assert int(b.dropped) >= 0
+
+
+def test_a_distance_gate_keeps_a_slot_grown_by_drift_from_taking_a_neighbours_detection():
+    """``belief.update(gate_m=...)``: a slot whose covariance grew to metres (drift since it was seen)
+    passes the chi-square gate of a detection of another object 2.5 m away and would blur the two;
+    with a planar gate of 1.5 m the detection opens a slot of its own instead."""
+    b = bel.init_belief(4, jnp.array([0.0, 0.0, 0.4, 0.0]))
+    o = b.objects
+    o = o.replace(active=o.active.at[0].set(True), mean=o.mean.at[0].set(jnp.array([3.0, 0.0, 1.0])),
+                  cov=o.cov.at[0].set(jnp.diag(jnp.array([1.7, 1.7, 0.1]) ** 2)), floor=o.floor.at[0].set(0),
+                  class_probs=o.class_probs.at[0].set(jnp.array([0.7, 0.1, 0.1, 0.1])))
+    b = b.replace(objects=o)
+    det = bel.Detections(pos=jnp.array([[3.0, 2.5, 1.0]]), yaw=jnp.zeros(1), label=jnp.zeros(1, jnp.int32),
+                         score=jnp.ones(1), mask=jnp.ones(1, bool), object_id=jnp.full(1, bel.NO_SOURCE, jnp.int32))
+    params = SensorParams.default()
+    joined = bel.update(b, det, params)
+    assert int(joined.objects.active.sum()) == 1 and float(joined.objects.mean[0, 1]) > 0.3  # pulled towards it
+    gated = bel.update(b, det, params, gate_m=1.5)
+    assert int(gated.objects.active.sum()) == 2
+    np.testing.assert_allclose(np.asarray(gated.objects.mean[0]), [3.0, 0.0, 1.0])  # the old slot untouched
+    near = bel.Detections(pos=jnp.array([[3.5, 0.4, 1.0]]), yaw=jnp.zeros(1), label=jnp.zeros(1, jnp.int32),
+                          score=jnp.ones(1), mask=jnp.ones(1, bool), object_id=jnp.full(1, bel.NO_SOURCE, jnp.int32))
+    assert int(bel.update(b, near, params, gate_m=1.5).objects.active.sum()) == 1  # within the gate: joins
+    with pytest.raises(ValueError, match="gate_m"):
+        bel.update(b, det, params, gate_m=0.0)
