@@ -120,6 +120,22 @@ def print_report(saved: dict, names: list[str], index: np.ndarray) -> None:
             for a, b in zip(order, order[1:]):
                 d, hw = sm.paired_difference(rows[name, a]["counts"], rows[name, b]["counts"])
                 print(f"| {name} | {a} - {b} | {d:+.2f} | ±{hw:.2f} | {'yes' if d - hw > 0 else 'no'} |")
+    # Rules of one method (method@rule, --rules): each against the method's first rule, paired.
+    ruled = [m for m in methods if "@" in m]
+    firsts = {}
+    for m in ruled:
+        firsts.setdefault(m.split("@")[0], m)
+    if any(m != firsts[m.split("@")[0]] for m in ruled):
+        print("\n| map | traversal rule against the first | mean | 95% CI | excludes 0 | all inspected |")
+        print("|---|---|---|---|---|---|")
+        for name, _ in groups:
+            for m in ruled:
+                first = firsts[m.split("@")[0]]
+                if m == first:
+                    continue
+                d, hw = sm.paired_difference(rows[name, m]["counts"], rows[name, first]["counts"])
+                print(f"| {name} | {m} - {first} | {d:+.2f} | ±{hw:.2f} | {'yes' if abs(d) - hw > 0 else 'no'} | "
+                      f"{rows[name, m]['all_done']}/{rows[name, m]['episodes']} against {rows[name, first]['all_done']} |")
     print("\nmisses by cause (pooled):")
     for m in methods:
         c = rows["pooled", m]["causes"]
