@@ -28,7 +28,6 @@ import json
 import os
 import pathlib
 import sys
-import time
 import warnings
 
 import jax
@@ -120,19 +119,12 @@ def print_report(saved: dict, names: list[str], index: np.ndarray) -> None:
             for a, b in zip(order, order[1:]):
                 d, hw = sm.paired_difference(rows[name, a]["counts"], rows[name, b]["counts"])
                 print(f"| {name} | {a} - {b} | {d:+.2f} | ±{hw:.2f} | {'yes' if d - hw > 0 else 'no'} |")
-    # Rules of one method (method@rule, --rules): each against the method's first rule, paired.
-    ruled = [m for m in methods if "@" in m]
-    firsts = {}
-    for m in ruled:
-        firsts.setdefault(m.split("@")[0], m)
-    if any(m != firsts[m.split("@")[0]] for m in ruled):
+    pairs = sm.rule_pairs(methods)  # rules of one method (--rules): each against its first, paired
+    if pairs:
         print("\n| map | traversal rule against the first | mean | 95% CI | excludes 0 | all inspected |")
         print("|---|---|---|---|---|---|")
         for name, _ in groups:
-            for m in ruled:
-                first = firsts[m.split("@")[0]]
-                if m == first:
-                    continue
+            for m, first in pairs:
                 d, hw = sm.paired_difference(rows[name, m]["counts"], rows[name, first]["counts"])
                 print(f"| {name} | {m} - {first} | {d:+.2f} | ±{hw:.2f} | {'yes' if abs(d) - hw > 0 else 'no'} | "
                       f"{rows[name, m]['all_done']}/{rows[name, m]['episodes']} against {rows[name, first]['all_done']} |")
@@ -202,7 +194,6 @@ def main(argv=None):
     if not args.raw_config:
         cfg = ep.config_for(cfg, batch)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), len(worlds))
-    run = jax.jit(jax.vmap(lambda w, k, f: ep.run_episode(w, k, f, config=cfg), in_axes=(0, 0, None)))
     print(f"study_maps on {jax.devices()[0].device_kind}, {datetime.date.today()}: {len(maps)} maps x {args.episodes} "
           f"worlds, {args.floors} floor(s), durations {sorted(set(per_map))} s, batch shape {batch.occupancy.shape}, "
           f"clearance_cells {cfg.clearance_cells}, cell_size {cfg.cell_size:g}",
@@ -213,24 +204,9 @@ def main(argv=None):
             {"methods": methods, "names": [p.parent.name for p in maps], "index": index.tolist(),
              "durations": durations.tolist(), "floors": args.floors, "episodes": args.episodes, "notes": notes}))
     saved = {}
-    together = args.together and field is None and len(runs) > 1
-    if together:
-        t0 = time.perf_counter()
-        outs_all = sm.run_together(cfg, batch, keys, [sm.rule_flags(method, r) for _, method, r in runs])
-        print(f"  {len(runs)} runs in one call: {time.perf_counter() - t0:.1f} s (includes compile)", flush=True)
-    for i, (m, method, r) in enumerate(runs):
-        if together:
-            outs = [(m, outs_all[i])]
-        else:
-            flags = sm.rule_flags(method, r)
-            t0 = time.perf_counter()
-            if field is None:
-                outs = [(m, jax.block_until_ready(run(batch, keys, flags)))]
-            else:
-                outs = [(swept(m, v), out) for v, out in sm.run_swept(cfg, worlds, keys, flags, field, values)]
-            wall = time.perf_counter() - t0
-            print(f"  {m}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}", flush=True)
-        for name, (final, trace) in outs:
+    for i, m, outs, wall in sm.run_all(cfg, batch, worlds, keys, runs, field, values, together=args.together):
+        print(f"  {m}: {wall:.1f} s{' (includes compile)' if i == 0 else ''}", flush=True)
+        for name, (final, trace) in [(swept(m, v), out) for v, out in outs]:
             path = os.path.join(args.out or "/tmp", f"{name}.npz")
             sm.save_episodes(path, final, trace, batch)
             saved[name] = at_duration(dict(np.load(path)), durations)

@@ -108,12 +108,11 @@ def print_tables(rows) -> None:
             more = int(np.sum(by[a]["counts"] > by[b]["counts"]))
             fewer = int(np.sum(by[a]["counts"] < by[b]["counts"]))
             print(f"| {a} - {b} | {d:+.2f} | ±{hw:.2f} | {more} / {fewer} |")
-    ruled = [m for m in by if "@" in m]
-    if ruled:
-        print("\n| traversal rule (method@coverage:frontier_m) vs the first rule | objects inspected: mean difference | 95% CI | all inspected | time to all (s) |")
+    pairs = rule_pairs(list(by))
+    if pairs:
+        print("\n| traversal rule (method@coverage:frontier_m[:hold_m]) vs the first rule | objects inspected: mean difference | 95% CI | all inspected | time to all (s) |")
         print("|---|---|---|---|---|")
-        for m in ruled:
-            base = next(b for b in ruled if b.split("@")[0] == m.split("@")[0])
+        for m, base in pairs:
             d, hw = paired_difference(by[m]["counts"], by[base]["counts"])
             tta = "-" if by[m]["time_to_all"] is None else f"{by[m]['time_to_all']:.0f}"
             print(f"| {m} - {base} | {d:+.2f} | ±{hw:.2f} | {by[m]['all_done']}/{by[m]['episodes']} | {tta} |")
@@ -183,6 +182,39 @@ def run_together(cfg, batch, keys, flags_list: list) -> list:
     run = jax.jit(jax.vmap(lambda w, k, f: ep.run_episode(w, k, f, config=cfg)))
     out = jax.block_until_ready(run(tiled, jnp.concatenate([keys] * r), per))
     return [jax.tree.map(lambda x, i=i: x[i * e:(i + 1) * e], out) for i in range(r)]
+
+
+def run_all(cfg, batch, world_list: list, keys, runs: list, field, values: list, *, together: bool):
+    """Yields ``(i, name, outs, wall)`` for every run ``(name, method, rule)`` of ``runs`` on the
+    stacked worlds ``batch`` (``world_list`` their list, for a sweep) and ``keys``: ``outs`` is
+    ``[(value, (final, trace))]`` over the sweep's ``values`` (``[(None, ...)]`` without a sweep).
+    With ``together`` and no sweep every run goes in one compiled call (``run_together``; ``wall`` is
+    that call's); otherwise one call per run, compiled once (``jit`` of one program for every flags)."""
+    if together and field is None and len(runs) > 1:
+        t0 = time.perf_counter()
+        outs = run_together(cfg, batch, keys, [rule_flags(m, r) for _, m, r in runs])
+        wall = time.perf_counter() - t0
+        print(f"  {len(runs)} runs in one call: {wall:.1f} s (includes compile)", flush=True)
+        for i, (name, _, _) in enumerate(runs):
+            yield i, name, [(None, outs[i])], wall
+        return
+    run = jax.jit(jax.vmap(lambda w, k, f: ep.run_episode(w, k, f, config=cfg), in_axes=(0, 0, None)))
+    for i, (name, m, r) in enumerate(runs):
+        flags = rule_flags(m, r)
+        t0 = time.perf_counter()
+        outs = ([(None, jax.block_until_ready(run(batch, keys, flags)))] if field is None
+                else run_swept(cfg, world_list, keys, flags, field, values))
+        yield i, name, outs, time.perf_counter() - t0
+
+
+def rule_pairs(names) -> list:
+    """``[(run, first)]``: every ``method@rule`` name of ``names`` but the first of its method,
+    with that first one (the rule it is compared against)."""
+    firsts = {}
+    for m in names:
+        if "@" in m:
+            firsts.setdefault(m.split("@")[0], m)
+    return [(m, firsts[m.split("@")[0]]) for m in names if "@" in m and m != firsts[m.split("@")[0]]]
 
 
 def swept_name(name: str, field, value) -> str:
@@ -283,7 +315,6 @@ def main(argv=None):
     world_list = [world.office(k) for k in jax.random.split(jax.random.PRNGKey(args.seed), args.worlds)]
     worlds = world.stack_worlds(world_list)
     keys = jax.random.split(jax.random.PRNGKey(args.seed + 1), args.worlds)
-    run = jax.jit(jax.vmap(lambda w, k, f: ep.run_episode(w, k, f, config=cfg), in_axes=(0, 0, None)))
     device = jax.devices()[0].device_kind
     print(f"study_methods on {device}, {datetime.date.today()}: {args.worlds} offices x {args.duration:.0f} s, "
           f"methods {methods}, planner T = {cfg.planner.horizon}, n = {cfg.planner.num_primitives}, "
@@ -292,20 +323,7 @@ def main(argv=None):
     rules = parse_rules(args.rules)
     runs = [(rule_name(m, r), m, r) for m in methods for r in rules]
     rows = []
-    if args.together and field is None and len(runs) > 1:
-        t0 = time.perf_counter()
-        together = run_together(cfg, worlds, keys, [rule_flags(m, r) for _, m, r in runs])
-        wall = time.perf_counter() - t0
-        print(f"  {len(runs)} runs in one call: {wall:.1f} s (includes compile)", flush=True)
-    for i, (name, m, r) in enumerate(runs):
-        if args.together and field is None and len(runs) > 1:
-            outs = [(None, together[i])]
-        else:
-            flags = rule_flags(m, r)
-            t0 = time.perf_counter()
-            outs = ([(None, jax.block_until_ready(run(worlds, keys, flags)))] if field is None
-                    else run_swept(cfg, world_list, keys, flags, field, values))
-            wall = time.perf_counter() - t0
+    for i, name, outs, wall in run_all(cfg, worlds, world_list, keys, runs, field, values, together=args.together):
         for v, (final, trace) in outs:
             label = swept_name(name, field, v)
             s = summarize(final, trace, worlds)
